@@ -1,0 +1,12 @@
+# Two commands: `make run` (set-up + quickstart job) and `make test` (set-up + tests).
+PY := .venv/bin/python
+
+.PHONY: setup run test
+setup:
+	bash scripts/bootstrap.sh
+
+run: setup
+	$(PY) -m nativemem_rl.cli quickstart --out runs/quickstart
+
+test: setup
+	$(PY) -m pytest -q tests

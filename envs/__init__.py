@@ -1,0 +1,11 @@
+"""ManiSkill3 memory tasks, scripted experts and the TorchRL env factory."""
+
+from .experts import make_expert
+from .factory import make_env
+from .maniskill_env import VIEWS, ManiSkillEnv, registered_tasks
+from .privileged import strip_privileged
+from .rendering import NoRenderDeviceError
+from .tasks import MEMORY_TASKS, STANDARD_TASKS
+
+__all__ = ["make_env", "make_expert", "strip_privileged", "ManiSkillEnv", "VIEWS", "MEMORY_TASKS",
+           "STANDARD_TASKS", "registered_tasks", "NoRenderDeviceError"]

@@ -1,0 +1,37 @@
+"""``make_env``: one call for a single env, a CPU ParallelEnv, or a batched GPU env."""
+
+from __future__ import annotations
+
+import functools
+
+from torchrl.envs import EnvBase, ParallelEnv
+
+from .maniskill_env import ManiSkillEnv
+from .rendering import resolve_sim_backend
+
+
+def _worker(task: str, kwargs: dict) -> ManiSkillEnv:
+    return ManiSkillEnv(task, num_envs=1, unbatched=True, **kwargs)
+
+
+def make_env(task: str, *, num_envs: int = 1, obs_mode: str = "rgb", image_size: int = 64,
+             views=("base", "wrist"), sim_backend: str = "auto", render_backend: str = "auto",
+             seed: int | None = None, **task_kwargs) -> EnvBase:
+    """A TorchRL env with ``batch_size=[num_envs]`` and the keys of DESIGN.md.
+
+    On ``physx_cpu`` ManiSkill simulates one env per process, so ``num_envs > 1``
+    is a ``ParallelEnv`` of single-env workers; on the GPU it is one batched
+    ManiSkill env. Extra keyword arguments go to the task (e.g. ``delay_steps``).
+    """
+    if num_envs < 1:
+        raise ValueError(f"num_envs must be >= 1, got {num_envs}")
+    kwargs = dict(obs_mode=obs_mode, image_size=image_size, views=tuple(views), sim_backend=sim_backend,
+                  render_backend=render_backend, **task_kwargs)
+    if num_envs == 1 or resolve_sim_backend(sim_backend) != "physx_cpu":
+        env = ManiSkillEnv(task, num_envs=num_envs, **kwargs)
+    else:
+        ManiSkillEnv.validate_args(task, **kwargs)
+        env = ParallelEnv(num_envs, functools.partial(_worker, task, kwargs), mp_start_method="spawn")
+    if seed is not None:
+        env.set_seed(seed)
+    return env

@@ -1,0 +1,222 @@
+"""TorchRL ``EnvBase`` over a (batched) ManiSkill3 environment.
+
+TorchRL's GymWrapper rejects a ManiSkill env as it is (its action space is
+batched while its spec is not), so this is a direct wrapper in the manner of
+``torchrl/envs/libs/isaac_lab.py``: one batched simulator, ``batch_size=[num_envs]``,
+partial resets through ManiSkill's ``env_idx`` option. It writes the keys of the
+TorchRL VLA schema (DESIGN.md) plus ``("privileged", ...)`` for the experts.
+"""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import torch
+from tensordict import NonTensorData, NonTensorStack, TensorDict, TensorDictBase
+from torchrl.data import Binary, Bounded, Composite, NonTensor, Unbounded
+from torchrl.envs import EnvBase
+
+from . import tasks as _tasks  # registers the memory tasks with ManiSkill
+from .rendering import resolve_render_backend, resolve_sim_backend
+from .tasks.standard import INSTRUCTIONS, STANDARD_TASKS, standard_task_kwargs
+
+# Our view names -> ManiSkill sensor uid, and the TensorDict key each is written to.
+VIEWS = {
+    "base": ("base_camera", ("observation", "image")),
+    "wrist": ("hand_camera", ("observation", "wrist_image")),
+}
+OBS_MODES = ("rgb", "state")
+ACTION_DIM = 4  # pd_ee_delta_pos: dx, dy, dz, gripper
+STANDARD_PRIVILEGED_ACTORS = ("cube", "obj", "cubeA", "cubeB", "goal_site", "goal_region")
+
+
+def registered_tasks() -> list[str]:
+    from mani_skill.utils.registration import REGISTERED_ENVS
+
+    return sorted(REGISTERED_ENVS)
+
+
+def check_task(task: str) -> None:
+    known = registered_tasks()
+    if task not in known:
+        ours = list(_tasks.MEMORY_TASKS) + list(STANDARD_TASKS)
+        others = [t for t in known if t not in ours]
+        raise ValueError(f"unknown task id {task!r}. Memory and standard tasks: {ours}; "
+                         f"other registered ManiSkill3 ids: {others}")
+
+
+class ManiSkillEnv(EnvBase):
+    """A ManiSkill3 task as a TorchRL env.
+
+    Args:
+        task: a registered ManiSkill3 env id (ours or ManiSkill's own).
+        num_envs: sub-environments simulated together (GPU sim; 1 on ``physx_cpu``).
+        obs_mode: ``"rgb"`` (camera images + state) or ``"state"`` (no rendering).
+        image_size: square camera resolution.
+        views: camera views, from ``VIEWS``.
+        unbatched: drop the leading batch dimension of a single env (used for
+            the workers of a ``ParallelEnv``).
+        max_episode_steps: time limit; defaults to the task's own.
+    """
+
+    def __init__(self, task: str, *, num_envs: int = 1, obs_mode: str = "rgb", image_size: int = 64,
+                 views=("base", "wrist"), sim_backend: str = "auto", render_backend: str = "auto",
+                 seed: int | None = None, unbatched: bool = False, max_episode_steps: int | None = None,
+                 **task_kwargs):
+        self.validate_args(task, obs_mode=obs_mode, views=views)
+        if unbatched and num_envs != 1:
+            raise ValueError("unbatched=True needs num_envs=1")
+        self.task = task
+        self.obs_mode = obs_mode
+        self.views = tuple(views) if obs_mode == "rgb" else ()
+        self.unbatched = unbatched
+        if task in STANDARD_TASKS:
+            task_kwargs = {**standard_task_kwargs(task), **task_kwargs}
+        sim = resolve_sim_backend(sim_backend)
+        self._gym_env = gym.make(
+            task, num_envs=num_envs, obs_mode="rgb" if obs_mode == "rgb" else "state",
+            control_mode="pd_ee_delta_pos", reward_mode="sparse", sim_backend=sim,
+            render_backend=resolve_render_backend(render_backend, obs_mode),
+            sensor_configs=dict(width=image_size, height=image_size), **task_kwargs)
+        self.base = self._gym_env.unwrapped
+        self.max_episode_steps = int(max_episode_steps or getattr(self.base, "episode_steps", None)
+                                     or STANDARD_TASKS.get(task) or self._gym_env.spec.max_episode_steps)
+        sensors = set(getattr(self.base, "_sensors", {}))
+        missing = [v for v in self.views if VIEWS[v][0] not in sensors]
+        if missing:
+            self.base.close()
+            raise ValueError(f"task {task!r} with robot {self.base.robot_uids!r} has no camera for view(s) "
+                             f"{missing}; its cameras are {sorted(sensors)}")
+        device = self.base.device
+        batch = torch.Size([] if unbatched else [num_envs])
+        super().__init__(device=device, batch_size=batch)
+        self._pending_seed = seed
+        self._make_specs(image_size)
+
+    @staticmethod
+    def validate_args(task: str, *, obs_mode: str = "rgb", views=("base", "wrist"), **_) -> None:
+        """Fail early, naming the bad value, before any simulator is started."""
+        check_task(task)
+        if obs_mode not in OBS_MODES:
+            raise ValueError(f"unknown obs_mode {obs_mode!r}; choose one of {OBS_MODES}")
+        unknown = [v for v in views if v not in VIEWS]
+        if unknown:
+            raise ValueError(f"unknown view(s) {unknown}; available views: {list(VIEWS)}")
+
+    # -- specs -----------------------------------------------------------------
+    def _make_specs(self, image_size: int) -> None:
+        b, dev = self.batch_size, self.device
+        obs = {}
+        for view in self.views:
+            obs[VIEWS[view][1][1]] = Bounded(0, 255, shape=(*b, 3, image_size, image_size),
+                                             dtype=torch.uint8, device=dev)
+        obs["state"] = Unbounded(shape=(*b, self._proprio().shape[-1]), device=dev)
+        priv = {k: Unbounded(shape=(*b, *v.shape[1:]), dtype=v.dtype, device=dev)
+                for k, v in self._privileged().items()}
+        self.observation_spec = Composite(
+            observation=Composite(obs, shape=b, device=dev),
+            privileged=Composite(priv, shape=b, device=dev),
+            language_instruction=NonTensor(shape=b, example_data="an instruction", device=dev),
+            success=Binary(n=1, shape=(*b, 1), dtype=torch.bool, device=dev),
+            fail=Binary(n=1, shape=(*b, 1), dtype=torch.bool, device=dev),
+            stage=Unbounded(shape=(*b, 1), dtype=torch.int64, device=dev),
+            shape=b, device=dev)
+        self.action_spec = Bounded(-1.0, 1.0, shape=(*b, ACTION_DIM), device=dev)
+        self.reward_spec = Unbounded(shape=(*b, 1), device=dev)
+        self.done_spec = Composite(
+            done=Binary(n=1, shape=(*b, 1), dtype=torch.bool, device=dev),
+            terminated=Binary(n=1, shape=(*b, 1), dtype=torch.bool, device=dev),
+            truncated=Binary(n=1, shape=(*b, 1), dtype=torch.bool, device=dev),
+            shape=b, device=dev)
+
+    # -- reading the simulator -------------------------------------------------
+    def _proprio(self) -> torch.Tensor:
+        agent = self.base.agent
+        return torch.cat([agent.robot.get_qpos(), agent.tcp_pose.raw_pose], -1).float()
+
+    def _privileged(self) -> dict:
+        if hasattr(self.base, "privileged_state"):
+            return self.base.privileged_state()
+        agent = self.base.agent
+        priv = {"tcp_pos": agent.tcp_pose.p.clone(),
+                "gripper_width": agent.robot.get_qpos()[:, -2:].sum(-1, keepdim=True)}
+        for name in STANDARD_PRIVILEGED_ACTORS:
+            actor = getattr(self.base, name, None)
+            if actor is not None:
+                priv[f"{name}_pos"] = actor.pose.p.clone()
+                if name in ("cube", "obj", "cubeA", "cubeB"):
+                    priv[f"{name}_grasped"] = agent.is_grasping(actor)[:, None]
+        return priv
+
+    def _instructions(self) -> list[str]:
+        if hasattr(self.base, "instructions"):
+            return list(self.base.instructions)
+        return [INSTRUCTIONS.get(self.task, self.task)] * self.base.num_envs
+
+    def _squeeze(self, x):
+        return x[0] if self.unbatched else x
+
+    def _observation(self, obs, info: dict) -> TensorDict:
+        n = self.base.num_envs
+        out = {}
+        for view in self.views:
+            rgb = obs["sensor_data"][VIEWS[view][0]]["rgb"]
+            out[VIEWS[view][1]] = rgb.permute(0, 3, 1, 2).contiguous()
+        out[("observation", "state")] = self._proprio()
+        for k, v in self._privileged().items():
+            out[("privileged", k)] = v
+        success = info.get("success", torch.zeros(n, dtype=torch.bool, device=self.device))
+        fail = info.get("fail", torch.zeros(n, dtype=torch.bool, device=self.device))
+        stage = info.get("stage", success.long())
+        out["success"] = success.reshape(n, 1).bool()
+        out["fail"] = fail.reshape(n, 1).bool()
+        out["stage"] = stage.reshape(n, 1).long()
+        td = TensorDict({k: self._squeeze(v) for k, v in out.items()}, batch_size=self.batch_size,
+                        device=self.device)
+        texts = self._instructions()
+        td.set("language_instruction", NonTensorData(texts[0], device=self.device) if self.unbatched
+               else NonTensorStack.from_list(texts))
+        return td
+
+    # -- EnvBase API -----------------------------------------------------------
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        mask = None
+        if tensordict is not None and "_reset" in tensordict.keys():
+            mask = tensordict.get("_reset").reshape(-1)
+        options = {}
+        if mask is not None and not mask.all() and self.base.num_envs > 1:
+            options["env_idx"] = mask.nonzero().squeeze(-1).to(self.device)
+        seed, self._pending_seed = self._pending_seed, None
+        obs, info = self._gym_env.reset(seed=seed, options=options)
+        td = self._observation(obs, info)
+        zeros = torch.zeros((*self.batch_size, 1), dtype=torch.bool, device=self.device)
+        td.update({"done": zeros, "terminated": zeros.clone(), "truncated": zeros.clone()})
+        return td
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        action = tensordict.get("action")
+        if not torch.isfinite(action).all():
+            raise ValueError(f"{self.task}: the action holds NaN or inf values: {action}")
+        action = action.reshape(self.base.num_envs, ACTION_DIM)
+        obs, reward, terminated, _, info = self._gym_env.step(action)
+        n = self.base.num_envs
+        truncated = self.base.elapsed_steps.reshape(n) >= self.max_episode_steps
+        terminated = terminated.reshape(n).bool()
+        td = self._observation(obs, info)
+        td.update({
+            "reward": self._squeeze(reward.reshape(n, 1).float()),
+            "terminated": self._squeeze(terminated[:, None]),
+            "truncated": self._squeeze(truncated[:, None]),
+            "done": self._squeeze((terminated | truncated)[:, None]),
+        })
+        return td
+
+    def _set_seed(self, seed: int | None) -> None:
+        self._pending_seed = seed
+
+    def render_frame(self):
+        """An RGB frame from ManiSkill's human render camera (for videos)."""
+        return self.base.render()
+
+    def close(self, *, raise_if_closed: bool = True):
+        self._gym_env.close()
+        super().close(raise_if_closed=raise_if_closed)

@@ -1,0 +1,48 @@
+"""Choosing ManiSkill's simulation and render backends on any machine."""
+
+from __future__ import annotations
+
+import torch
+
+RENDERER_HINT = (
+    "install Mesa's Vulkan software renderer, lavapipe >= 24.3 (Debian: apt-get install "
+    "mesa-vulkan-drivers libvulkan1; on Debian 12 from bookworm-backports, which "
+    "scripts/bootstrap.sh does); obs_mode='state' works without any renderer"
+)
+
+
+class NoRenderDeviceError(RuntimeError):
+    pass
+
+
+def resolve_sim_backend(sim_backend: str) -> str:
+    if sim_backend == "auto":
+        return "physx_cuda" if torch.cuda.is_available() else "physx_cpu"
+    return sim_backend
+
+
+def resolve_render_backend(render_backend: str, obs_mode: str) -> str:
+    """Render backend string for ManiSkill; 'auto' = its GPU renderer with CUDA, else lavapipe.
+
+    ManiSkill 3.0.1 parses the render string with ``split(":")``, so a SAPIEN alias
+    such as ``pci:0000:00:00.0`` cannot pass through it. We hand it SAPIEN's
+    ``"cpu"`` device instead: ManiSkill turns it into ``sapien.Device("cpu")``, and
+    SAPIEN renders on that device through the CPU-type Vulkan driver (lavapipe).
+    This is the one place that choice is made.
+    """
+    if obs_mode == "state":
+        return "none"
+    if render_backend == "auto":
+        render_backend = "sapien_cuda" if torch.cuda.is_available() else "cpu"
+    if render_backend in ("cpu", "sapien_cpu"):
+        check_vulkan_device()
+    return render_backend
+
+
+def check_vulkan_device() -> None:
+    import sapien
+
+    try:
+        sapien.render.get_device_summary()
+    except RuntimeError as err:
+        raise NoRenderDeviceError(f"SAPIEN found no Vulkan rendering device ({err}): {RENDERER_HINT}") from err

@@ -1,0 +1,98 @@
+"""ClickButtons-v1: press three coloured buttons in the order the instruction names."""
+
+from __future__ import annotations
+
+import torch
+
+from mani_skill.utils.registration import register_env
+from mani_skill.utils.structs.pose import Pose
+
+from .common import BUTTON_HALF_HEIGHT, COLORS, MemoryTaskEnv
+
+BUTTON_NAMES = ("red", "green", "blue")
+# Buttons sit in three distinct cells of this grid, jittered inside each cell.
+GRID_X = (-0.04, 0.03, 0.10)
+GRID_Y = (-0.11, 0.0, 0.11)
+CELL_JITTER = 0.01
+
+
+@register_env("ClickButtons-v1", max_episode_steps=400)
+class ClickButtonsEnv(MemoryTaskEnv):
+    """
+    **Task Description:**
+    Three buttons (red, green, blue) lie on the table. The instruction names an
+    order, e.g. "press the red, then the blue, then the green button". A press is
+    momentary: nothing in the scene shows which buttons are done.
+
+    **Randomizations:**
+    - the buttons occupy three distinct cells of a 3x3 grid, with 1 cm jitter
+    - the order is a uniform random permutation of the three colours
+    - the robot's initial joint positions get small Gaussian noise
+
+    **Success Conditions:**
+    - the three buttons were pressed in the instructed order
+    - failed: a press of a button that is not the next one (wrong or repeated)
+
+    **Memory Decision Point:**
+    Before the first press and after each press the expert returns to the same
+    neutral pose (and waits ``delay_steps``). Scene and robot then look the same
+    whether zero, one or two buttons are done; only the history tells which
+    button is next.
+
+    Stages: S1..S3 = correct presses so far (S3 = success).
+    """
+
+    BASE_STEPS = 240
+    DELAYS_PER_EPISODE = 3
+
+    def _load_scene(self, options: dict):
+        self._load_table()
+        self.buttons = [self._build_button(f"button_{c}", COLORS[c]) for c in BUTTON_NAMES]
+
+    def _initialize_episode(self, env_idx: torch.Tensor, options: dict):
+        with torch.device(self.device):
+            b = len(env_idx)
+            self.table_scene.initialize(env_idx)
+            if not hasattr(self, "button_xy"):
+                self.button_xy = torch.zeros(self.num_envs, 3, 2)
+                self.order = torch.zeros(self.num_envs, 3, dtype=torch.long)
+            self._init_progress(env_idx)
+            cells = torch.rand(b, 9).argsort(-1)[:, :3]
+            grid = torch.tensor([[x, y] for x in GRID_X for y in GRID_Y])
+            xy = grid[cells] + (torch.rand(b, 3, 2) * 2 - 1) * CELL_JITTER
+            self.button_xy[env_idx] = xy
+            self.order[env_idx] = torch.rand(b, 3).argsort(-1)
+            for i, button in enumerate(self.buttons):
+                p = torch.cat([xy[:, i], torch.full((b, 1), BUTTON_HALF_HEIGHT)], -1)
+                button.set_pose(Pose.create_from_pq(p, torch.tensor([1.0, 0, 0, 0]).expand(b, 4)))
+            for row, i in enumerate(env_idx.tolist()):
+                names = [BUTTON_NAMES[j] for j in self.order[i].tolist()]
+                self.instructions[i] = f"press the {names[0]}, then the {names[1]}, then the {names[2]} button"
+
+    def _after_control_step(self):
+        started = self._press_events(self.button_xy)  # [B, 3]
+        any_press = started.any(-1) & ~self.failed & (self.stage_reached < 3)
+        expected = self.order.gather(1, self.stage_reached.clamp(max=2)[:, None])[:, 0]
+        correct = started.gather(1, expected[:, None])[:, 0] & (started.sum(-1) == 1)
+        self.failed = self.failed | (any_press & ~correct)
+        good = any_press & correct
+        self.stage_reached = self.stage_reached + good.long()
+        self._mark_event(good)
+
+    def evaluate(self):
+        return {
+            "success": self.stage_reached == 3,
+            "fail": self.failed.clone(),
+            "stage": self.stage_reached.clone(),
+        }
+
+    def _get_obs_extra(self, info: dict):
+        return dict(tcp_pose=self.agent.tcp_pose.raw_pose)
+
+    def privileged_state(self) -> dict:
+        return {
+            **self._robot_privileged(),
+            "button_xy": self.button_xy.clone(),
+            "order": self.order.clone(),
+            "stage": self.stage_reached[:, None].clone(),
+        }

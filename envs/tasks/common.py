@@ -1,0 +1,155 @@
+"""Scene pieces and bookkeeping shared by the memory tasks.
+
+Every memory task is a ManiSkill3 ``BaseEnv`` with a Panda arm carrying a wrist
+camera, controlled with ``pd_ee_delta_pos``. Besides ``success``/``fail`` the
+task records its own progress (stage reached, presses made, original pad, ...)
+in batched tensors, so a closed-loop expert can read it as privileged state and
+label any state a learner visits.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import sapien
+import torch
+
+from mani_skill.envs.sapien_env import BaseEnv
+from mani_skill.sensors.camera import CameraConfig
+from mani_skill.utils import sapien_utils
+from mani_skill.utils.building import actors
+from mani_skill.utils.scene_builder.table import TableSceneBuilder
+
+# Geometry shared by tasks and experts (metres, world frame; table top at z=0).
+PAD_HALF = 0.035
+PAD_HALF_HEIGHT = 0.002
+BLOCK_HALF = 0.02
+BUTTON_HALF = 0.025
+BUTTON_HALF_HEIGHT = 0.01
+# A press registers while the tool centre point is inside the button's footprint
+# and no higher than this above the button top (fingers rest on the button).
+PRESS_HEIGHT = 0.012
+# Where the expert returns after every progress event, so the decision point
+# looks the same whatever happened before (the crux of a memory task).
+NEUTRAL_TCP = (-0.02, 0.0, 0.22)
+# Steps the expert spends going back to NEUTRAL_TCP before a decision.
+RETURN_STEPS = 20
+COLORS = {
+    "red": (0.85, 0.1, 0.1, 1.0),
+    "green": (0.1, 0.7, 0.15, 1.0),
+    "blue": (0.1, 0.25, 0.9, 1.0),
+}
+
+
+class MemoryTaskEnv(BaseEnv):
+    """Base class: robot, table, cameras, episode bookkeeping, press detection."""
+
+    SUPPORTED_ROBOTS = ["panda_wristcam"]
+    # Control steps the expert needs without waiting; the time limit is this
+    # plus the inserted delays, with a 30% margin or more (see episode_steps).
+    BASE_STEPS = 200
+    DELAYS_PER_EPISODE = 1
+
+    def __init__(self, *args, robot_uids="panda_wristcam", robot_init_qpos_noise=0.02,
+                 delay_steps: int = 0, **kwargs):
+        if delay_steps < 0:
+            raise ValueError(f"delay_steps must be >= 0, got {delay_steps}")
+        self.robot_init_qpos_noise = robot_init_qpos_noise
+        self.delay_steps = int(delay_steps)
+        super().__init__(*args, robot_uids=robot_uids, **kwargs)
+
+    @property
+    def episode_steps(self) -> int:
+        """Time limit in control steps, growing with the inserted delays."""
+        return self.BASE_STEPS + self.DELAYS_PER_EPISODE * (self.delay_steps + RETURN_STEPS)
+
+    # -- scene ---------------------------------------------------------------
+    @property
+    def _default_sensor_configs(self):
+        pose = sapien_utils.look_at(eye=[0.32, 0.0, 0.5], target=[-0.05, 0.0, 0.0])
+        return [CameraConfig("base_camera", pose, 128, 128, np.pi / 2, 0.01, 100)]
+
+    @property
+    def _default_human_render_camera_configs(self):
+        pose = sapien_utils.look_at(eye=[0.6, 0.6, 0.6], target=[0.0, 0.0, 0.05])
+        return CameraConfig("render_camera", pose, 512, 512, 1, 0.01, 100)
+
+    def _load_agent(self, options: dict):
+        super()._load_agent(options, sapien.Pose(p=[-0.615, 0, 0]))
+
+    def _load_table(self):
+        self.table_scene = TableSceneBuilder(self, robot_init_qpos_noise=self.robot_init_qpos_noise)
+        self.table_scene.build()
+
+    def _build_pad(self, name: str, color=(0.55, 0.55, 0.55, 1.0)):
+        return actors.build_box(self.scene, half_sizes=[PAD_HALF, PAD_HALF, PAD_HALF_HEIGHT],
+                                color=list(color), name=name, body_type="kinematic",
+                                add_collision=True,
+                                initial_pose=sapien.Pose(p=[0, 0, PAD_HALF_HEIGHT]))
+
+    def _build_button(self, name: str, color):
+        # Visual only: a press is the fingertip reaching the button top (see
+        # _tcp_over), and fingers snagging on a rigid box edge would jam the arm.
+        return actors.build_box(self.scene, half_sizes=[BUTTON_HALF, BUTTON_HALF, BUTTON_HALF_HEIGHT],
+                                color=list(color), name=name, body_type="kinematic", add_collision=False,
+                                initial_pose=sapien.Pose(p=[0, 0, BUTTON_HALF_HEIGHT]))
+
+    # -- bookkeeping ---------------------------------------------------------
+    def _init_progress(self, env_idx: torch.Tensor):
+        """(Re)set the per-env progress tensors of the sub-envs in env_idx."""
+        n = self.num_envs
+        if not hasattr(self, "stage_reached"):
+            self.stage_reached = torch.zeros(n, dtype=torch.long, device=self.device)
+            self.failed = torch.zeros(n, dtype=torch.bool, device=self.device)
+            self.last_event_step = torch.zeros(n, dtype=torch.long, device=self.device)
+            self.was_pressing = torch.zeros(n, dtype=torch.bool, device=self.device)
+            self.instructions = [""] * n
+        self.stage_reached[env_idx] = 0
+        self.failed[env_idx] = False
+        self.last_event_step[env_idx] = 0
+        self.was_pressing[env_idx] = False
+
+    def _tcp_over(self, xy: torch.Tensor) -> torch.Tensor:
+        """[B, N] bool: the TCP is inside each of N button footprints [B, N, 2], pressing."""
+        tcp = self.agent.tcp_pose.p
+        inside = ((tcp[:, None, :2] - xy).abs() <= BUTTON_HALF).all(-1)
+        low = tcp[:, None, 2] <= 2 * BUTTON_HALF_HEIGHT + PRESS_HEIGHT
+        return inside & low
+
+    def _press_events(self, button_xy: torch.Tensor) -> torch.Tensor:
+        """[B, N] bool: buttons whose press started at this control step (rising edge)."""
+        over = self._tcp_over(button_xy)
+        any_now = over.any(-1)
+        started = over & ~self.was_pressing[:, None]
+        self.was_pressing = any_now
+        return started
+
+    def steps_since_event(self) -> torch.Tensor:
+        return self.elapsed_steps.to(torch.long) - self.last_event_step
+
+    def _mark_event(self, mask: torch.Tensor):
+        self.last_event_step = torch.where(mask, self.elapsed_steps.to(torch.long), self.last_event_step)
+
+    def _robot_privileged(self) -> dict:
+        return {
+            "tcp_pos": self.agent.tcp_pose.p.clone(),
+            "gripper_width": self.agent.robot.get_qpos()[:, -2:].sum(-1, keepdim=True),
+            "steps_since_event": self.steps_since_event()[:, None].clone(),
+            "delay_steps": torch.full((self.num_envs, 1), self.delay_steps, device=self.device),
+        }
+
+    def privileged_state(self) -> dict:
+        """Sim state and recorded progress the scripted expert reads (batched tensors)."""
+        raise NotImplementedError
+
+    def compute_dense_reward(self, obs, action, info):
+        return info["stage"].float() - 2.0 * info["fail"].float()
+
+    def compute_normalized_dense_reward(self, obs, action, info):
+        return self.compute_dense_reward(obs, action, info) / 3.0
+
+
+def resting_on(obj_pos: torch.Tensor, pad_xy: torch.Tensor, grasped: torch.Tensor) -> torch.Tensor:
+    """[B, N] bool: an object [B,3] released and resting on each of N pads [B,N,2]."""
+    on_xy = ((obj_pos[:, None, :2] - pad_xy).abs() <= PAD_HALF).all(-1)
+    low = obj_pos[:, None, 2] <= 2 * PAD_HALF_HEIGHT + BLOCK_HALF + 0.01
+    return on_xy & low & ~grasped[:, None]
