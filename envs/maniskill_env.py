@@ -35,6 +35,12 @@ def registered_tasks() -> list[str]:
     return sorted(REGISTERED_ENVS)
 
 
+def registered_max_steps(task: str) -> int:
+    from mani_skill.utils.registration import REGISTERED_ENVS
+
+    return REGISTERED_ENVS[task].max_episode_steps or 500
+
+
 def check_task(task: str) -> None:
     known = registered_tasks()
     if task not in known:
@@ -79,7 +85,7 @@ class ManiSkillEnv(EnvBase):
             sensor_configs=dict(width=image_size, height=image_size), **task_kwargs)
         self.base = self._gym_env.unwrapped
         self.max_episode_steps = int(max_episode_steps or getattr(self.base, "episode_steps", None)
-                                     or STANDARD_TASKS.get(task) or self._gym_env.spec.max_episode_steps)
+                                     or STANDARD_TASKS.get(task) or registered_max_steps(task))
         sensors = set(getattr(self.base, "_sensors", {}))
         missing = [v for v in self.views if VIEWS[v][0] not in sensors]
         if missing:

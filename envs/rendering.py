@@ -7,7 +7,8 @@ import torch
 RENDERER_HINT = (
     "install Mesa's Vulkan software renderer, lavapipe >= 24.3 (Debian: apt-get install "
     "mesa-vulkan-drivers libvulkan1; on Debian 12 from bookworm-backports, which "
-    "scripts/bootstrap.sh does); obs_mode='state' works without any renderer"
+    "scripts/bootstrap.sh does). obs_mode='state' needs it too: SAPIEN 3.0's URDF loader "
+    "creates render materials for the robot even when nothing is rendered"
 )
 
 
@@ -30,12 +31,11 @@ def resolve_render_backend(render_backend: str, obs_mode: str) -> str:
     SAPIEN renders on that device through the CPU-type Vulkan driver (lavapipe).
     This is the one place that choice is made.
     """
+    check_vulkan_device()  # SAPIEN needs a Vulkan device to even load a robot
     if obs_mode == "state":
         return "none"
     if render_backend == "auto":
         render_backend = "sapien_cuda" if torch.cuda.is_available() else "cpu"
-    if render_backend in ("cpu", "sapien_cpu"):
-        check_vulkan_device()
     return render_backend
 
 

@@ -26,12 +26,17 @@ class PushCubeExpert(ScriptedExpert):
     def act(self, p: dict) -> torch.Tensor:
         tcp, obj, goal = p["tcp_pos"], p["obj_pos"], p["goal_region_pos"]
         behind = obj[:, :2] - torch.tensor([CUBE_HALF + 0.025, 0.0], device=tcp.device)
-        in_place = ((tcp[:, :2] - behind).abs() < torch.tensor([0.012, 0.008], device=tcp.device)).all(-1) \
-            | ((tcp[:, 0] < obj[:, 0] - CUBE_HALF) & ((tcp[:, 1] - obj[:, 1]).abs() < 0.01) & (tcp[:, 2] < 0.04))
+        low = tcp[:, 2] < 0.04
+        lined_up = (tcp[:, 1] - obj[:, 1]).abs() < 0.01
+        in_place = low & lined_up & (tcp[:, 0] < obj[:, 0] - CUBE_HALF) & (tcp[:, 0] > behind[:, 0] - 0.015)
         approach = torch.where(((tcp[:, :2] - behind).norm(dim=-1) < 0.012)[:, None],
                                with_z(behind, 0.015), with_z(behind, HOVER_Z))
-        # Push the cube's centre to the goal: aim the fingers one half-cube behind it.
-        push_to = with_z(goal[:, :2] - torch.tensor([CUBE_HALF + 0.01, 0.0], device=tcp.device), 0.015)
+        # Push the cube's centre towards the goal in short strides, so that holding the
+        # fingers low is not drowned out by the long horizontal error.
+        aim = goal[:, :2] - torch.tensor([CUBE_HALF + 0.01, 0.0], device=tcp.device)
+        stride = (aim - tcp[:, :2]).clamp(-0.02, 0.02)
+        stride[:, 1] = obj[:, 1] - tcp[:, 1]
+        push_to = with_z(tcp[:, :2] + stride, 0.015)
         return torch.where(in_place[:, None], move_to(tcp, push_to, CLOSED), move_to(tcp, approach, CLOSED))
 
 

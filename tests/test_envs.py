@@ -1,0 +1,158 @@
+"""The TorchRL env factory on real ManiSkill3 envs with real (lavapipe) rendering."""
+
+import subprocess
+import sys
+
+import pytest
+import torch
+from torchrl.envs.utils import check_env_specs, step_mdp
+
+from nativemem_rl.envs import MEMORY_TASKS, STANDARD_TASKS, make_env, make_expert, strip_privileged
+
+ALL_TASKS = list(MEMORY_TASKS) + list(STANDARD_TASKS)
+
+
+@pytest.mark.parametrize("task", ALL_TASKS)
+def test_task_resets_steps_and_renders_both_views(task):
+    env = make_env(task, obs_mode="rgb", image_size=64, seed=0)
+    td = env.reset()
+    assert td.batch_size == torch.Size([1])
+    for _ in range(3):
+        td = step_mdp(env.step(env.rand_action(td)))
+    for key in [("observation", "image"), ("observation", "wrist_image")]:
+        img = td.get(key)
+        assert img.shape == (1, 3, 64, 64) and img.dtype == torch.uint8
+        assert img.float().std() > 5, f"{key} looks blank"
+    assert td["observation", "state"].shape == (1, 16)
+    assert isinstance(td["language_instruction"][0], str) and len(td["language_instruction"][0]) > 10
+    assert td["success"].dtype == torch.bool and td["stage"].dtype == torch.int64
+    # the two cameras see different things
+    assert not torch.equal(td["observation", "image"], td["observation", "wrist_image"])
+    env.close()
+
+
+@pytest.mark.parametrize("task,obs_mode", [("PutBackBlock-v1", "rgb"), ("ClickButtons-v1", "state")])
+def test_check_env_specs(task, obs_mode):
+    env = make_env(task, obs_mode=obs_mode, seed=1)
+    check_env_specs(env)
+    env.close()
+
+
+@pytest.mark.parametrize("task", ALL_TASKS)
+def test_expert_solves_fixed_seeds(task):
+    env = make_env(task, obs_mode="state")
+    expert = make_expert(task)
+    for seed in (0, 1, 2):
+        env.set_seed(seed)
+        rollout = env.rollout(env.max_episode_steps, expert, break_when_any_done=True)
+        last = rollout[..., -1]["next"]
+        assert last["success"].all(), f"{task} seed {seed}: stage {last['stage'].item()}, fail {last['fail'].item()}"
+        assert rollout.shape[-1] < 0.77 * env.max_episode_steps, "time limit leaves the expert < 30% margin"
+    env.close()
+
+
+@pytest.mark.parametrize("task", MEMORY_TASKS)
+def test_same_seed_same_episode(task):
+    env = make_env(task, obs_mode="rgb")
+    expert = make_expert(task)
+    runs = []
+    for _ in range(2):
+        env.set_seed(7)
+        runs.append(env.rollout(12, expert))
+    env.set_seed(8)
+    other = env.rollout(12, expert)
+    a, b = runs
+    for key in [("observation", "image"), ("observation", "wrist_image"), ("observation", "state"), "action"]:
+        assert torch.equal(a[key], b[key]), key
+    assert a["language_instruction"] == b["language_instruction"]
+    assert not torch.equal(a["privileged"].get(list(a["privileged"].keys())[0]), other["privileged"].get(
+        list(a["privileged"].keys())[0])) or not torch.equal(a["observation", "image"], other["observation", "image"])
+    env.close()
+
+
+def test_parallel_env_partial_reset():
+    env = make_env("ClickButtons-v1", num_envs=2, obs_mode="rgb", seed=3)
+    assert env.batch_size == torch.Size([2])
+    check_env_specs(env)
+    expert = make_expert("ClickButtons-v1")
+    td = env.reset()
+    for _ in range(4):
+        td = step_mdp(env.step(expert(td)))
+    assert td["privileged", "steps_since_event"].view(-1).tolist() == [4, 4]
+    images_before = td["observation", "image"].clone()
+    td["_reset"] = torch.tensor([[False], [True]])
+    out = env.reset(td)
+    assert out["privileged", "steps_since_event"].view(-1).tolist() == [4, 0]
+    assert torch.equal(out["observation", "image"][0], images_before[0])
+    assert out["observation", "image"].shape == (2, 3, 64, 64)
+    env.close()
+
+
+def test_strip_privileged_removes_sim_state_everywhere():
+    env = make_env("PutBackBlock-v1", obs_mode="state", seed=0)
+    rollout = env.rollout(3, make_expert("PutBackBlock-v1"))
+    assert "privileged" in rollout.keys() and "privileged" in rollout["next"].keys()
+    clean = strip_privileged(rollout)
+    assert "privileged" not in clean.keys() and "privileged" not in clean["next"].keys()
+    assert ("observation", "state") in clean.keys(include_nested=True)
+    env.close()
+
+
+def test_delay_steps_reach_minute_level_and_expert_still_solves():
+    env = make_env("PutBackBlock-v1", obs_mode="state", delay_steps=1000)
+    assert env.max_episode_steps >= 1200
+    env.set_seed(4)
+    rollout = env.rollout(env.max_episode_steps, make_expert("PutBackBlock-v1"), break_when_any_done=True)
+    assert rollout[..., -1]["next", "success"].all()
+    assert rollout.shape[-1] > 1000  # the wait really happened
+    env.close()
+
+
+def test_memory_free_expert_fails_where_memory_matters():
+    env = make_env("PutBackBlock-v1", obs_mode="state")
+    expert = make_expert("PutBackBlock-v1", memory_free=True, seed=0)
+    outcomes = []
+    for seed in range(6):
+        env.set_seed(seed)
+        last = env.rollout(env.max_episode_steps, expert, break_when_any_done=True)[..., -1]["next"]
+        outcomes.append((bool(last["success"]), bool(last["fail"]), int(last["stage"])))
+    assert any(f for _, f, _ in outcomes), outcomes  # put the block on a wrong pad at least once
+    assert all(stage >= 2 for _, _, stage in outcomes), outcomes  # it did everything up to the decision point
+    env.close()
+
+
+def test_bad_arguments_are_clear_errors():
+    with pytest.raises(ValueError, match="unknown task id 'NoSuchTask-v0'.*PutBackBlock-v1"):
+        make_env("NoSuchTask-v0")
+    with pytest.raises(ValueError, match=r"unknown view\(s\) \['top'\]; available views: \['base', 'wrist'\]"):
+        make_env("PutBackBlock-v1", views=("base", "top"))
+    with pytest.raises(ValueError, match="unknown obs_mode 'depth'"):
+        make_env("PutBackBlock-v1", obs_mode="depth")
+    with pytest.raises(ValueError, match="no camera for view.*wrist.*base_camera"):
+        make_env("PickCube-v1", robot_uids="panda")
+    with pytest.raises(ValueError, match="no scripted expert for task 'PushT-v1'"):
+        make_expert("PushT-v1")
+
+
+def test_any_registered_maniskill_env_works():
+    env = make_env("PullCube-v1", robot_uids="panda_wristcam", obs_mode="rgb", seed=0)
+    td = env.rollout(2)
+    assert td["observation", "wrist_image"].shape == (1, 2, 3, 64, 64)
+    env.close()
+
+
+def test_no_vulkan_device_is_a_clear_error():
+    # SAPIEN 3.0 cannot load a robot without a Vulkan device, even with obs_mode="state"
+    # (measured), so both modes must fail with the same clear message.
+    code = (
+        "from nativemem_rl.envs import make_env, NoRenderDeviceError\n"
+        "for mode in ('rgb', 'state'):\n"
+        "    try:\n"
+        "        make_env('PutBackBlock-v1', obs_mode=mode)\n"
+        "    except NoRenderDeviceError as e:\n"
+        "        print('ERR', mode, e)\n"
+    )
+    env = {"VK_ICD_FILENAMES": "/nonexistent/icd.json", "PATH": "/usr/bin:/bin", "MS_LOG_LEVEL": "error"}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=300)
+    lines = [line for line in out.stdout.splitlines() if line.startswith("ERR")]
+    assert len(lines) == 2 and all("mesa-vulkan-drivers" in line for line in lines), out.stdout + out.stderr
