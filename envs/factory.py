@@ -35,3 +35,16 @@ def make_env(task: str, *, num_envs: int = 1, obs_mode: str = "rgb", image_size:
     if seed is not None:
         env.set_seed(seed)
     return env
+
+
+def make_scheduled_env(task: str, schedules: list[list[int]], *, seed: int = 0, **kwargs) -> EnvBase:
+    """One single-env worker per schedule; worker w plays the episode indices ``schedules[w]``.
+
+    Episode ``i`` is reset with ``episode_seed(i, seed)`` whichever worker plays it.
+    """
+    ManiSkillEnv.validate_args(task, **kwargs)
+    if len(schedules) == 1:
+        return ManiSkillEnv(task, num_envs=1, seed=seed, episode_schedule=schedules[0], **kwargs)
+    worker_kwargs = [dict(kwargs, seed=seed, episode_schedule=list(s)) for s in schedules]
+    return ParallelEnv(len(schedules), [functools.partial(_worker, task, kw) for kw in worker_kwargs],
+                       mp_start_method="spawn")

@@ -35,6 +35,11 @@ def registered_tasks() -> list[str]:
     return sorted(REGISTERED_ENVS)
 
 
+def episode_seed(index: int, seed: int = 0) -> int:
+    """The reset seed of episode ``index`` of a collection started with ``seed``."""
+    return seed * 1_000_003 + index
+
+
 def registered_max_steps(task: str) -> int:
     from mani_skill.utils.registration import REGISTERED_ENVS
 
@@ -62,12 +67,17 @@ class ManiSkillEnv(EnvBase):
         unbatched: drop the leading batch dimension of a single env (used for
             the workers of a ``ParallelEnv``).
         max_episode_steps: time limit; defaults to the task's own.
+        episode_schedule: episode indices this env plays, one per reset, each reset
+            with seed ``episode_seed(index, seed)``; after the last one the env
+            plays unscheduled episodes with ``episode_index == -1``. This makes an
+            episode's content a function of its index alone, whichever worker
+            plays it (collection with ``--resume`` relies on it).
     """
 
     def __init__(self, task: str, *, num_envs: int = 1, obs_mode: str = "rgb", image_size: int = 64,
                  views=("base", "wrist"), sim_backend: str = "auto", render_backend: str = "auto",
                  seed: int | None = None, unbatched: bool = False, max_episode_steps: int | None = None,
-                 **task_kwargs):
+                 episode_schedule=None, **task_kwargs):
         self.validate_args(task, obs_mode=obs_mode, views=views)
         if unbatched and num_envs != 1:
             raise ValueError("unbatched=True needs num_envs=1")
@@ -96,6 +106,11 @@ class ManiSkillEnv(EnvBase):
         batch = torch.Size([] if unbatched else [num_envs])
         super().__init__(device=device, batch_size=batch)
         self._pending_seed = seed
+        if episode_schedule is not None and num_envs != 1:
+            raise ValueError("episode_schedule needs one env per process (num_envs=1)")
+        self._schedule = None if episode_schedule is None else [int(i) for i in episode_schedule]
+        self._seed_base = 0 if seed is None else int(seed)
+        self._episode_index = -1
         self._make_specs(image_size)
 
     @staticmethod
@@ -125,6 +140,7 @@ class ManiSkillEnv(EnvBase):
             success=Binary(n=1, shape=(*b, 1), dtype=torch.bool, device=dev),
             fail=Binary(n=1, shape=(*b, 1), dtype=torch.bool, device=dev),
             stage=Unbounded(shape=(*b, 1), dtype=torch.int64, device=dev),
+            episode_index=Unbounded(shape=(*b, 1), dtype=torch.int64, device=dev),
             shape=b, device=dev)
         self.action_spec = Bounded(-1.0, 1.0, shape=(*b, ACTION_DIM), device=dev)
         self.reward_spec = Unbounded(shape=(*b, 1), device=dev)
@@ -176,6 +192,7 @@ class ManiSkillEnv(EnvBase):
         out["success"] = success.reshape(n, 1).bool()
         out["fail"] = fail.reshape(n, 1).bool()
         out["stage"] = stage.reshape(n, 1).long()
+        out["episode_index"] = torch.full((n, 1), self._episode_index, dtype=torch.long, device=self.device)
         td = TensorDict({k: self._squeeze(v) for k, v in out.items()}, batch_size=self.batch_size,
                         device=self.device)
         texts = self._instructions()
@@ -192,6 +209,10 @@ class ManiSkillEnv(EnvBase):
         if mask is not None and not mask.all() and self.base.num_envs > 1:
             options["env_idx"] = mask.nonzero().squeeze(-1).to(self.device)
         seed, self._pending_seed = self._pending_seed, None
+        if self._schedule is not None:
+            self._episode_index = self._schedule.pop(0) if self._schedule else -1
+            if self._episode_index >= 0:
+                seed = episode_seed(self._episode_index, self._seed_base)
         obs, info = self._gym_env.reset(seed=seed, options=options)
         td = self._observation(obs, info)
         zeros = torch.zeros((*self.batch_size, 1), dtype=torch.bool, device=self.device)

@@ -1,0 +1,145 @@
+"""Collect demonstrations (or policy rollouts) into one MCAP file per episode.
+
+Episode ``i`` always gets the reset seed ``episode_seed(i, seed)``, whichever
+worker plays it, so an interrupted collection resumed with ``resume=True``
+completes the set with no duplicate and no gap.
+"""
+
+from __future__ import annotations
+
+import re
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+from tqdm import tqdm
+from torchrl.collectors import Collector
+
+from nativemem_rl.envs import strip_privileged
+from nativemem_rl.envs.factory import make_scheduled_env
+from nativemem_rl.envs.maniskill_env import episode_seed
+
+from .mcap_episodes import EpisodeFileError, read_metadata, write_episode
+from .policies import make_policy
+
+EPISODE_FILE = re.compile(r"^episode_(\d{6})\.mcap$")
+CONTROL_FREQ = 20  # ManiSkill's default control frequency for these tasks
+
+
+def episode_path(out: Path, index: int) -> Path:
+    return out / f"episode_{index:06d}.mcap"
+
+
+@dataclass
+class CollectConfig:
+    task: str
+    episodes: int
+    out: str
+    workers: int = 1
+    policy: str = "expert"
+    expert_labels: bool = False
+    resume: bool = False
+    seed: int = 0
+    obs_mode: str = "rgb"
+    image_size: int = 64
+    image_format: str = "png"
+    jpeg_quality: int = 90
+    task_kwargs: dict = field(default_factory=dict)
+    progress: bool = True
+
+
+@dataclass
+class CollectResult:
+    written: list[int]
+    skipped_existing: int
+    successes: int
+    env_steps: int
+    seconds: float
+
+    @property
+    def steps_per_second(self) -> float:
+        return self.env_steps / max(self.seconds, 1e-9)
+
+
+def completed_indices(out: Path, cfg: CollectConfig) -> set[int]:
+    """Episodes already on disk; stray temporary files of an interrupted run are removed."""
+    done = set()
+    for tmp in out.glob(".episode_*.mcap.tmp"):
+        tmp.unlink()
+    for path in sorted(out.glob("episode_*.mcap")):
+        match = EPISODE_FILE.match(path.name)
+        if not match:
+            continue
+        meta = read_metadata(path)
+        if meta.get("task") != cfg.task or meta.get("collection_seed") != cfg.seed:
+            raise EpisodeFileError(path, f"belongs to task {meta.get('task')!r} seed {meta.get('collection_seed')}, "
+                                         f"not task {cfg.task!r} seed {cfg.seed}: use another --out")
+        done.add(int(match.group(1)))
+    return done
+
+
+def collect(cfg: CollectConfig) -> CollectResult:
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    existing = completed_indices(out, cfg)
+    if existing and not cfg.resume:
+        raise FileExistsError(f"{out} already holds {len(existing)} episode(s); pass --resume to complete the set "
+                              "or choose another --out")
+    todo = [i for i in range(cfg.episodes) if i not in existing]
+    result = CollectResult(written=[], skipped_existing=len(existing & set(range(cfg.episodes))), successes=0,
+                           env_steps=0, seconds=0.0)
+    bar = tqdm(total=cfg.episodes, initial=cfg.episodes - len(todo), desc=f"collect {cfg.task}", unit="ep",
+               disable=not cfg.progress)
+    start = time.perf_counter()
+    for _ in range(3):  # a pass can only miss an episode if a worker reset was spent elsewhere
+        if not todo:
+            break
+        _collect_pass(cfg, out, todo, result, bar, start)
+        todo = [i for i in todo if i not in set(result.written)]
+    bar.close()
+    result.seconds = time.perf_counter() - start
+    if todo:
+        raise RuntimeError(f"collection into {out} left episodes {todo} unwritten")
+    return result
+
+
+def _collect_pass(cfg: CollectConfig, out: Path, todo: list[int], result: CollectResult, bar, start: float):
+    workers = max(1, min(cfg.workers, len(todo)))
+    schedules = [todo[w::workers] for w in range(workers)]
+    env = make_scheduled_env(cfg.task, schedules, seed=cfg.seed, obs_mode=cfg.obs_mode, image_size=cfg.image_size,
+                             **cfg.task_kwargs)
+    policy = make_policy(cfg.policy, cfg.task, env.action_spec, seed=cfg.seed, expert_labels=cfg.expert_labels)
+    collector = Collector(env, policy, frames_per_batch=64 * workers, total_frames=-1, trajs_per_batch=1,
+                          traj_format="cat")
+    wanted, unscheduled = set(todo), 0
+    try:
+        for trajectory in collector:
+            result.env_steps += trajectory.shape[0]
+            index = int(trajectory["episode_index"][0])
+            if index not in wanted:
+                unscheduled += 1
+                if unscheduled > 2 * workers + len(todo):
+                    break
+                continue
+            episode = strip_privileged(trajectory.exclude("collector", "episode_index"))
+            success = bool(episode["next", "success"][-1])
+            write_episode(episode_path(out, index), episode, {
+                "task": cfg.task, "episode_index": index, "seed": episode_seed(index, cfg.seed),
+                "collection_seed": cfg.seed, "policy": cfg.policy, "expert_labels": cfg.expert_labels,
+                "env_kwargs": {"obs_mode": cfg.obs_mode, "image_size": cfg.image_size, **cfg.task_kwargs},
+                "controller": "pd_ee_delta_pos", "control_freq": CONTROL_FREQ,
+                "instruction": episode["language_instruction"][0], "success": success,
+            }, image_format=cfg.image_format, jpeg_quality=cfg.jpeg_quality)
+            wanted.discard(index)
+            result.written.append(index)
+            result.successes += success
+            bar.update(1)
+            bar.set_postfix(success=f"{result.successes / len(result.written):.2f}",
+                            steps_per_s=f"{result.env_steps / (time.perf_counter() - start):.1f}")
+            if not wanted:
+                break
+    finally:
+        collector.shutdown()
+        if not env.is_closed:
+            env.close()

@@ -1,0 +1,274 @@
+"""One episode per MCAP file, readable in Foxglove and with the plain ``mcap`` reader.
+
+Channels (all protobuf):
+
+=====================  =========================  =====================================
+topic                  schema                     content
+=====================  =========================  =====================================
+/camera/base           foxglove.CompressedImage   base camera, frames 0..T (PNG or JPEG)
+/camera/wrist          foxglove.CompressedImage   wrist camera, frames 0..T
+/robot/state           google.protobuf.Struct     proprioception, frames 0..T
+/action                google.protobuf.Struct     executed action, steps 0..T-1
+/expert/action         google.protobuf.Struct     expert label, steps 0..T-1 (if any)
+/task/step             google.protobuf.Struct     reward, stage, success, fail, done flags
+/task/events           foxglove.Log               instruction, stage changes, success/fail
+=====================  =========================  =====================================
+
+Frame ``t`` is logged at simulation time ``t / control_freq``; the outcome of
+step ``t`` at the time of frame ``t + 1``. The episode metadata (task id, seed,
+env kwargs, controller, control frequency, package versions) is an MCAP
+metadata record named ``episode``.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+from importlib import metadata as importlib_metadata
+from pathlib import Path
+
+import numpy as np
+import torch
+from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
+from foxglove_schemas_protobuf.Log_pb2 import Log
+from google.protobuf.struct_pb2 import Struct
+from mcap.exceptions import McapError
+from mcap.reader import NonSeekingReader
+from mcap.well_known import MessageEncoding
+from mcap.writer import Writer
+from mcap_protobuf.decoder import DecoderFactory
+from mcap_protobuf.schema import register_schema
+from PIL import Image
+from tensordict import NonTensorData, TensorDict, TensorDictBase
+
+CAMERA_TOPICS = {("observation", "image"): "/camera/base", ("observation", "wrist_image"): "/camera/wrist"}
+STATE_TOPIC, ACTION_TOPIC, EXPERT_TOPIC = "/robot/state", "/action", "/expert/action"
+STEP_TOPIC, EVENT_TOPIC = "/task/step", "/task/events"
+SCHEMAS = {
+    "/camera/base": "foxglove.CompressedImage", "/camera/wrist": "foxglove.CompressedImage",
+    STATE_TOPIC: "google.protobuf.Struct", ACTION_TOPIC: "google.protobuf.Struct",
+    EXPERT_TOPIC: "google.protobuf.Struct", STEP_TOPIC: "google.protobuf.Struct", EVENT_TOPIC: "foxglove.Log",
+}
+REQUIRED_TOPICS = (STATE_TOPIC, ACTION_TOPIC, STEP_TOPIC, EVENT_TOPIC)
+STEP_FIELDS = {"reward": torch.float32, "stage": torch.int64, "success": torch.bool, "fail": torch.bool,
+               "done": torch.bool, "terminated": torch.bool, "truncated": torch.bool}
+FORMAT_VERSION = "1"
+PACKAGES = ("nativemem_rl", "torch", "torchrl", "tensordict", "mani_skill", "sapien", "mcap")
+
+
+class EpisodeFileError(ValueError):
+    """A dataset file that cannot be read as an episode; the message names the file."""
+
+    def __init__(self, path, problem: str):
+        super().__init__(f"{path}: {problem}")
+        self.path, self.problem = str(path), problem
+
+
+def package_versions() -> dict:
+    versions = {}
+    for name in PACKAGES:
+        try:
+            versions[name] = importlib_metadata.version(name.replace("_", "-"))
+        except importlib_metadata.PackageNotFoundError:
+            try:
+                versions[name] = importlib_metadata.version(name)
+            except importlib_metadata.PackageNotFoundError:
+                versions[name] = "unknown"
+    return versions
+
+
+def _ns(step: int, control_freq: float) -> int:
+    return int(round(step * 1e9 / control_freq))
+
+
+def _struct(**fields) -> Struct:
+    msg = Struct()
+    msg.update({k: (v.tolist() if isinstance(v, (torch.Tensor, np.ndarray)) else v) for k, v in fields.items()})
+    return msg
+
+
+def _encode_image(chw: torch.Tensor, fmt: str, quality: int) -> bytes:
+    buf = io.BytesIO()
+    img = Image.fromarray(chw.permute(1, 2, 0).cpu().numpy())
+    if fmt == "png":
+        img.save(buf, format="PNG", compress_level=1)
+    else:
+        img.save(buf, format="JPEG", quality=quality)
+    return buf.getvalue()
+
+
+def write_episode(path: str | Path, episode: TensorDictBase, meta: dict, *, image_format: str = "png",
+                  jpeg_quality: int = 90) -> Path:
+    """Write one episode ([T] TensorDict, time-major, no privileged keys) atomically.
+
+    The file appears under its final name only once complete: it is written to a
+    temporary name in the same folder and renamed.
+    """
+    if image_format not in ("png", "jpeg"):
+        raise ValueError(f"image_format must be 'png' or 'jpeg', got {image_format!r}")
+    path = Path(path)
+    if episode.ndim != 1 or episode.shape[0] < 1:
+        raise ValueError(f"{path}: an episode needs shape [T>=1], got {list(episode.shape)}")
+    freq = float(meta.get("control_freq", 20))
+    length = episode.shape[0]
+    tmp = path.with_name(f".{path.name}.tmp")
+    with open(tmp, "wb") as stream:
+        writer = Writer(stream)
+        writer.start(profile="", library="nativemem_rl")
+        channels = {}
+
+        def channel(topic, cls):
+            if topic not in channels:
+                schema_id = register_schema(writer, cls)
+                channels[topic] = writer.register_channel(topic=topic, message_encoding=MessageEncoding.Protobuf,
+                                                          schema_id=schema_id)
+            return channels[topic]
+
+        def put(topic, cls, msg, step):
+            t = _ns(step, freq)
+            writer.add_message(channel(topic, cls), log_time=t, publish_time=t, data=msg.SerializeToString())
+
+        keys = episode.keys(include_nested=True)
+        for key, topic in CAMERA_TOPICS.items():
+            if key not in keys:
+                continue
+            frames = torch.cat([episode.get(key), episode.get(("next", *key))[-1:]])
+            for t, frame in enumerate(frames):
+                msg = CompressedImage(frame_id=topic.rsplit("/", 1)[1], format=image_format,
+                                      data=_encode_image(frame, image_format, jpeg_quality))
+                msg.timestamp.FromNanoseconds(_ns(t, freq))
+                put(topic, CompressedImage, msg, t)
+        states = torch.cat([episode.get(("observation", "state")), episode.get(("next", "observation", "state"))[-1:]])
+        for t, state in enumerate(states):
+            put(STATE_TOPIC, Struct, _struct(state=state.double()), t)
+        for t, action in enumerate(episode.get("action")):
+            put(ACTION_TOPIC, Struct, _struct(action=action.double()), t)
+        if ("expert", "action") in keys:
+            for t, action in enumerate(episode.get(("expert", "action"))):
+                put(EXPERT_TOPIC, Struct, _struct(action=action.double()), t)
+        nxt = episode.get("next")
+        for t in range(length):
+            put(STEP_TOPIC, Struct, _struct(**{k: nxt.get(k)[t].reshape(()).item() for k in STEP_FIELDS}), t + 1)
+
+        def event(text, step):
+            msg = Log(level=Log.INFO, message=text, name="task")
+            msg.timestamp.FromNanoseconds(_ns(step, freq))
+            put(EVENT_TOPIC, Log, msg, step)
+
+        event(f"instruction: {meta.get('instruction', '')}", 0)
+        stages = nxt.get("stage").reshape(-1)
+        previous = int(episode.get("stage").reshape(-1)[0]) if "stage" in episode.keys() else 0
+        for t, stage in enumerate(stages.tolist()):
+            if stage != previous:
+                event(f"stage: S{stage}", t + 1)
+                previous = stage
+        if bool(nxt.get("success")[-1]):
+            event("success", length)
+        elif bool(nxt.get("fail")[-1]):
+            event("fail", length)
+        full_meta = {"format_version": FORMAT_VERSION, "length": length, "image_format": image_format,
+                     "views": [CAMERA_TOPICS[k] for k in CAMERA_TOPICS if k in keys],
+                     "packages": package_versions(), **meta}
+        writer.add_metadata("episode", {k: json.dumps(v) for k, v in full_meta.items()})
+        writer.finish()
+        stream.flush()
+        os.fsync(stream.fileno())
+    os.replace(tmp, path)
+    return path
+
+
+def _decode_image(msg, path, topic) -> torch.Tensor:
+    try:
+        arr = np.array(Image.open(io.BytesIO(msg.data)).convert("RGB"))
+    except Exception as err:  # noqa: BLE001 - any decoder failure means a corrupt frame
+        raise EpisodeFileError(path, f"channel {topic}: undecodable {msg.format!r} image ({err})") from err
+    return torch.from_numpy(arr).permute(2, 0, 1).contiguous()
+
+
+def read_episode(path: str | Path) -> tuple[TensorDict, dict]:
+    """Read an episode back as the [T] TensorDict it was written from, plus its metadata."""
+    path = Path(path)
+    if not path.is_file():
+        raise EpisodeFileError(path, "no such file")
+    messages: dict[str, list] = {}
+    meta_raw = None
+    decoders = DecoderFactory()
+    try:
+        with open(path, "rb") as stream:
+            reader = NonSeekingReader(stream, validate_crcs=True)
+            for schema, channel, message in reader.iter_messages():
+                want = SCHEMAS.get(channel.topic)
+                if want is None:
+                    continue
+                if schema is None or schema.name != want:
+                    raise EpisodeFileError(path, f"channel {channel.topic} has schema "
+                                                 f"{getattr(schema, 'name', None)!r}, expected {want!r}")
+                decoder = decoders.decoder_for(channel.message_encoding, schema)
+                messages.setdefault(channel.topic, []).append(decoder(message.data))
+            stream.seek(0)
+            for record in NonSeekingReader(stream, validate_crcs=True).iter_metadata():
+                if record.name == "episode":
+                    meta_raw = record.metadata
+    except EpisodeFileError:
+        raise
+    except (McapError, EOFError, ValueError, KeyError, OSError) as err:
+        raise EpisodeFileError(path, f"corrupt or truncated MCAP ({type(err).__name__}: {err})") from err
+    except Exception as err:  # noqa: BLE001 - protobuf/zstd raise many types on flipped bytes
+        raise EpisodeFileError(path, f"corrupt MCAP ({type(err).__name__}: {err})") from err
+    if meta_raw is None:
+        raise EpisodeFileError(path, "episode metadata record missing")
+    try:
+        meta = {k: json.loads(v) for k, v in meta_raw.items()}
+    except json.JSONDecodeError as err:
+        raise EpisodeFileError(path, f"episode metadata is not valid JSON ({err})") from err
+    missing = [t for t in REQUIRED_TOPICS if t not in messages]
+    missing += [t for t in meta.get("views", []) if t not in messages]
+    if missing:
+        raise EpisodeFileError(path, f"missing channel(s) {missing}")
+    length = len(messages[ACTION_TOPIC])
+    if length == 0 or meta.get("length") != length:
+        raise EpisodeFileError(path, f"episode length {length} does not match metadata length {meta.get('length')}")
+    counts = {t: len(messages[t]) for t in [STATE_TOPIC, *meta.get("views", [])]}
+    counts.update({STEP_TOPIC: len(messages[STEP_TOPIC]) + 1})
+    if EXPERT_TOPIC in messages:
+        counts[EXPERT_TOPIC] = len(messages[EXPERT_TOPIC]) + 1
+    bad = {t: c for t, c in counts.items() if c != length + 1}
+    if bad:
+        raise EpisodeFileError(path, f"message counts {bad} do not match {length} steps")
+
+    def vectors(topic, field):
+        return torch.tensor([list(m[field]) for m in messages[topic]], dtype=torch.float32)
+
+    td = TensorDict({}, batch_size=[length])
+    nxt = TensorDict({}, batch_size=[length])
+    for key, topic in CAMERA_TOPICS.items():
+        if topic in meta.get("views", []):
+            frames = torch.stack([_decode_image(m, path, topic) for m in messages[topic]])
+            td.set(key, frames[:-1])
+            nxt.set(key, frames[1:])
+    states = vectors(STATE_TOPIC, "state")
+    td.set(("observation", "state"), states[:-1])
+    nxt.set(("observation", "state"), states[1:])
+    td.set("action", vectors(ACTION_TOPIC, "action"))
+    if EXPERT_TOPIC in messages:
+        td.set(("expert", "action"), vectors(EXPERT_TOPIC, "action"))
+    for name, dtype in STEP_FIELDS.items():
+        values = torch.tensor([m[name] for m in messages[STEP_TOPIC]], dtype=torch.float64)
+        nxt.set(name, values.to(dtype).reshape(length, 1))
+    td.set("next", nxt)
+    td.set_non_tensor("language_instruction", meta.get("instruction", ""))
+    return td, meta
+
+
+def read_metadata(path: str | Path) -> dict:
+    """Only the episode metadata record (cheap: no images decoded)."""
+    path = Path(path)
+    try:
+        with open(path, "rb") as stream:
+            for record in NonSeekingReader(stream, validate_crcs=True).iter_metadata():
+                if record.name == "episode":
+                    return {k: json.loads(v) for k, v in record.metadata.items()}
+    except Exception as err:  # noqa: BLE001
+        raise EpisodeFileError(path, f"corrupt or truncated MCAP ({type(err).__name__}: {err})") from err
+    raise EpisodeFileError(path, "episode metadata record missing")
