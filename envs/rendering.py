@@ -2,7 +2,13 @@
 
 from __future__ import annotations
 
+import os
+
 import torch
+
+from . import lite_meshes  # noqa: F401  panda_wristcam that asks use_lite_meshes() below
+
+LITE_MESHES_ENV = "NATIVEMEM_LITE_MESHES"
 
 RENDERER_HINT = (
     "install Mesa's Vulkan software renderer, lavapipe >= 24.3 (Debian: apt-get install "
@@ -37,6 +43,17 @@ def resolve_render_backend(render_backend: str, obs_mode: str) -> str:
     if render_backend == "auto":
         render_backend = "sapien_cuda" if torch.cuda.is_available() else "cpu"
     return render_backend
+
+
+def use_lite_meshes(render_device) -> bool:
+    """Whether robots load decimated visual meshes (``lite_meshes``): on the software
+    renderer only, where rasterising ~560k triangles per camera is most of a step.
+    Same physics either way. ``NATIVEMEM_LITE_MESHES=0`` turns them off.
+    This is the one place that choice is made.
+    """
+    if os.environ.get(LITE_MESHES_ENV, "1") == "0":
+        return False
+    return render_device is not None and render_device.is_cpu()
 
 
 def check_vulkan_device() -> None:
