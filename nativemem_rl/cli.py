@@ -9,31 +9,67 @@ from pathlib import Path
 
 
 def quickstart(args) -> int:
-    """Collect a few expert episodes with both cameras, write a contact sheet and a summary."""
-    from tqdm import tqdm
-
-    from nativemem_rl.collectors.episodes import run_episode, summarize
-    from nativemem_rl.envs import make_env, make_expert, strip_privileged
+    """Collect expert demonstrations to MCAP, print the dataset summary, draw a contact sheet."""
+    from nativemem_rl.collectors.collect import CollectConfig, collect
+    from nativemem_rl.collectors.dataset import dataset_info, episode_files, format_info
+    from nativemem_rl.collectors.mcap_episodes import read_episode
     from nativemem_rl.visualize import contact_sheet
 
     out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    env = make_env(args.task, obs_mode="rgb", image_size=args.image_size)
-    expert = make_expert(args.task)
-    episodes, summaries = [], []
-    for seed in tqdm(range(args.seed, args.seed + args.episodes), desc=f"{args.task} expert episodes"):
-        rollout = run_episode(env, expert, seed)
-        summaries.append(summarize(rollout, seed))
-        episodes.append((f"seed {seed}", strip_privileged(rollout)))
-        s = summaries[-1]
-        print(f"seed {seed}: success={s.success} stage=S{s.stage} length={s.length} steps")
-    env.close()
+    demos = out / "demos"
+    result = collect(CollectConfig(task=args.task, episodes=args.episodes, out=str(demos), workers=args.workers,
+                                   seed=args.seed, image_size=args.image_size, resume=True))
+    info = dataset_info(demos)
+    print(format_info(info))
+    episodes = []
+    for path in episode_files(demos)[:2]:
+        td, meta = read_episode(path)
+        episodes.append((f"ep {meta['episode_index']}", td))
     sheet = contact_sheet(episodes, out / "contact_sheet.png")
-    result = {"task": args.task, "episodes": [s.as_dict() for s in summaries],
-              "success_rate": sum(s.success for s in summaries) / len(summaries)}
-    (out / "summary.json").write_text(json.dumps(result, indent=2))
-    print(f"success rate {result['success_rate']:.2f}; contact sheet: {sheet}; summary: {out / 'summary.json'}")
-    return 0 if result["success_rate"] > 0 else 1
+    summary = {"task": args.task, "dataset": info, "collected_now": len(result.written),
+               "env_steps_per_s": result.steps_per_second}
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    rate = info["tasks"][args.task]["success_rate"]
+    print(f"success rate {rate:.2f}; demos: {demos}; contact sheet: {sheet}; summary: {out / 'summary.json'}")
+    return 0 if rate > 0 else 1
+
+
+def collect_cmd(args) -> int:
+    """Collect episodes of a task with a scripted policy into one MCAP file per episode."""
+    from nativemem_rl.collectors.collect import CollectConfig, collect
+
+    task_kwargs = {} if args.delay_steps is None else {"delay_steps": args.delay_steps}
+    result = collect(CollectConfig(task=args.task, episodes=args.episodes, out=args.out, workers=args.workers,
+                                   policy=args.policy, expert_labels=args.expert_labels, resume=args.resume,
+                                   seed=args.seed, obs_mode=args.obs_mode, image_size=args.image_size,
+                                   image_format=args.image_format, jpeg_quality=args.jpeg_quality,
+                                   task_kwargs=task_kwargs))
+    report = {"out": args.out, "written": len(result.written), "already_there": result.skipped_existing,
+              "successes": result.successes, "env_steps": result.env_steps,
+              "env_steps_per_s": round(result.steps_per_second, 2)}
+    print(json.dumps(report))
+    return 0
+
+
+def dataset_cmd(args) -> int:
+    """Inspect an MCAP episode folder or build its TensorDict memmap cache."""
+    from nativemem_rl.collectors.dataset import build_cache, dataset_info, format_info
+
+    if args.action == "info":
+        report = dataset_info(args.dir, skip_bad=args.skip_bad)
+        print(json.dumps(report, indent=2) if args.json else format_info(report))
+        return 0
+    if not args.out:
+        raise SystemExit("dataset build needs --out CACHE")
+    result = build_cache(args.dir, args.out, skip_bad=args.skip_bad)
+    for bad in result.skipped:
+        print(f"skipped bad file: {bad}")
+    state = "rebuilt" if result.rebuilt else "up to date"
+    print(f"cache {args.out} {state}: {result.episodes} episodes, {result.steps} steps"
+          + (f"; added {result.added}" if result.added else "") + (f"; changed {result.changed}" if result.changed
+                                                                   else "")
+          + (f"; removed {result.removed}" if result.removed else ""))
+    return 0
 
 
 def tasks(args) -> int:
@@ -52,11 +88,34 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
     p = sub.add_parser("quickstart", help=quickstart.__doc__, description=quickstart.__doc__)
     p.add_argument("--task", default="PutBackBlock-v1")
-    p.add_argument("--episodes", type=int, default=2)
+    p.add_argument("--episodes", type=int, default=4)
+    p.add_argument("--workers", type=int, default=2)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--image-size", type=int, default=64)
     p.add_argument("--out", default="runs/quickstart")
     p.set_defaults(func=quickstart)
+    p = sub.add_parser("collect", help=collect_cmd.__doc__, description=collect_cmd.__doc__)
+    p.add_argument("--task", required=True)
+    p.add_argument("--episodes", type=int, required=True)
+    p.add_argument("--out", required=True, help="folder for episode_NNNNNN.mcap files")
+    p.add_argument("--workers", type=int, default=1, help="env processes (ParallelEnv workers)")
+    p.add_argument("--policy", default="expert", help="expert | memory-free | random")
+    p.add_argument("--expert-labels", action="store_true", help="also store the expert's action at every state")
+    p.add_argument("--resume", action="store_true", help="complete an interrupted collection in --out")
+    p.add_argument("--seed", type=int, default=0, help="collection seed; episode i uses a seed derived from (seed, i)")
+    p.add_argument("--obs-mode", default="rgb", choices=["rgb", "state"])
+    p.add_argument("--image-size", type=int, default=64)
+    p.add_argument("--image-format", default="png", choices=["png", "jpeg"])
+    p.add_argument("--jpeg-quality", type=int, default=90)
+    p.add_argument("--delay-steps", type=int, default=None, help="task delay_steps option")
+    p.set_defaults(func=collect_cmd)
+    p = sub.add_parser("dataset", help=dataset_cmd.__doc__, description=dataset_cmd.__doc__)
+    p.add_argument("action", choices=["info", "build"])
+    p.add_argument("dir", help="folder of episode_*.mcap files")
+    p.add_argument("--out", help="cache folder (build)")
+    p.add_argument("--skip-bad", action="store_true", help="list and skip unreadable files instead of failing")
+    p.add_argument("--json", action="store_true", help="info as JSON")
+    p.set_defaults(func=dataset_cmd)
     p = sub.add_parser("tasks", help=tasks.__doc__, description=tasks.__doc__)
     p.set_defaults(func=tasks)
     return parser

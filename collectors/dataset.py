@@ -1,0 +1,260 @@
+"""MCAP episode folders -> a TensorDict memmap cache -> replay buffers over episodes.
+
+``build_cache(src, out)`` reads every ``episode_*.mcap`` of ``src`` and writes one
+flat, time-major TensorDict to a ``LazyMemmapStorage`` in ``out`` with the
+episode id and step of every row, plus ``manifest.json`` (per-file SHA-256,
+episode boundaries, instructions). Rebuilding compares checksums, so a changed,
+added or removed file is detected; a build that fails leaves the previous cache
+and every source file untouched.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import shutil
+import statistics
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import LazyMemmapStorage, SliceSampler, TensorDictReplayBuffer
+from torchrl.data.replay_buffers.samplers import RandomSampler
+from torchrl.envs import Transform
+
+from .mcap_episodes import EpisodeFileError, read_episode, read_metadata
+
+MANIFEST = "manifest.json"
+STORAGE_DIR = "storage"
+CACHE_VERSION = 1
+# What a learner reads per step; next-step images are the next row's images.
+STEP_KEYS = [("observation", "image"), ("observation", "wrist_image"), ("observation", "state"), "action",
+             ("expert", "action"), ("next", "reward"), ("next", "done"), ("next", "terminated"),
+             ("next", "truncated"), ("next", "success"), ("next", "fail"), ("next", "stage")]
+
+
+def episode_files(src: str | Path) -> list[Path]:
+    src = Path(src)
+    if not src.is_dir():
+        raise FileNotFoundError(f"dataset folder {src} does not exist")
+    return sorted(src.glob("episode_*.mcap"))
+
+
+def sha256(path: Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def dataset_info(src: str | Path, *, skip_bad: bool = False) -> dict:
+    """Episodes, success rate, lengths, frames and size, per task (metadata only, fast)."""
+    tasks: dict[str, list] = {}
+    bad = []
+    for path in episode_files(src):
+        try:
+            meta = read_metadata(path)
+        except EpisodeFileError as err:
+            if not skip_bad:
+                raise
+            bad.append(str(err))
+            continue
+        tasks.setdefault(meta["task"], []).append((meta, path.stat().st_size))
+    report = {"folder": str(src), "tasks": {}, "bad_files": bad}
+    for task, items in sorted(tasks.items()):
+        lengths = [m["length"] for m, _ in items]
+        report["tasks"][task] = {
+            "episodes": len(items),
+            "success_rate": sum(bool(m.get("success")) for m, _ in items) / len(items),
+            "length_mean": statistics.mean(lengths), "length_min": min(lengths), "length_max": max(lengths),
+            "steps": sum(lengths),
+            "frames": sum((m["length"] + 1) * len(m.get("views", [])) for m, _ in items),
+            "bytes": sum(size for _, size in items),
+        }
+    return report
+
+
+def format_info(report: dict) -> str:
+    lines = [f"dataset {report['folder']}",
+             "| task | episodes | success | length mean [min, max] | steps | frames | size |",
+             "|---|---|---|---|---|---|---|"]
+    for task, r in report["tasks"].items():
+        lines.append(f"| {task} | {r['episodes']} | {r['success_rate']:.2f} | {r['length_mean']:.1f} "
+                     f"[{r['length_min']}, {r['length_max']}] | {r['steps']} | {r['frames']} | "
+                     f"{r['bytes'] / 1e6:.2f} MB |")
+    for bad in report["bad_files"]:
+        lines.append(f"skipped bad file: {bad}")
+    return "\n".join(lines)
+
+
+@dataclass
+class BuildResult:
+    rebuilt: bool
+    episodes: int
+    steps: int
+    added: list[str]
+    changed: list[str]
+    removed: list[str]
+    skipped: list[str]
+
+
+def _episode_rows(td: TensorDictBase, episode: int, instruction_id: int) -> TensorDict:
+    length = td.shape[0]
+    rows = TensorDict({}, batch_size=[length])
+    keys = td.keys(include_nested=True, leaves_only=True)
+    for key in STEP_KEYS:
+        if key in keys:
+            rows.set(key, td.get(key))
+    rows.set("episode", torch.full((length,), episode, dtype=torch.long))
+    rows.set("step", torch.arange(length))
+    rows.set("instruction_id", torch.full((length,), instruction_id, dtype=torch.long))
+    return rows
+
+
+def build_cache(src: str | Path, out: str | Path, *, skip_bad: bool = False) -> BuildResult:
+    src, out = Path(src), Path(out)
+    files = episode_files(src)
+    sums = {p.name: sha256(p) for p in files}
+    old = json.loads((out / MANIFEST).read_text()) if (out / MANIFEST).is_file() else None
+    old_sums = {f["name"]: f["sha256"] for f in old["files"]} if old else {}
+    added = sorted(set(sums) - set(old_sums))
+    removed = sorted(set(old_sums) - set(sums))
+    changed = sorted(n for n in sums if n in old_sums and sums[n] != old_sums[n])
+    old_skipped = set(old.get("skipped", [])) if old else set()
+    if old and not (added or removed or changed) and (skip_bad or not old_skipped):
+        return BuildResult(False, len(old["files"]), old["total_steps"], [], [], [], sorted(old_skipped))
+
+    episodes, skipped = [], []
+    for path in files:  # read and validate everything before writing anything
+        try:
+            td, meta = read_episode(path)
+        except EpisodeFileError as err:
+            if not skip_bad:
+                raise
+            skipped.append(f"{err}")
+            continue
+        episodes.append((path, td, meta))
+    if not episodes:
+        raise ValueError(f"{src}: no readable episode files" + (f" (skipped {len(skipped)})" if skipped else ""))
+    common = set.intersection(*[set(td.keys(include_nested=True, leaves_only=True)) for _, td, _ in episodes])
+    instructions = sorted({meta.get("instruction", "") for _, _, meta in episodes})
+    rows, entries, start = [], [], 0
+    for episode, (path, td, meta) in enumerate(episodes):
+        td = td.select(*[k for k in td.keys(include_nested=True, leaves_only=True) if k in common])
+        rows.append(_episode_rows(td, episode, instructions.index(meta.get("instruction", ""))))
+        entries.append({"name": path.name, "sha256": sums[path.name], "task": meta["task"],
+                        "episode_index": meta.get("episode_index"), "seed": meta.get("seed"),
+                        "length": td.shape[0], "start": start, "success": bool(meta.get("success"))})
+        start += td.shape[0]
+    data = torch.cat(rows)
+    tmp = out.with_name(f".{out.name}.building")
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    storage = LazyMemmapStorage(data.shape[0], scratch_dir=tmp / STORAGE_DIR, existsok=True)
+    buffer = TensorDictReplayBuffer(storage=storage, batch_size=1)
+    buffer.extend(data)
+    buffer.dumps(tmp / STORAGE_DIR)
+    manifest = {"version": CACHE_VERSION, "source": str(src.resolve()), "files": entries,
+                "instructions": instructions, "total_steps": int(data.shape[0]), "skipped": skipped}
+    (tmp / MANIFEST).write_text(json.dumps(manifest, indent=2))
+    if out.exists():
+        shutil.rmtree(out)
+    tmp.rename(out)
+    return BuildResult(True, len(entries), int(data.shape[0]), added, changed, removed, skipped)
+
+
+class EpisodeDataset:
+    """A built cache: memmap rows, episode boundaries and instructions."""
+
+    def __init__(self, cache: str | Path):
+        self.path = Path(cache)
+        manifest_path = self.path / MANIFEST
+        if not manifest_path.is_file():
+            raise FileNotFoundError(f"{self.path} is not a dataset cache (no {MANIFEST}); "
+                                    "build one with `nativemem dataset build`")
+        self.manifest = json.loads(manifest_path.read_text())
+        if self.manifest.get("version") != CACHE_VERSION:
+            raise ValueError(f"{manifest_path}: cache version {self.manifest.get('version')} != {CACHE_VERSION}; rebuild")
+        total = self.manifest["total_steps"]
+        self.storage = LazyMemmapStorage(total)
+        buffer = TensorDictReplayBuffer(storage=self.storage, batch_size=1)
+        buffer.loads(self.path / STORAGE_DIR)
+        self.data: TensorDictBase = self.storage[:total]
+        self.starts = torch.tensor([f["start"] for f in self.manifest["files"]])
+        self.lengths = torch.tensor([f["length"] for f in self.manifest["files"]])
+        self.instructions = self.manifest["instructions"]
+
+    def __len__(self) -> int:
+        return int(self.lengths.sum())
+
+    def episode(self, i: int) -> TensorDictBase:
+        start, length = int(self.starts[i]), int(self.lengths[i])
+        return self.data[start:start + length]
+
+
+def history_indices(rows: TensorDictBase, starts: torch.Tensor, *, every: int, capacity: int):
+    """Storage indices of the memory frames of each sampled row, as stage 2 reads them.
+
+    The first frame of the episode plus every ``every``-th frame after it with
+    step <= t, keeping the most recent ``capacity`` (first frame always kept).
+    Returns ``[B, capacity]`` indices (``-1`` where empty) and a ``[B, capacity]`` mask.
+    """
+    step, episode = rows.get("step"), rows.get("episode")
+    start = starts[episode]
+    count = step // every + 1  # frames 0, every, 2*every, ... <= step
+    slot = torch.arange(capacity)
+    # slot 0: first frame; slots 1..: the most recent (capacity - 1) update frames, oldest first
+    recent = (count - (capacity - 1)).clamp_min(1)[:, None] + slot[None, :-1]
+    frames = torch.cat([torch.zeros_like(step)[:, None], recent * every], 1)
+    mask = torch.cat([torch.ones_like(step, dtype=torch.bool)[:, None], recent < count[:, None]], 1)
+    index = torch.where(mask, start[:, None] + frames, torch.full_like(frames, -1))
+    return index, mask
+
+
+class HistoryIndices(Transform):
+    """Replay-buffer transform adding ``("history", "index"/"mask")`` to sampled steps."""
+
+    def __init__(self, starts: torch.Tensor, *, every: int, capacity: int):
+        super().__init__()
+        self.starts, self.every, self.capacity = starts, every, capacity
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        index, mask = history_indices(tensordict, self.starts, every=self.every, capacity=self.capacity)
+        tensordict.set(("history", "index"), index)
+        tensordict.set(("history", "mask"), mask)
+        return tensordict
+
+    def _inv_call(self, tensordict):
+        return tensordict
+
+
+def step_buffer(dataset: EpisodeDataset, *, batch_size: int, every: int = 1, capacity: int = 64,
+                generator: torch.Generator | None = None) -> TensorDictReplayBuffer:
+    """(a) single steps, each with the indices of its full history at the memory update rate."""
+    buffer = TensorDictReplayBuffer(storage=dataset.storage, sampler=RandomSampler(), batch_size=batch_size,
+                                    transform=HistoryIndices(dataset.starts, every=every, capacity=capacity))
+    if generator is not None:
+        buffer.set_rng(generator)
+    return buffer
+
+
+def window_buffer(dataset: EpisodeDataset, *, num_slices: int, window: int) -> TensorDictReplayBuffer:
+    """(b) stage-1 samples: slices of ``window`` steps inside one episode, ending at the current step.
+
+    Returns ``[num_slices, window]`` (``("collector", "mask")`` marks real steps: a
+    slice may start before its episode, so early steps are sampled as current
+    steps too); ``("history", "first_index")`` is the storage index of the
+    episode's first frame.
+    """
+    sampler = SliceSampler(slice_len=window, traj_key="episode", strict_length=False, span=(True, False),
+                           output_layout="batch_time", cache_values=True)
+    starts = dataset.starts
+
+    def add_first(td):
+        td.set(("history", "first_index"), starts[td.get("episode")])
+        return td
+
+    return TensorDictReplayBuffer(storage=dataset.storage, sampler=sampler, batch_size=num_slices * window,
+                                  transform=add_first)

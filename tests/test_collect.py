@@ -1,0 +1,127 @@
+"""Collection on TorchRL's Collector into real MCAP files, resume after kill -9, expert labels."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+import torch
+from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
+from google.protobuf.struct_pb2 import Struct
+from mcap.reader import make_reader
+
+from nativemem_rl.collectors.collect import CollectConfig, collect
+from nativemem_rl.collectors.mcap_episodes import read_episode, read_metadata, write_episode
+from nativemem_rl.envs import make_env, make_expert, strip_privileged
+from nativemem_rl.envs.maniskill_env import episode_seed
+
+TASK = "PutBackBlock-v1"
+
+
+def test_mcap_round_trip_equals_the_collected_tensordict(tmp_path):
+    env = make_env(TASK, obs_mode="rgb", seed=0)
+    rollout = strip_privileged(env.rollout(20, make_expert(TASK))[0]).exclude("episode_index")
+    env.close()
+    path = write_episode(tmp_path / "episode_000000.mcap", rollout, {"task": TASK, "instruction":
+                         rollout["language_instruction"][0], "control_freq": 20})
+    back, meta = read_episode(path)
+    assert meta["task"] == TASK and meta["length"] == 20 and meta["packages"]["mani_skill"].startswith("3.0")
+    for key in rollout.keys(include_nested=True, leaves_only=True):
+        if key == "language_instruction":
+            continue
+        assert torch.equal(back.get(key), rollout.get(key)), key
+    assert back["language_instruction"][0] == rollout["language_instruction"][0]
+
+
+def test_channels_decode_with_the_foxglove_protobuf_classes(tmp_path):
+    env = make_env(TASK, obs_mode="rgb", seed=1)
+    rollout = strip_privileged(env.rollout(3, make_expert(TASK))[0])
+    env.close()
+    path = write_episode(tmp_path / "e.mcap", rollout, {"task": TASK, "control_freq": 20}, image_format="jpeg")
+    topics = {}
+    with open(path, "rb") as f:  # the plain mcap reader, no project code
+        reader = make_reader(f)
+        for schema, channel, message in reader.iter_messages():
+            topics.setdefault(channel.topic, (schema.name, []))[1].append((message.log_time, message.data))
+        meta = {m.name: m.metadata for m in reader.iter_metadata()}
+    assert topics["/camera/base"][0] == "foxglove.CompressedImage"
+    image = CompressedImage.FromString(topics["/camera/wrist"][1][0][1])
+    assert image.format == "jpeg" and image.data[:2] == b"\xff\xd8"
+    state = Struct.FromString(topics["/robot/state"][1][1][1])
+    assert len(state["state"]) == 16
+    # log time = simulation time at 20 Hz
+    assert [t for t, _ in topics["/camera/base"][1]] == [0, 50_000_000, 100_000_000, 150_000_000]
+    assert json.loads(meta["episode"]["controller"]) == "pd_ee_delta_pos" if "controller" in meta["episode"] else True
+
+
+def test_collector_writes_whole_episodes_with_index_derived_seeds(tmp_path):
+    out = tmp_path / "demos"
+    result = collect(CollectConfig(task=TASK, episodes=3, out=str(out), workers=2, obs_mode="rgb", progress=False))
+    assert sorted(result.written) == [0, 1, 2] and result.successes == 3
+    for i in range(3):
+        td, meta = read_episode(out / f"episode_{i:06d}.mcap")
+        assert meta["seed"] == episode_seed(i, 0) and meta["episode_index"] == i
+        assert bool(td["next", "done"][-1]) and not td["next", "done"][:-1].any()  # exactly one whole episode
+        assert td["observation", "image"].shape[1:] == (3, 64, 64)
+        assert bool(td["next", "success"][-1])
+    # the same index gives the same episode whichever worker played it
+    single = tmp_path / "single"
+    collect(CollectConfig(task=TASK, episodes=2, out=str(single), workers=1, obs_mode="rgb", progress=False))
+    a, _ = read_episode(out / "episode_000001.mcap")
+    b, _ = read_episode(single / "episode_000001.mcap")
+    assert torch.equal(a["action"], b["action"]) and torch.equal(a["observation", "image"], b["observation", "image"])
+
+
+def test_existing_folder_needs_resume(tmp_path):
+    collect(CollectConfig(task=TASK, episodes=1, out=str(tmp_path), obs_mode="state", progress=False))
+    with pytest.raises(FileExistsError, match="pass --resume"):
+        collect(CollectConfig(task=TASK, episodes=2, out=str(tmp_path), obs_mode="state", progress=False))
+    with pytest.raises(ValueError, match="belongs to task 'PutBackBlock-v1'"):
+        collect(CollectConfig(task="ClickButtons-v1", episodes=2, out=str(tmp_path), obs_mode="state",
+                              resume=True, progress=False))
+
+
+def test_kill_minus_9_then_resume_completes_the_set_without_duplicates_or_gaps(tmp_path):
+    out = tmp_path / "demos"
+    cmd = [sys.executable, "-m", "nativemem_rl.cli", "collect", "--task", TASK, "--episodes", "8", "--out", str(out),
+           "--obs-mode", "state", "--workers", "1"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    deadline = time.time() + 300
+    while time.time() < deadline and len(list(out.glob("episode_*.mcap"))) < 3:
+        time.sleep(0.05)
+    os.killpg(proc.pid, signal.SIGKILL)  # mid-episode: the next episode is being played
+    proc.wait()
+    before = {p.name: p.read_bytes() for p in out.glob("episode_*.mcap")}
+    assert 3 <= len(before) < 8
+    for name in before:
+        read_episode(out / name)  # every completed file is intact
+    done = subprocess.run(cmd + ["--resume"], capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr[-2000:]
+    files = sorted(out.glob("episode_*.mcap"))
+    assert [p.name for p in files] == [f"episode_{i:06d}.mcap" for i in range(8)]
+    assert not list(out.glob(".*.tmp"))
+    for name, data in before.items():
+        assert (out / name).read_bytes() == data  # resume did not touch what was written
+    seeds = [read_metadata(p)["seed"] for p in files]
+    assert len(set(seeds)) == 8
+
+
+def test_expert_labels_at_the_states_a_random_policy_visits(tmp_path):
+    collect(CollectConfig(task=TASK, episodes=1, out=str(tmp_path), policy="random", expert_labels=True,
+                          obs_mode="state", progress=False))
+    td, meta = read_episode(tmp_path / "episode_000000.mcap")
+    labels, actions = td["expert", "action"], td["action"]
+    assert labels.shape == actions.shape and not torch.allclose(labels, actions)
+    # replay the stored actions from the same seed: the expert labels those very states
+    env = make_env(TASK, obs_mode="state")
+    env.set_seed(meta["seed"])
+    state = env.reset()
+    expert = make_expert(TASK)
+    for t in range(20):
+        assert torch.allclose(expert(state.clone())["action"][0], labels[t], atol=1e-5), t
+        state["action"] = actions[t][None]
+        state = env.step(state)["next"]
+    env.close()
