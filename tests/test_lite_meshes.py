@@ -120,3 +120,19 @@ def test_same_states_and_nonblank_images_of_the_same_shape(envs):
         assert lite.float().std() > 5, f"{key} looks blank"
         # same scene, only the robot's outline and shading may differ a little
         assert (lite.float() - original.float()).abs().mean() < 3
+
+
+def test_only_the_software_renderer_gets_lite_meshes(monkeypatch):
+    import sapien
+
+    from nativemem_rl.envs.rendering import use_lite_meshes
+
+    class CudaDevice:  # stands in for sapien.Device("cuda"), which needs a GPU
+        def is_cpu(self):
+            return False
+
+    assert use_lite_meshes(sapien.Device("cpu"))
+    assert not use_lite_meshes(CudaDevice())
+    assert not use_lite_meshes(None)  # render_backend="none" (obs_mode="state")
+    monkeypatch.setenv(LITE_MESHES_ENV, "0")
+    assert not use_lite_meshes(sapien.Device("cpu"))
