@@ -111,7 +111,7 @@ def _collect_pass(cfg: CollectConfig, out: Path, todo: list[int], result: Collec
                              **cfg.task_kwargs)
     policy = make_policy(cfg.policy, cfg.task, env.action_spec, seed=cfg.seed, expert_labels=cfg.expert_labels)
     collector = Collector(env, policy, frames_per_batch=64 * workers, total_frames=-1, trajs_per_batch=1,
-                          traj_format="cat")
+                          traj_format="cat", auto_register_policy_transforms=False)
     wanted, unscheduled = set(todo), 0
     try:
         for trajectory in collector:

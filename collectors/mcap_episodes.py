@@ -10,7 +10,8 @@ topic                  schema                     content
 /robot/state           google.protobuf.Struct     proprioception, frames 0..T
 /action                google.protobuf.Struct     executed action, steps 0..T-1
 /expert/action         google.protobuf.Struct     expert label, steps 0..T-1 (if any)
-/task/step             google.protobuf.Struct     reward, stage, success, fail, done flags
+/task/step             google.protobuf.Struct     stage, success, fail, done flags after reset
+                                                  (t=0) and each step's outcome and reward
 /task/events           foxglove.Log               instruction, stage changes, success/fail
 =====================  =========================  =====================================
 
@@ -40,7 +41,7 @@ from mcap.writer import Writer
 from mcap_protobuf.decoder import DecoderFactory
 from mcap_protobuf.schema import register_schema
 from PIL import Image
-from tensordict import NonTensorData, TensorDict, TensorDictBase
+from tensordict import NonTensorStack, TensorDict, TensorDictBase
 
 CAMERA_TOPICS = {("observation", "image"): "/camera/base", ("observation", "wrist_image"): "/camera/wrist"}
 STATE_TOPIC, ACTION_TOPIC, EXPERT_TOPIC = "/robot/state", "/action", "/expert/action"
@@ -148,6 +149,9 @@ def write_episode(path: str | Path, episode: TensorDictBase, meta: dict, *, imag
             for t, action in enumerate(episode.get(("expert", "action"))):
                 put(EXPERT_TOPIC, Struct, _struct(action=action.double()), t)
         nxt = episode.get("next")
+        # message 0 is the state after reset (root of step 0), message t+1 the outcome of step t
+        first = {k: episode.get(k)[0].reshape(()).item() if k in episode.keys() else 0 for k in STEP_FIELDS}
+        put(STEP_TOPIC, Struct, _struct(**first), 0)
         for t in range(length):
             put(STEP_TOPIC, Struct, _struct(**{k: nxt.get(k)[t].reshape(()).item() for k in STEP_FIELDS}), t + 1)
 
@@ -230,7 +234,7 @@ def read_episode(path: str | Path) -> tuple[TensorDict, dict]:
     if length == 0 or meta.get("length") != length:
         raise EpisodeFileError(path, f"episode length {length} does not match metadata length {meta.get('length')}")
     counts = {t: len(messages[t]) for t in [STATE_TOPIC, *meta.get("views", [])]}
-    counts.update({STEP_TOPIC: len(messages[STEP_TOPIC]) + 1})
+    counts[STEP_TOPIC] = len(messages[STEP_TOPIC])
     if EXPERT_TOPIC in messages:
         counts[EXPERT_TOPIC] = len(messages[EXPERT_TOPIC]) + 1
     bad = {t: c for t, c in counts.items() if c != length + 1}
@@ -254,10 +258,12 @@ def read_episode(path: str | Path) -> tuple[TensorDict, dict]:
     if EXPERT_TOPIC in messages:
         td.set(("expert", "action"), vectors(EXPERT_TOPIC, "action"))
     for name, dtype in STEP_FIELDS.items():
-        values = torch.tensor([m[name] for m in messages[STEP_TOPIC]], dtype=torch.float64)
-        nxt.set(name, values.to(dtype).reshape(length, 1))
+        values = torch.tensor([m[name] for m in messages[STEP_TOPIC]], dtype=torch.float64).to(dtype)
+        nxt.set(name, values[1:].reshape(length, 1))
+        if name != "reward":
+            td.set(name, values[:-1].reshape(length, 1))
     td.set("next", nxt)
-    td.set_non_tensor("language_instruction", meta.get("instruction", ""))
+    td.set("language_instruction", NonTensorStack.from_list([meta.get("instruction", "")] * length))
     return td, meta
 
 
