@@ -72,12 +72,15 @@ class ManiSkillEnv(EnvBase):
             plays unscheduled episodes with ``episode_index == -1``. This makes an
             episode's content a function of its index alone, whichever worker
             plays it (collection with ``--resume`` relies on it).
+        frame_every: render the cameras only every this many control steps (and
+            at reset); in between the images hold the last rendered frame. Match
+            it to the memory update rate when nothing else reads the frames.
     """
 
     def __init__(self, task: str, *, num_envs: int = 1, obs_mode: str = "rgb", image_size: int = 64,
                  views=("base", "wrist"), sim_backend: str = "auto", render_backend: str = "auto",
                  seed: int | None = None, unbatched: bool = False, max_episode_steps: int | None = None,
-                 episode_schedule=None, **task_kwargs):
+                 episode_schedule=None, frame_every: int = 1, **task_kwargs):
         self.validate_args(task, obs_mode=obs_mode, views=views)
         if unbatched and num_envs != 1:
             raise ValueError("unbatched=True needs num_envs=1")
@@ -89,7 +92,8 @@ class ManiSkillEnv(EnvBase):
             task_kwargs = {**standard_task_kwargs(task), **task_kwargs}
         sim = resolve_sim_backend(sim_backend)
         self._gym_env = gym.make(
-            task, num_envs=num_envs, obs_mode="rgb" if obs_mode == "rgb" else "state",
+            # Cameras are read by _render_views, only on the steps that need a frame.
+            task, num_envs=num_envs, obs_mode="state",
             control_mode="pd_ee_delta_pos", reward_mode="sparse", sim_backend=sim,
             render_backend=resolve_render_backend(render_backend, obs_mode),
             sensor_configs=dict(width=image_size, height=image_size), **task_kwargs)
@@ -105,6 +109,10 @@ class ManiSkillEnv(EnvBase):
         device = self.base.device
         batch = torch.Size([] if unbatched else [num_envs])
         super().__init__(device=device, batch_size=batch)
+        if frame_every < 1:
+            raise ValueError(f"frame_every must be >= 1, got {frame_every}")
+        self.frame_every = int(frame_every)
+        self._frames: dict = {}
         self._pending_seed = seed
         if episode_schedule is not None and num_envs != 1:
             raise ValueError("episode_schedule needs one env per process (num_envs=1)")
@@ -177,12 +185,26 @@ class ManiSkillEnv(EnvBase):
     def _squeeze(self, x):
         return x[0] if self.unbatched else x
 
+    def _render_views(self) -> dict:
+        """Current camera frames [N,3,H,W] uint8 of the requested views.
+
+        ManiSkill's own rgb observation path, for our views only and without depth.
+        """
+        base = self.base
+        for obj in base._hidden_objects:
+            obj.hide_visual()
+        base.scene.update_render(update_sensors=True, update_human_render_cameras=False)
+        sensors = [base.scene.sensors[VIEWS[view][0]] for view in self.views]
+        for sensor in sensors:
+            sensor.capture()
+        return {VIEWS[view][1]: sensor.get_obs(rgb=True, depth=False, position=False, segmentation=False)["rgb"]
+                .permute(0, 3, 1, 2).contiguous() for view, sensor in zip(self.views, sensors)}
+
     def _observation(self, obs, info: dict) -> TensorDict:
         n = self.base.num_envs
-        out = {}
-        for view in self.views:
-            rgb = obs["sensor_data"][VIEWS[view][0]]["rgb"]
-            out[VIEWS[view][1]] = rgb.permute(0, 3, 1, 2).contiguous()
+        if self.views and (not self._frames or bool((self.base.elapsed_steps % self.frame_every == 0).any())):
+            self._frames = self._render_views()
+        out = {key: frame.clone() for key, frame in self._frames.items()}
         out[("observation", "state")] = self._proprio()
         for k, v in self._privileged().items():
             out[("privileged", k)] = v

@@ -18,6 +18,7 @@ from mani_skill.sensors.camera import CameraConfig
 from mani_skill.utils import sapien_utils
 from mani_skill.utils.building import actors
 from mani_skill.utils.scene_builder.table import TableSceneBuilder
+from mani_skill.utils.structs.pose import Pose
 
 # Geometry shared by tasks and experts (metres, world frame; table top at z=0).
 PAD_HALF = 0.035
@@ -33,11 +34,18 @@ PRESS_HEIGHT = 0.012
 NEUTRAL_TCP = (-0.02, 0.0, 0.22)
 # Steps the expert spends going back to NEUTRAL_TCP before a decision.
 RETURN_STEPS = 20
+# Where the expert watches a cue shown at the episode start (lights, a displayed
+# object): higher than NEUTRAL_TCP, so the wrist camera sees the whole workspace.
+WATCH_TCP = (0.0, 0.0, 0.34)
 COLORS = {
     "red": (0.85, 0.1, 0.1, 1.0),
     "green": (0.1, 0.7, 0.15, 1.0),
     "blue": (0.1, 0.25, 0.9, 1.0),
 }
+# Cues shown for a while (lights, a displayed object) are parked here when off:
+# under the table top, out of sight of both cameras.
+HIDDEN_Z = -0.5
+IDENTITY_Q = (1.0, 0.0, 0.0, 0.0)
 
 
 class MemoryTaskEnv(BaseEnv):
@@ -92,6 +100,42 @@ class MemoryTaskEnv(BaseEnv):
         return actors.build_box(self.scene, half_sizes=[BUTTON_HALF, BUTTON_HALF, BUTTON_HALF_HEIGHT],
                                 color=list(color), name=name, body_type="kinematic", add_collision=False,
                                 initial_pose=sapien.Pose(p=[0, 0, BUTTON_HALF_HEIGHT]))
+
+    def _build_light(self, name: str, half_sizes, color, emission: float = 2.0):
+        """A glowing, visual-only box, parked out of sight; show it with _move_actors."""
+        builder = self.scene.create_actor_builder()
+        builder.add_box_visual(half_size=list(half_sizes), material=sapien.render.RenderMaterial(
+            base_color=list(color), emission=[*color[:3], emission]))
+        builder.set_initial_pose(sapien.Pose(p=[0, 0, HIDDEN_Z]))
+        return builder.build_kinematic(name=name)
+
+    def _place(self, actor, p: torch.Tensor, q=IDENTITY_Q):
+        """Set the pose of ``actor`` in the sub-envs being reset (p: [b, 3]; q: [4] or [b, 4])."""
+        q = torch.as_tensor(q, dtype=p.dtype, device=p.device).expand(p.shape[0], 4)
+        actor.set_pose(Pose.create_from_pq(p, q))
+
+    def _sync_from_sim(self):
+        """GPU sim: fetch this control step's poses before _after_control_step reads them."""
+        if self.gpu_sim_enabled and self.scene._needs_fetch:
+            self.scene._gpu_fetch_all()
+
+    def _move_actors(self, moves):
+        """From _after_control_step: set poses [B, 3] (and orientation [4] or [B, 4]) in every sub-env.
+
+        ``moves`` is a list of ``(actor, p)`` or ``(actor, p, q)``. On the GPU sim
+        ``set_pose`` writes only the sub-envs of the last reset mask and needs an
+        explicit apply, so both are handled here (as ManiSkill's drawing tasks do).
+        """
+        gpu = self.gpu_sim_enabled
+        if gpu:
+            self._sync_from_sim()
+            mask = self.scene._reset_mask.clone()
+            self.scene._reset_mask[:] = True
+        for actor, p, *q in moves:
+            self._place(actor, p, *q)
+        if gpu:
+            self.scene._reset_mask = mask
+            self.scene._gpu_apply_all()
 
     # -- bookkeeping ---------------------------------------------------------
     def _init_progress(self, env_idx: torch.Tensor):
