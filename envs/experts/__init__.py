@@ -2,12 +2,20 @@
 
 from .base import ScriptedExpert
 from .click_buttons import ClickButtonsExpert
+from .click_buttons_hard import ClickButtonsHardExpert
+from .swap_blocks import SwapBlocksExpert
+from .observe_and_pickup import ObserveAndPickupExpert
+from .grocery_checkout import GroceryCheckoutExpert
 from .put_back_block import PutBackBlockExpert
 from .standard import PickCubeExpert, PushCubeExpert, StackCubeExpert
 
 EXPERTS = {
     "PutBackBlock-v1": PutBackBlockExpert,
     "ClickButtons-v1": ClickButtonsExpert,
+    "ClickButtonsHard-v1": ClickButtonsHardExpert,
+    "SwapBlocks-v1": SwapBlocksExpert,
+    "ObserveAndPickup-v1": ObserveAndPickupExpert,
+    "GroceryCheckout-v1": GroceryCheckoutExpert,
     "PickCube-v1": PickCubeExpert,
     "PushCube-v1": PushCubeExpert,
     "StackCube-v1": StackCubeExpert,

@@ -17,6 +17,9 @@ MAX_SPEED = 0.5  # largest normalised displacement the experts command
 GAIN = 2.0  # proportional gain; >1 overcomes the PD controller's steady-state lag
 HOVER_Z = 0.12  # travel height of the tool centre point
 OPEN, CLOSED = 1.0, -1.0
+# Lowest grasp height (tool centre) for objects standing on the table or a thin
+# tray: lower, the fingertips touch the surface and push the hand aside.
+LOW_GRASP_Z = 0.026
 
 
 def move_to(tcp: torch.Tensor, target: torch.Tensor, gripper: torch.Tensor | float) -> torch.Tensor:
@@ -37,16 +40,22 @@ def with_z(xy: torch.Tensor, z: float | torch.Tensor) -> torch.Tensor:
     return torch.cat([xy, z.expand(xy.shape[0]).reshape(-1, 1)], -1)
 
 
-def pick_and_place(tcp, gripper_width, obj_pos, grasped, dest_xy, *, place_z=None) -> torch.Tensor:
-    """One step of: grasp obj_pos from above, carry it, set it down on dest_xy, release."""
+def pick_and_place(tcp, gripper_width, obj_pos, grasped, dest_xy, *, place_z=None, min_grasp_z=None) -> torch.Tensor:
+    """One step of: grasp obj_pos from above, carry it, set it down on dest_xy, release.
+
+    ``min_grasp_z``: lowest tool-centre height for the grasp (default: the object's
+    centre), for low objects standing on the table, where the fingertips would
+    otherwise touch the surface and push the hand aside.
+    """
     if place_z is None:
         place_z = 2 * PAD_HALF_HEIGHT + BLOCK_HALF
     b = tcp.shape[0]
+    grasp_z = obj_pos[:, 2] if min_grasp_z is None else obj_pos[:, 2].clamp(min=min_grasp_z)
     # Not holding: hover above the object, descend open, close when at grasp height.
     xy_err = (obj_pos[:, :2] - tcp[:, :2]).norm(dim=-1)
     aligned = xy_err < 0.008
-    at_grasp = aligned & ((tcp[:, 2] - obj_pos[:, 2]).abs() < 0.008)
-    approach = torch.where(aligned[:, None], with_z(obj_pos[:, :2], obj_pos[:, 2]),
+    at_grasp = aligned & ((tcp[:, 2] - grasp_z).abs() < 0.008)
+    approach = torch.where(aligned[:, None], with_z(obj_pos[:, :2], grasp_z),
                            with_z(obj_pos[:, :2], HOVER_Z))
     # Closed on nothing (a missed grasp): open again before retrying.
     missed = (gripper_width[:, 0] < 0.01) & ~at_grasp
