@@ -1,0 +1,134 @@
+"""Model checkpoints: weights in safetensors, config and vocabulary in JSON; nothing is ever unpickled.
+
+A checkpoint is a folder::
+
+    model.safetensors   "policy.<name>" and (optionally) "tokenizer.<name>" tensors
+    config.json         {"format", "version", "model": NativeMemConfig, "has_tokenizer", "extra"}
+    vocabulary.json     the instruction word list (index = id)
+
+Loading checks the format and version, then every tensor's presence and shape
+against the model the config builds; a mismatch names the tensor.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from pathlib import Path
+
+import torch
+from safetensors import SafetensorError
+from safetensors.torch import load_file, save_file
+from torch import nn
+
+from .config import NativeMemConfig
+from .language import Vocabulary
+from .memory_tokenizer import MemoryTokenizer
+from .policy import NativeMemPolicy
+
+FORMAT, VERSION = "nativemem-checkpoint", 1
+WEIGHTS, CONFIG, VOCABULARY = "model.safetensors", "config.json", "vocabulary.json"
+
+
+class CheckpointError(ValueError):
+    pass
+
+
+def _tensors(prefix: str, module: nn.Module) -> dict[str, torch.Tensor]:
+    return {f"{prefix}.{k}": v.detach().cpu().contiguous().clone() for k, v in module.state_dict().items()}
+
+
+def weights_hash(module: nn.Module) -> str:
+    """SHA-256 over names, shapes and bytes of a module's weights (tags caches made with it)."""
+    digest = hashlib.sha256()
+    for name, value in sorted(module.state_dict().items()):
+        value = value.detach().cpu().contiguous()
+        digest.update(f"{name}:{list(value.shape)}:{value.dtype}".encode())
+        digest.update(value.reshape(-1).view(torch.uint8).numpy().tobytes())
+    return digest.hexdigest()
+
+
+def _write(path: Path, write) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    write(tmp)
+    os.replace(tmp, path)
+
+
+def save_checkpoint(folder: str | Path, policy: NativeMemPolicy, tokenizer: MemoryTokenizer | None = None, *,
+                    extra: dict | None = None) -> Path:
+    """Write policy (+ tokenizer) weights, the model config and the vocabulary; ``extra`` is any JSON."""
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    tensors = _tensors("policy", policy)
+    if tokenizer is not None:
+        tensors.update(_tensors("tokenizer", tokenizer))
+    meta = {"format": FORMAT, "version": VERSION, "model": policy.config.to_dict(),
+            "has_tokenizer": tokenizer is not None, "extra": extra or {}}
+    _write(folder / WEIGHTS, lambda p: save_file(tensors, str(p), metadata={"format": FORMAT,
+                                                                            "version": str(VERSION)}))
+    _write(folder / CONFIG, lambda p: p.write_text(json.dumps(meta, indent=2)))
+    _write(folder / VOCABULARY, lambda p: policy.vocabulary.save(p))
+    return folder
+
+
+def read_tensors(path: str | Path) -> dict[str, torch.Tensor]:
+    """safetensors only: a pickle or any other file is refused, never executed."""
+    path = Path(path)
+    try:
+        return load_file(str(path))
+    except (SafetensorError, OSError, ValueError) as err:
+        raise CheckpointError(f"{path} is not a readable safetensors file ({err}); "
+                              "checkpoints are never unpickled") from err
+
+
+def load_weights(module: nn.Module, tensors: dict[str, torch.Tensor], prefix: str, *, source: str = "") -> None:
+    """Copy ``prefix.<name>`` tensors into ``module``; missing, unexpected or misshapen tensors are named."""
+    own = module.state_dict()
+    given = {k[len(prefix) + 1:]: v for k, v in tensors.items() if k.startswith(prefix + ".")}
+    where = f" in {source}" if source else ""
+    missing = sorted(set(own) - set(given))
+    if missing:
+        raise CheckpointError(f"tensor {prefix}.{missing[0]} missing{where} ({len(missing)} missing in all)")
+    unexpected = sorted(set(given) - set(own))
+    if unexpected:
+        raise CheckpointError(f"unexpected tensor {prefix}.{unexpected[0]}{where} ({len(unexpected)} in all)")
+    for name, value in own.items():
+        if given[name].shape != value.shape:
+            raise CheckpointError(f"tensor {prefix}.{name}{where} has shape {list(given[name].shape)}, "
+                                  f"the model expects {list(value.shape)}")
+    module.load_state_dict(given, strict=True)
+
+
+def read_meta(folder: str | Path) -> dict:
+    path = Path(folder) / CONFIG
+    if not path.is_file():
+        raise CheckpointError(f"{folder} is not a checkpoint (no {CONFIG})")
+    try:
+        meta = json.loads(path.read_text())
+    except json.JSONDecodeError as err:
+        raise CheckpointError(f"{path}: not valid JSON ({err})") from err
+    if meta.get("format") != FORMAT:
+        raise CheckpointError(f"{path}: format {meta.get('format')!r}, expected {FORMAT!r}")
+    if meta.get("version") != VERSION:
+        raise CheckpointError(f"{path}: checkpoint version {meta.get('version')!r}, this code reads {VERSION}")
+    return meta
+
+
+def load_checkpoint(folder: str | Path) -> tuple[NativeMemPolicy, MemoryTokenizer | None, dict]:
+    """-> (policy, tokenizer or None, the config.json contents)."""
+    folder = Path(folder)
+    meta = read_meta(folder)
+    try:
+        config = NativeMemConfig.from_dict(meta["model"])
+        vocabulary = Vocabulary.load(folder / VOCABULARY)
+    except (KeyError, TypeError, ValueError, OSError) as err:
+        raise CheckpointError(f"{folder}: {err}") from err
+    tensors = read_tensors(folder / WEIGHTS)
+    policy = NativeMemPolicy(config, vocabulary)
+    load_weights(policy, tensors, "policy", source=str(folder / WEIGHTS))
+    tokenizer = None
+    if meta.get("has_tokenizer"):
+        tokenizer = MemoryTokenizer.from_policy(policy)
+        load_weights(tokenizer, tensors, "tokenizer", source=str(folder / WEIGHTS))
+    return policy, tokenizer, meta

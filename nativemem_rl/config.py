@@ -1,0 +1,112 @@
+"""Model hyper-parameters: one dataclass, every field with its default and meaning.
+
+``NativeMemConfig.from_dict`` is how YAML reaches the model: an unknown key or a
+value of the wrong type is an error that names the key. The model reads nothing
+but this object.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import typing
+from dataclasses import dataclass
+
+VIEWS = ("image", "wrist_image")  # the camera keys ("observation", name) a VLA wrapper knows
+ACTION_HEADS = ("flow", "l1")
+
+
+@dataclass
+class NativeMemConfig:
+    # -- inputs ---------------------------------------------------------------
+    image_size: int = 64                 # square camera images, side in pixels
+    views: tuple[str, ...] = VIEWS       # cameras ("observation", name), in token order; V = len(views)
+    state_dim: int = 16                  # proprioceptive state size
+    action_dim: int = 4                  # one action (dx, dy, dz, gripper)
+    chunk_size: int = 8                  # H: actions predicted per chunk
+    max_words: int = 16                  # instruction words kept (longer ones are cut)
+    # -- vision encoder (ViT, one view at a time; its width is the memory-token dim D) --
+    patch_size: int = 16                 # patch side; (image_size / patch_size)^2 tokens per view
+    vision_width: int = 128
+    vision_depth: int = 4
+    vision_heads: int = 4
+    # -- VLA backbone over [obs, prompt, memory] ------------------------------
+    width: int = 128
+    depth: int = 4
+    heads: int = 4
+    mlp_ratio: float = 4.0               # MLP hidden = mlp_ratio * width (all transformers)
+    step_period: float = 10000.0         # longest period of the memory step's sinusoidal encoding
+    # -- action head: a chunk decoder cross-attending to the backbone tokens ---
+    action_head: str = "flow"            # "flow": flow matching as pi0.5; "l1": L1 chunk regression
+    head_depth: int = 2
+    flow_steps: int = 10                 # Euler steps when sampling a chunk (flow head)
+    flow_time_alpha: float = 1.5         # flow time t ~ Beta(alpha, beta), pi0's choice emphasises noisy t
+    flow_time_beta: float = 1.0
+
+    def __post_init__(self):
+        self.views = tuple(self.views)
+        problems = []
+        if not self.views or any(v not in VIEWS for v in self.views) or len(set(self.views)) != len(self.views):
+            problems.append(f"views must be distinct names from {VIEWS}, got {self.views}")
+        if self.image_size % self.patch_size:
+            problems.append(f"image_size {self.image_size} is not a multiple of patch_size {self.patch_size}")
+        for w, h in (("vision_width", "vision_heads"), ("width", "heads")):
+            if getattr(self, w) % getattr(self, h):
+                problems.append(f"{w} {getattr(self, w)} is not divisible by {h} {getattr(self, h)}")
+        if self.width % 2:
+            problems.append(f"width must be even (sinusoidal encodings), got {self.width}")
+        if self.action_head not in ACTION_HEADS:
+            problems.append(f"action_head must be one of {ACTION_HEADS}, got {self.action_head!r}")
+        for name in ("state_dim", "action_dim", "chunk_size", "max_words", "vision_depth", "depth", "head_depth",
+                     "flow_steps"):
+            if getattr(self, name) < 1:
+                problems.append(f"{name} must be >= 1, got {getattr(self, name)}")
+        if problems:
+            raise ValueError("; ".join(problems))
+
+    @property
+    def tokens_per_view(self) -> int:
+        return (self.image_size // self.patch_size) ** 2
+
+    def to_dict(self) -> dict:
+        out = dataclasses.asdict(self)
+        out["views"] = list(self.views)
+        return out
+
+    @classmethod
+    def from_dict(cls, values: dict) -> "NativeMemConfig":
+        return from_dict(cls, values)
+
+
+def _check(name: str, hint, value):
+    origin = typing.get_origin(hint)
+    if origin is tuple:
+        if not isinstance(value, (list, tuple)):
+            raise TypeError(f"{name}: expected a list, got {type(value).__name__} {value!r}")
+        item = typing.get_args(hint)[0]
+        for i, v in enumerate(value):
+            _check(f"{name}[{i}]", item, v)
+        return tuple(value)
+    if hint is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise TypeError(f"{name}: expected a number, got {type(value).__name__} {value!r}")
+        return float(value)
+    if hint is int and (isinstance(value, bool) or not isinstance(value, int)):
+        raise TypeError(f"{name}: expected an integer, got {type(value).__name__} {value!r}")
+    if hint in (str, bool) and not isinstance(value, hint):
+        raise TypeError(f"{name}: expected {hint.__name__}, got {type(value).__name__} {value!r}")
+    return value
+
+
+def from_dict(cls, values: dict):
+    """Build dataclass ``cls`` from a plain dict: unknown keys and wrong types name the key."""
+    if not isinstance(values, dict):
+        raise TypeError(f"{cls.__name__}: expected a mapping, got {type(values).__name__}")
+    hints = typing.get_type_hints(cls)
+    known = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(values) - known)
+    if unknown:
+        raise KeyError(f"{cls.__name__}: unknown key(s) {unknown}; known keys are {sorted(known)}")
+    return cls(**{k: _check(k, hints[k], v) for k, v in values.items()})
+
+
+__all__ = ["NativeMemConfig", "from_dict"]

@@ -1,0 +1,216 @@
+"""``NativeMemPolicy``: a single-frame VLA that also reads native memory tokens (paper section 3.2).
+
+The backbone is a transformer over
+
+    x_t = [x_obs, x_prompt(ℓ, s_t), M_t]                              (eq. 7)
+
+- x_obs: the ViT patch tokens of every current view, projected to the VLA
+  width, plus a learned view embedding;
+- x_prompt: one token per instruction word (word + position embedding) and one
+  token for the proprioceptive state;
+- M_t = [b_mem, {m_τ^v}] with m_τ^v = W_mem q̂_τ^v (eqs. 5, 6), plus the same view
+  embedding as x_obs and a sinusoidal encoding of the control step τ at which
+  the frame was seen. Memory slots are unordered (``MemoryTokens`` keeps a ring
+  buffer): order comes from τ only. Empty slots are key-padded away, and
+  b_mem is padded away too when a sample has no memory at all.
+
+An action head (flow matching or L1, see ``action_heads``) cross-attends to the
+backbone output. With no memory in the batch the memory branch is skipped, so
+the policy is exactly the single-frame VLA; within a mixed batch a sample
+without memory sees only zero-weight memory keys.
+
+It is a ``torchrl.modules.vla.VLAWrapperBase``: canonical keys in,
+``("vla_action", "chunk")`` out. Keys it reads besides the wrapper's own:
+``("language", "tokens")`` (word ids, used instead of the instruction string
+when present) and ``("memory", "tokens" | "mask" | "step")`` (optional).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import InteractionType
+from tensordict.nn.probabilistic import interaction_type
+from tensordict.utils import NestedKey
+from torch import nn
+from torchrl.modules.vla import VLAWrapperBase
+
+from .action_heads import make_action_head
+from .config import NativeMemConfig
+from .language import Vocabulary
+from .transformer import Block, key_padding, sinusoidal
+from .vision import VisionEncoder
+
+
+class Memory(NamedTuple):
+    tokens: torch.Tensor  # [B, L, V, D] q̂ of each stored frame-view
+    mask: torch.Tensor    # [B, L] which slots hold a frame
+    step: torch.Tensor    # [B, L] control step at which each slot's frame was seen
+
+
+class NativeMemPolicy(VLAWrapperBase):
+    @dataclass
+    class _AcceptedKeys(VLAWrapperBase._AcceptedKeys):
+        instruction_tokens: NestedKey = ("language", "tokens")
+        memory_tokens: NestedKey = ("memory", "tokens")
+        memory_mask: NestedKey = ("memory", "mask")
+        memory_step: NestedKey = ("memory", "step")
+
+    def __init__(self, config: NativeMemConfig, vocabulary: Vocabulary, **wrapper_kwargs):
+        super().__init__(action_dim=config.action_dim, chunk_size=config.chunk_size, action_head="continuous",
+                         use_state=True, **wrapper_kwargs)
+        cfg = self.config = config
+        self.vocabulary = vocabulary
+        views, width = len(cfg.views), cfg.width
+        # x_obs: the vision encoder the memory tokenizer is copied from
+        self.vision = VisionEncoder(image_size=cfg.image_size, patch_size=cfg.patch_size, width=cfg.vision_width,
+                                    depth=cfg.vision_depth, heads=cfg.vision_heads, mlp_ratio=cfg.mlp_ratio)
+        self.obs_proj = nn.Linear(cfg.vision_width, width)
+        self.view_embed = nn.Parameter(torch.randn(views, width) * 0.02)
+        # x_prompt(ℓ, s)
+        self.word_embed = nn.Embedding(len(vocabulary), width, padding_idx=0)
+        self.word_position = nn.Parameter(torch.randn(cfg.max_words, width) * 0.02)
+        self.state_in = nn.Linear(cfg.state_dim, width)
+        # the memory branch of the policy: W_mem (eq. 5) and b_mem (eq. 6)
+        self.w_mem = nn.Linear(cfg.vision_width, width)
+        self.b_mem = nn.Parameter(torch.randn(1, 1, width) * 0.02)
+        # backbone and action head
+        self.blocks = nn.ModuleList(Block(width, cfg.heads, cfg.mlp_ratio) for _ in range(cfg.depth))
+        self.norm = nn.LayerNorm(width)
+        self.head = make_action_head(cfg)
+        self._update_keys()
+
+    # -- parameters by role (the losses freeze by these groups) ----------------------
+    def parameter_groups(self) -> dict[str, list[tuple[str, nn.Parameter]]]:
+        """``vision`` (VLA encoder), ``memory`` (W_mem, b_mem), ``head``, ``backbone`` (everything else)."""
+        groups = {"vision": [], "memory": [], "head": [], "backbone": []}
+        for name, param in self.named_parameters():
+            root = name.split(".")[0]
+            group = {"vision": "vision", "w_mem": "memory", "b_mem": "memory", "head": "head"}.get(root, "backbone")
+            groups[group].append((name, param))
+        return groups
+
+    def init_memory_projection(self) -> None:
+        """Start W_mem as the VLA's own observation projection, so q̂ ≈ a patch token lands in native token space."""
+        with torch.no_grad():
+            self.w_mem.weight.copy_(self.obs_proj.weight)
+            self.w_mem.bias.copy_(self.obs_proj.bias)
+
+    # -- keys ------------------------------------------------------------------------
+    @property
+    def view_keys(self) -> list[NestedKey]:
+        names = self.config.views if hasattr(self, "config") else ("image",)
+        return [self._tensor_keys.image if v == "image" else self._tensor_keys.wrist_image for v in names]
+
+    def _update_keys(self) -> None:
+        super()._update_keys()
+        if not hasattr(self, "config"):
+            return
+        keys = self._tensor_keys
+        self.in_keys = [*self.view_keys, keys.state, keys.instruction, keys.memory_tokens, keys.memory_mask,
+                        keys.memory_step]
+
+    # -- reading a TensorDict ----------------------------------------------------------
+    def tokenize(self, instructions: list[str]) -> torch.Tensor:
+        return self.vocabulary.encode_batch(instructions, self.config.max_words)
+
+    def _instruction_words(self, td: TensorDictBase, batch: int) -> torch.Tensor:
+        words = td.get(self._tensor_keys.instruction_tokens, None)
+        if words is not None:
+            return words.reshape(batch, -1)
+        text = td.get(self._tensor_keys.instruction)
+        text = text.tolist() if hasattr(text, "tolist") else text
+        if isinstance(text, str):
+            text = [text] * batch
+
+        def flat(x):
+            return [s for item in x for s in flat(item)] if isinstance(x, (list, tuple)) else [str(x)]
+
+        text = flat(text)
+        if len(text) == 1 and batch != 1:
+            text = text * batch
+        return self.tokenize(text)
+
+    def read_observation(self, td: TensorDictBase):
+        """(images [N, V, 3, H, W], state [N, S], words [N, max_words], batch shape) with batch dims flattened."""
+        images = torch.stack([td.get(k) for k in self.view_keys], -4)
+        batch = images.shape[:-4]
+        images = images.reshape(-1, *images.shape[-4:])
+        state = td.get(self._tensor_keys.state).reshape(images.shape[0], -1).float()
+        words = self._instruction_words(td, images.shape[0]).to(images.device)
+        return images, state, words, batch
+
+    def read_memory(self, td: TensorDictBase) -> Memory | None:
+        keys = self._tensor_keys
+        tokens = td.get(keys.memory_tokens, None)
+        if tokens is None:
+            return None
+        mask, step = td.get(keys.memory_mask), td.get(keys.memory_step)
+        slots = tokens.shape[-3]
+        return Memory(tokens.reshape(-1, *tokens.shape[-3:]), mask.reshape(-1, slots), step.reshape(-1, slots))
+
+    # -- the model ----------------------------------------------------------------------
+    def observation_tokens(self, images: torch.Tensor) -> torch.Tensor:
+        """x_obs: [B, V, 3, H, W] -> [B, V * P, width]."""
+        b, v = images.shape[:2]
+        patches = self.vision(images.flatten(0, 1))  # [B*V, P, Dv]
+        x = self.obs_proj(patches).unflatten(0, (b, v)) + self.view_embed[None, :, None]
+        return x.flatten(1, 2)
+
+    def prompt_tokens(self, words: torch.Tensor, state: torch.Tensor):
+        """x_prompt(ℓ, s): words [B, Nw] (0 = pad) and state [B, S] -> tokens [B, Nw + 1, width], valid."""
+        n = words.shape[1]
+        x = torch.cat([self.word_embed(words) + self.word_position[:n], self.state_in(state)[:, None]], 1)
+        valid = torch.cat([words != 0, words.new_ones(words.shape[0], 1, dtype=torch.bool)], 1)
+        return x, valid
+
+    def memory_tokens(self, memory: Memory):
+        """M_t: q̂ [B, L, V, D] -> [b_mem, {m_τ^v}] tokens [B, 1 + L*V, width], valid."""
+        q_hat, mask, step = memory
+        b, slots, views = q_hat.shape[:3]
+        if views != len(self.config.views):
+            raise ValueError(f"memory has {views} views per slot, the policy has {len(self.config.views)}")
+        m = self.w_mem(q_hat)                                                      # m_τ^v = W_mem q̂_τ^v (eq. 5)
+        when = sinusoidal(step, self.config.width, min_period=1.0, max_period=self.config.step_period)
+        m = (m + self.view_embed[None, None] + when[:, :, None]).flatten(1, 2)
+        valid = mask.bool().repeat_interleave(views, 1)
+        bos = self.b_mem.expand(b, 1, -1)
+        tokens = torch.cat([bos, m], 1)                                            # [b_mem, {m_τ^v}] (eq. 6)
+        return tokens, torch.cat([mask.bool().any(1, keepdim=True), valid], 1)
+
+    def encode(self, images, state, words, memory: Memory | None = None):
+        """Backbone tokens over x_t = [x_obs, x_prompt, M_t] (eq. 7) -> (context [B, S, width], valid [B, S])."""
+        obs = self.observation_tokens(images)
+        prompt, prompt_valid = self.prompt_tokens(words, state)
+        parts = [obs, prompt]
+        valid = [torch.ones(obs.shape[:2], dtype=torch.bool, device=obs.device), prompt_valid]
+        if memory is not None and bool(memory.mask.any()):
+            mem, mem_valid = self.memory_tokens(memory)
+            parts.append(mem)
+            valid.append(mem_valid)
+        x, valid = torch.cat(parts, 1), torch.cat(valid, 1)
+        mask = key_padding(valid)
+        for block in self.blocks:
+            x = block(x, mask=mask)
+        return self.norm(x), valid
+
+    def objective(self, images, state, words, target, is_pad=None, memory: Memory | None = None) -> torch.Tensor:
+        """The base policy's native action loss, per sample [B]."""
+        context, valid = self.encode(images, state, words, memory)
+        return self.head.objective(context, valid, target, is_pad)
+
+    def sample_chunk(self, images, state, words, memory: Memory | None = None, *, random: bool = False):
+        context, valid = self.encode(images, state, words, memory)
+        return self.head.sample(context, valid, random=random)
+
+    # -- VLAWrapperBase hook ---------------------------------------------------------------
+    def _predict_chunk(self, tensordict: TensorDictBase) -> torch.Tensor:
+        images, state, words, batch = self.read_observation(tensordict)
+        mode = interaction_type() or self.default_interaction_type
+        chunk = self.sample_chunk(images, state, words, self.read_memory(tensordict),
+                                  random=mode == InteractionType.RANDOM)
+        return chunk.reshape(*batch, *chunk.shape[-2:])
+

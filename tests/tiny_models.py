@@ -1,0 +1,67 @@
+"""Tiny NativeMEM models and synthetic batches shared by test_model.py and test_losses.py."""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDict
+
+from nativemem_rl.config import NativeMemConfig
+from nativemem_rl.language import Vocabulary
+from nativemem_rl.policy import NativeMemPolicy
+
+INSTRUCTIONS = ["press red then blue", "press blue then red", "put the block back"]
+TINY = dict(image_size=32, patch_size=16, vision_width=32, vision_depth=1, vision_heads=2, width=32, depth=2,
+            heads=2, head_depth=1, chunk_size=4, state_dim=3, max_words=6, mlp_ratio=2.0)
+
+
+def tiny_config(**overrides) -> NativeMemConfig:
+    return NativeMemConfig(**{**TINY, **overrides})
+
+
+def tiny_policy(seed: int = 0, **overrides) -> NativeMemPolicy:
+    torch.manual_seed(seed)
+    return NativeMemPolicy(tiny_config(**overrides), Vocabulary.from_instructions(INSTRUCTIONS))
+
+
+def random_batch(policy: NativeMemPolicy, n: int, frames: int = 1, seed: int = 0) -> TensorDict:
+    """n samples: current views, state, instruction ids, expert chunk, and ``frames`` history frames
+    (the last one is the current frame) with their steps."""
+    cfg, gen = policy.config, torch.Generator().manual_seed(seed)
+    size = cfg.image_size
+    images = torch.randint(0, 256, (n, frames, len(cfg.views), 3, size, size), dtype=torch.uint8, generator=gen)
+    texts = [INSTRUCTIONS[i % len(INSTRUCTIONS)] for i in range(n)]
+    td = TensorDict({
+        "observation": {"state": torch.randn(n, cfg.state_dim, generator=gen)},
+        ("language", "tokens"): policy.tokenize(texts),
+        ("vla_action", "chunk"): torch.rand(n, cfg.chunk_size, cfg.action_dim, generator=gen) * 2 - 1,
+        ("history", "images"): images,
+        ("history", "mask"): torch.ones(n, frames, dtype=torch.bool),
+        ("history", "step"): torch.arange(frames).expand(n, frames) * 5,
+    }, batch_size=[n])
+    for v, name in enumerate(cfg.views):
+        td.set(("observation", name), images[:, -1, v])
+    return td
+
+
+def evaluate(loss, td, repeats: int = 16) -> float:
+    """The loss on ``repeats`` copies of the batch under a fixed seed (flow matching draws t and noise)."""
+    state = torch.random.get_rng_state()
+    torch.manual_seed(1234)
+    try:
+        with torch.no_grad():
+            return loss(torch.cat([td] * repeats))["loss_action"].item()
+    finally:
+        torch.random.set_rng_state(state)
+
+
+def fit(loss, td, steps: int, lr: float = 3e-3, repeats: int = 2):
+    """AdamW on ``loss.trainable_parameters()``; returns (loss before, loss after), both by ``evaluate``."""
+    before = evaluate(loss, td)
+    optimizer = torch.optim.AdamW(loss.trainable_parameters(), lr=lr)
+    batch = torch.cat([td] * repeats)
+    for _ in range(steps):
+        value = loss(batch)["loss_action"]
+        optimizer.zero_grad()
+        value.backward()
+        optimizer.step()
+    return before, evaluate(loss, td)
