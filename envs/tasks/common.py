@@ -73,8 +73,10 @@ class MemoryTaskEnv(BaseEnv):
     # -- scene ---------------------------------------------------------------
     @property
     def _default_sensor_configs(self):
-        pose = sapien_utils.look_at(eye=[0.32, 0.0, 0.5], target=[-0.05, 0.0, 0.0])
-        return [CameraConfig("base_camera", pose, 128, 128, np.pi / 2, 0.01, 100)]
+        # Looks down on the workspace from the far side so that at 64x64 the pads,
+        # buttons and blocks are several pixels wide and the gripper is in view.
+        pose = sapien_utils.look_at(eye=[0.35, 0.0, 0.45], target=[0.0, 0.0, 0.0])
+        return [CameraConfig("base_camera", pose, 128, 128, 0.9, 0.01, 100)]
 
     @property
     def _default_human_render_camera_configs(self):
