@@ -21,7 +21,7 @@ from nativemem_rl.envs.factory import make_scheduled_env
 from nativemem_rl.envs.maniskill_env import episode_seed
 
 from .mcap_episodes import EpisodeFileError, read_metadata, write_episode
-from .policies import make_policy
+from .policies import SCRIPTED, make_policy
 
 EPISODE_FILE = re.compile(r"^episode_(\d{6})\.mcap$")
 CONTROL_FREQ = 20  # ManiSkill's default control frequency for these tasks
@@ -47,6 +47,32 @@ class CollectConfig:
     jpeg_quality: int = 90
     task_kwargs: dict = field(default_factory=dict)
     progress: bool = True
+
+    def __post_init__(self):
+        checks = [("episodes", self.episodes >= 1, ">= 1"), ("workers", self.workers >= 1, ">= 1"),
+                  ("policy", self.policy in SCRIPTED, f"one of {list(SCRIPTED)}"),
+                  ("obs_mode", self.obs_mode in ("rgb", "state"), "'rgb' or 'state'"),
+                  ("image_format", self.image_format in ("png", "jpeg"), "'png' or 'jpeg'"),
+                  ("jpeg_quality", 1 <= self.jpeg_quality <= 100, "in 1..100"),
+                  ("image_size", self.image_size >= 8, ">= 8")]
+        bad = [f"{name}={getattr(self, name)!r} (must be {rule})" for name, ok, rule in checks if not ok]
+        if bad:
+            raise ValueError("collect config: " + "; ".join(bad))
+
+    @classmethod
+    def from_yaml(cls, path: str | Path, **overrides) -> "CollectConfig":
+        """YAML keys map 1:1 onto the fields; unknown keys or wrong types name the key."""
+        import yaml
+
+        from nativemem_rl.config import from_dict
+
+        values = yaml.safe_load(Path(path).read_text()) or {}
+        if not isinstance(values, dict):
+            raise ValueError(f"{path}: expected a mapping of CollectConfig fields")
+        try:
+            return from_dict(cls, {**values, **overrides})
+        except (KeyError, TypeError) as err:
+            raise type(err)(f"{path}: {err}") from err
 
 
 @dataclass

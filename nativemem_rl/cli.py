@@ -38,12 +38,18 @@ def collect_cmd(args) -> int:
     """Collect episodes of a task with a scripted policy into one MCAP file per episode."""
     from nativemem_rl.collectors.collect import CollectConfig, collect
 
-    task_kwargs = {} if args.delay_steps is None else {"delay_steps": args.delay_steps}
-    result = collect(CollectConfig(task=args.task, episodes=args.episodes, out=args.out, workers=args.workers,
-                                   policy=args.policy, expert_labels=args.expert_labels, resume=args.resume,
-                                   seed=args.seed, obs_mode=args.obs_mode, image_size=args.image_size,
-                                   image_format=args.image_format, jpeg_quality=args.jpeg_quality,
-                                   task_kwargs=task_kwargs))
+    given = {k: v for k, v in vars(args).items() if k in CollectConfig.__dataclass_fields__ and v is not None}
+    if args.delay_steps is not None:
+        given["task_kwargs"] = {"delay_steps": args.delay_steps}
+    if args.config:
+        cfg = CollectConfig.from_yaml(args.config, **given)
+    else:
+        missing = [f"--{k}" for k in ("task", "episodes", "out") if k not in given]
+        if missing:
+            raise SystemExit(f"nativemem collect: {', '.join(missing)} required (or --config FILE)")
+        cfg = CollectConfig(**given)
+    result = collect(cfg)
+    args.out = cfg.out
     report = {"out": args.out, "written": len(result.written), "already_there": result.skipped_existing,
               "successes": result.successes, "env_steps": result.env_steps,
               "env_steps_per_s": round(result.steps_per_second, 2)}
@@ -95,18 +101,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="runs/quickstart")
     p.set_defaults(func=quickstart)
     p = sub.add_parser("collect", help=collect_cmd.__doc__, description=collect_cmd.__doc__)
-    p.add_argument("--task", required=True)
-    p.add_argument("--episodes", type=int, required=True)
-    p.add_argument("--out", required=True, help="folder for episode_NNNNNN.mcap files")
-    p.add_argument("--workers", type=int, default=1, help="env processes (ParallelEnv workers)")
-    p.add_argument("--policy", default="expert", help="expert | memory-free | random")
-    p.add_argument("--expert-labels", action="store_true", help="also store the expert's action at every state")
-    p.add_argument("--resume", action="store_true", help="complete an interrupted collection in --out")
-    p.add_argument("--seed", type=int, default=0, help="collection seed; episode i uses a seed derived from (seed, i)")
-    p.add_argument("--obs-mode", default="rgb", choices=["rgb", "state"])
-    p.add_argument("--image-size", type=int, default=64)
-    p.add_argument("--image-format", default="png", choices=["png", "jpeg"])
-    p.add_argument("--jpeg-quality", type=int, default=90)
+    p.add_argument("--config", help="YAML file of CollectConfig fields (configs/collect/); flags override it")
+    p.add_argument("--task")
+    p.add_argument("--episodes", type=int)
+    p.add_argument("--out", help="folder for episode_NNNNNN.mcap files")
+    p.add_argument("--workers", type=int, help="env processes (ParallelEnv workers); default 1")
+    p.add_argument("--policy", help="expert (default) | memory-free | random")
+    p.add_argument("--expert-labels", action="store_true", default=None,
+                   help="also store the expert's action at every state")
+    p.add_argument("--resume", action="store_true", default=None, help="complete an interrupted collection in --out")
+    p.add_argument("--seed", type=int, help="collection seed (default 0); episode i uses a seed derived from (seed, i)")
+    p.add_argument("--obs-mode", choices=["rgb", "state"], help="default rgb")
+    p.add_argument("--image-size", type=int, help="default 64")
+    p.add_argument("--image-format", choices=["png", "jpeg"], help="default png")
+    p.add_argument("--jpeg-quality", type=int, help="default 90")
     p.add_argument("--delay-steps", type=int, default=None, help="task delay_steps option")
     p.set_defaults(func=collect_cmd)
     p = sub.add_parser("dataset", help=dataset_cmd.__doc__, description=dataset_cmd.__doc__)
@@ -121,9 +129,17 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+USER_ERRORS = (ValueError, KeyError, TypeError, FileExistsError, FileNotFoundError)
+
+
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
-    return args.func(args)
+    try:
+        return args.func(args)
+    except USER_ERRORS as err:  # bad input: one clear line, no traceback
+        message = err.args[0] if isinstance(err, KeyError) and err.args else err
+        print(f"nativemem {args.command}: error: {message}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

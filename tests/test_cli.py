@@ -32,3 +32,25 @@ def test_help_lists_subcommands():
     for verb in (["collect", "--help"], ["dataset", "--help"]):
         sub = subprocess.run([sys.executable, "-m", "nativemem_rl.cli", *verb], capture_output=True, text=True)
         assert sub.returncode == 0 and "usage" in sub.stdout
+
+
+def run_cli(*args):
+    return subprocess.run([sys.executable, "-m", "nativemem_rl.cli", *args], capture_output=True, text=True,
+                          timeout=120)
+
+
+def test_collect_config_errors_name_the_key_and_the_allowed_values(tmp_path):
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("task: PutBackBlock-v1\nepsiodes: 3\nout: x\n")
+    out = run_cli("collect", "--config", str(bad))
+    assert out.returncode == 2 and "unknown key(s) ['epsiodes']" in out.stderr and "'episodes'" in out.stderr
+    bad.write_text("task: PutBackBlock-v1\nepisodes: many\nout: x\n")
+    out = run_cli("collect", "--config", str(bad))
+    assert out.returncode == 2 and "episodes: expected an integer, got str 'many'" in out.stderr
+    out = run_cli("collect", "--config", "configs/collect/putback_block.yaml", "--episodes", "0")
+    assert out.returncode == 2 and "episodes=0 (must be >= 1)" in out.stderr
+    out = run_cli("collect", "--task", "NoSuchTask-v0", "--episodes", "1", "--out", str(tmp_path / "o"))
+    assert out.returncode == 2 and "unknown task id 'NoSuchTask-v0'" in out.stderr and "PutBackBlock-v1" in out.stderr
+    out = run_cli("collect", "--task", "PutBackBlock-v1", "--episodes", "1", "--out", str(tmp_path / "o"),
+                  "--policy", "ppo")
+    assert out.returncode == 2 and "policy='ppo' (must be one of ['expert', 'memory-free', 'random'])" in out.stderr
