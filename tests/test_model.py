@@ -16,6 +16,7 @@ from nativemem_rl.memory import MemoryTokens
 from nativemem_rl.memory_tokenizer import MemoryTokenizer
 from nativemem_rl.policy import Memory, NativeMemPolicy
 from nativemem_rl.vision import VisionEncoder
+from tiny_models import one_thread  # noqa: F401  (module fixture)
 from tiny_models import INSTRUCTIONS, random_batch, tiny_config, tiny_policy
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import pytest
 import torch
 from tensordict import TensorDict
 
@@ -14,13 +15,22 @@ TINY = dict(image_size=32, patch_size=16, vision_width=32, vision_depth=1, visio
             heads=2, head_depth=1, chunk_size=4, state_dim=3, max_words=6, mlp_ratio=2.0)
 
 
+@pytest.fixture(scope="module", autouse=True)
+def one_thread():
+    """Tiny models run fastest single-threaded, the more so on a shared, loaded 2-core machine."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
 def tiny_config(**overrides) -> NativeMemConfig:
     return NativeMemConfig(**{**TINY, **overrides})
 
 
-def tiny_policy(seed: int = 0, **overrides) -> NativeMemPolicy:
+def tiny_policy(seed: int = 0, vocabulary: Vocabulary | None = None, **overrides) -> NativeMemPolicy:
     torch.manual_seed(seed)
-    return NativeMemPolicy(tiny_config(**overrides), Vocabulary.from_instructions(INSTRUCTIONS))
+    return NativeMemPolicy(tiny_config(**overrides), vocabulary or Vocabulary.from_instructions(INSTRUCTIONS))
 
 
 def random_batch(policy: NativeMemPolicy, n: int, frames: int = 1, seed: int = 0) -> TensorDict:

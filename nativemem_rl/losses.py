@@ -1,0 +1,239 @@
+"""The three training stages as TorchRL ``LossModule``s; each is the base policy's native action loss.
+
+=======================  ==================================  =====================================
+loss                     memory input                        trainable (everything else frozen)
+=======================  ==================================  =====================================
+``ActionLoss``           none (single frame)                 VLA: vision encoder, backbone, head
+``Stage1MemoryLoss``     history frames, tokenized inside    E_mem, q_mem (tokenizer), W_mem, b_mem
+``Stage2FinetuneLoss``   cached q̂ (or frozen tokenizer)      backbone, head, W_mem, b_mem
+                                                             (+ VLA vision encoder unless told not)
+=======================  ==================================  =====================================
+
+Freezing is stated twice on purpose: ``trainable_parameters()`` is what the
+optimizer gets, and every other parameter the loss holds has
+``requires_grad=False`` (so no gradient is even computed for it). Frozen
+sub-modules stay in eval mode when the loss is put in train mode.
+
+Every loss reads the current observation through the policy's keys and the
+expert chunk ``("vla_action", "chunk")`` ``[B, H, A]`` with ``"action_is_pad"``
+``[B, H]`` (True past the episode end), the TorchRL VLA schema's names.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.utils import NestedKey
+from torch import nn
+from torchrl.data.vla import ACTION_CHUNK_KEY, ACTION_IS_PAD_KEY
+from torchrl.objectives.common import LossModule
+
+from .memory_tokenizer import MemoryTokenizer
+from .policy import Memory, NativeMemPolicy
+
+
+class _NativeActionLoss(LossModule):
+    @dataclass
+    class _AcceptedKeys:
+        """action_chunk: expert chunk [B, H, A]; action_is_pad: [B, H] bool, True = padding."""
+
+        action_chunk: NestedKey = ACTION_CHUNK_KEY
+        action_is_pad: NestedKey = ACTION_IS_PAD_KEY
+
+    default_keys = _AcceptedKeys
+    out_keys = ["loss_action"]
+
+    def __init__(self, policy: NativeMemPolicy, *, reduction: str = "mean"):
+        if reduction not in ("mean", "sum", "none"):
+            raise ValueError(f"reduction must be 'mean', 'sum' or 'none', got {reduction!r}")
+        super().__init__()
+        self.policy = policy
+        self.reduction = reduction
+
+    # -- which parameters this stage trains ----------------------------------------
+    def _trainable(self) -> list[tuple[str, nn.Parameter]]:
+        raise NotImplementedError
+
+    def _frozen_modules(self) -> list[nn.Module]:
+        raise NotImplementedError
+
+    def _apply_freezing(self) -> None:
+        trainable = {id(p) for _, p in self._trainable()}
+        for param in self.parameters():
+            param.requires_grad_(id(param) in trainable)
+        self.train(self.training)
+
+    def trainable_parameters(self) -> list[nn.Parameter]:
+        """What the optimizer of this stage gets."""
+        return [p for _, p in self._trainable()]
+
+    def named_trainable_parameters(self) -> list[tuple[str, nn.Parameter]]:
+        return self._trainable()
+
+    def train(self, mode: bool = True):
+        super().train(mode)
+        for module in self._frozen_modules():
+            module.eval()
+        return self
+
+    def _forward_value_estimator_keys(self, **kwargs) -> None:
+        pass
+
+    # -- shared pieces -----------------------------------------------------------------
+    @property
+    def in_keys(self):
+        keys = self.tensor_keys
+        p = self.policy.tensor_keys
+        return [*self.policy.view_keys, p.state, p.instruction_tokens, keys.action_chunk, keys.action_is_pad,
+                *self._memory_keys()]
+
+    def _memory_keys(self) -> list[NestedKey]:
+        return []
+
+    def _target(self, td: TensorDictBase, batch: int):
+        cfg = self.policy.config
+        target = td.get(self.tensor_keys.action_chunk).reshape(batch, cfg.chunk_size, cfg.action_dim).float()
+        is_pad = td.get(self.tensor_keys.action_is_pad, None)
+        return target, None if is_pad is None else is_pad.reshape(batch, cfg.chunk_size).bool()
+
+    def _native_objective(self, td: TensorDictBase, memory: Memory | None) -> TensorDict:
+        images, state, words, _ = self.policy.read_observation(td)
+        target, is_pad = self._target(td, images.shape[0])
+        per_sample = self.policy.objective(images, state, words, target, is_pad, memory)
+        loss = {"mean": per_sample.mean, "sum": per_sample.sum, "none": lambda: per_sample}[self.reduction]()
+        return TensorDict({"loss_action": loss}, batch_size=[])
+
+
+class ActionLoss(_NativeActionLoss):
+    """Stage 0: train the single-frame VLA (stand-in for a pretrained pi0.5); memory keys are ignored.
+
+    Args:
+        policy: the ``NativeMemPolicy``; its memory branch (W_mem, b_mem) is not trained here.
+        train_vision: train the VLA's vision encoder too (default True).
+    """
+
+    def __init__(self, policy: NativeMemPolicy, *, train_vision: bool = True, reduction: str = "mean"):
+        super().__init__(policy, reduction=reduction)
+        self.train_vision = train_vision
+        self._apply_freezing()
+
+    def _trainable(self):
+        g = self.policy.parameter_groups()
+        return (g["vision"] if self.train_vision else []) + g["backbone"] + g["head"]
+
+    def _frozen_modules(self):
+        return [] if self.train_vision else [self.policy.vision]
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDict:
+        return self._native_objective(tensordict, memory=None)
+
+
+class Stage1MemoryLoss(_NativeActionLoss):
+    """Stage 1: VLA frozen; learn E_mem, q_mem, W_mem, b_mem through the VLA's own action loss.
+
+    The history arrives as raw frames: the first frame of the episode, a recent
+    window at the memory update rate and the current frame, each tokenized here
+    (one q̂ per frame-view) so gradients reach the tokenizer.
+
+    Keys: ``history_images`` [B, K, V, 3, H, W] uint8, ``history_mask`` [B, K]
+    (False = empty slot, not tokenized), ``history_step`` [B, K] control steps.
+    """
+
+    @dataclass
+    class _AcceptedKeys(_NativeActionLoss._AcceptedKeys):
+        history_images: NestedKey = ("history", "images")
+        history_mask: NestedKey = ("history", "mask")
+        history_step: NestedKey = ("history", "step")
+
+    default_keys = _AcceptedKeys
+
+    def __init__(self, policy: NativeMemPolicy, tokenizer: MemoryTokenizer, *, reduction: str = "mean"):
+        super().__init__(policy, reduction=reduction)
+        self.tokenizer = tokenizer
+        self._apply_freezing()
+
+    def _trainable(self):
+        return list(self.tokenizer.named_parameters(prefix="tokenizer")) + self.policy.parameter_groups()["memory"]
+
+    def _frozen_modules(self):
+        return [self.policy]
+
+    def _memory_keys(self):
+        k = self.tensor_keys
+        return [k.history_images, k.history_mask, k.history_step]
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDict:
+        k = self.tensor_keys
+        memory = tokenize_history(self.tokenizer, tensordict.get(k.history_images), tensordict.get(k.history_mask),
+                                  tensordict.get(k.history_step))
+        return self._native_objective(tensordict, memory)
+
+
+class Stage2FinetuneLoss(_NativeActionLoss):
+    """Stage 2: tokenizer frozen; fine-tune the VLA backbone, action head, W_mem and b_mem with memory.
+
+    Memory comes from cached q̂: ``memory_tokens`` [B, L, V, D], ``memory_mask``
+    [B, L], ``memory_step`` [B, L] (the keys ``MemoryTokens`` writes online). If the
+    tensordict has no cached tokens but history frames, and a tokenizer was
+    given, the frozen tokenizer computes them here (same numbers, slower).
+
+    Args:
+        train_vision: also fine-tune the VLA's vision encoder (default True).
+    """
+
+    @dataclass
+    class _AcceptedKeys(_NativeActionLoss._AcceptedKeys):
+        memory_tokens: NestedKey = ("memory", "tokens")
+        memory_mask: NestedKey = ("memory", "mask")
+        memory_step: NestedKey = ("memory", "step")
+        history_images: NestedKey = ("history", "images")
+        history_mask: NestedKey = ("history", "mask")
+        history_step: NestedKey = ("history", "step")
+
+    default_keys = _AcceptedKeys
+
+    def __init__(self, policy: NativeMemPolicy, tokenizer: MemoryTokenizer | None = None, *,
+                 train_vision: bool = True, reduction: str = "mean"):
+        super().__init__(policy, reduction=reduction)
+        self.tokenizer = tokenizer
+        self.train_vision = train_vision
+        self._apply_freezing()
+
+    def _trainable(self):
+        g = self.policy.parameter_groups()
+        return (g["vision"] if self.train_vision else []) + g["backbone"] + g["head"] + g["memory"]
+
+    def _frozen_modules(self):
+        frozen = [] if self.tokenizer is None else [self.tokenizer]
+        return frozen + ([] if self.train_vision else [self.policy.vision])
+
+    def _memory_keys(self):
+        k = self.tensor_keys
+        return [k.memory_tokens, k.memory_mask, k.memory_step]
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDict:
+        k = self.tensor_keys
+        tokens = tensordict.get(k.memory_tokens, None)
+        if tokens is not None:
+            memory = Memory(tokens.float(), tensordict.get(k.memory_mask).bool(), tensordict.get(k.memory_step))
+        elif self.tokenizer is not None and k.history_images in tensordict.keys(include_nested=True):
+            with torch.no_grad():
+                memory = tokenize_history(self.tokenizer, tensordict.get(k.history_images),
+                                          tensordict.get(k.history_mask), tensordict.get(k.history_step))
+        else:
+            raise KeyError(f"Stage2FinetuneLoss needs cached memory at {k.memory_tokens!r} "
+                           f"(or history frames at {k.history_images!r} and a tokenizer)")
+        return self._native_objective(tensordict, memory)
+
+
+def tokenize_history(tokenizer: MemoryTokenizer, images: torch.Tensor, mask: torch.Tensor,
+                     step: torch.Tensor) -> Memory:
+    """Frames [B, K, V, 3, H, W] -> Memory with q̂ [B, K, V, D]; empty slots are not tokenized (zeros)."""
+    mask = mask.bool()
+    b, k, v = images.shape[:3]
+    q_hat = torch.zeros(b, k, v, tokenizer.token_dim, device=images.device)
+    if mask.any():
+        q_hat = q_hat.index_put((mask,), tokenizer(images[mask]))  # out of place: keeps the graph to E_mem
+    return Memory(q_hat, mask, step)
