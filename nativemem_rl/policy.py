@@ -102,12 +102,12 @@ class NativeMemPolicy(VLAWrapperBase):
     # -- keys ------------------------------------------------------------------------
     @property
     def view_keys(self) -> list[NestedKey]:
-        names = self.config.views if hasattr(self, "config") else ("image",)
-        return [self._tensor_keys.image if v == "image" else self._tensor_keys.wrist_image for v in names]
+        keys = self._tensor_keys
+        return [keys.image if v == "image" else keys.wrist_image for v in self.config.views]
 
     def _update_keys(self) -> None:
         super()._update_keys()
-        if not hasattr(self, "config"):
+        if not hasattr(self, "config"):  # VLAWrapperBase.__init__ calls this before the config is set
             return
         keys = self._tensor_keys
         self.in_keys = [*self.view_keys, keys.state, keys.instruction, keys.memory_tokens, keys.memory_mask,

@@ -5,7 +5,7 @@ import pickle
 
 import pytest
 import torch
-from tensordict import NonTensorStack, TensorDict
+from tensordict import NonTensorStack
 from tensordict.nn import InteractionType, set_interaction_type
 from torchrl.modules.vla import VLAWrapperBase
 
@@ -14,7 +14,7 @@ from nativemem_rl.config import NativeMemConfig
 from nativemem_rl.language import Vocabulary
 from nativemem_rl.memory import MemoryTokens
 from nativemem_rl.memory_tokenizer import MemoryTokenizer
-from nativemem_rl.policy import Memory, NativeMemPolicy
+from nativemem_rl.policy import Memory
 from nativemem_rl.vision import VisionEncoder
 from tiny_models import one_thread  # noqa: F401  (module fixture)
 from tiny_models import INSTRUCTIONS, random_batch, tiny_config, tiny_policy
@@ -224,7 +224,8 @@ def test_checkpoint_shape_and_version_mismatch_name_the_problem(tmp_path):
     meta = json.loads((folder / "config.json").read_text())
     meta["model"]["chunk_size"] = 5
     (folder / "config.json").write_text(json.dumps(meta))
-    with pytest.raises(CheckpointError, match=r"tensor policy\.head\.decoder\.position .*shape \[1, 4, 32\].*\[1, 5, 32\]"):
+    mismatch = r"tensor policy\.head\.decoder\.position .*shape \[1, 4, 32\].*\[1, 5, 32\]"
+    with pytest.raises(CheckpointError, match=mismatch):
         load_checkpoint(folder)
     meta["model"]["chunk_size"], meta["version"] = 4, 99
     (folder / "config.json").write_text(json.dumps(meta))
