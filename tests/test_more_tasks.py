@@ -14,8 +14,13 @@ IMAGE_KEYS = [VIEWS[v][1] for v in ("base", "wrist")]
 
 def render_views(env) -> dict:
     """Render the sim as it stands now: {view: uint8 [H, W, 3]}."""
-    data = env.base._get_obs_sensor_data()
-    return {view: data[uid]["rgb"][0].clone() for view, (uid, _) in VIEWS.items()}
+    scene = env.base.scene
+    scene.update_render(update_sensors=True, update_human_render_cameras=False)
+    out = {}
+    for view, (uid, _) in VIEWS.items():
+        scene.sensors[uid].capture()
+        out[view] = scene.sensors[uid].get_obs(rgb=True, depth=False, position=False, segmentation=False)["rgb"][0]
+    return out
 
 
 def cue_visible(env, cue_actors) -> dict:

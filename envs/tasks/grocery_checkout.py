@@ -123,12 +123,14 @@ class GroceryCheckoutEnv(MemoryTaskEnv):
                 self.all_home = torch.ones(self.num_envs, dtype=torch.bool)
                 self.trip_scanned = torch.zeros(self.num_envs, dtype=torch.bool)
                 self.last_scan_step = torch.zeros(self.num_envs, dtype=torch.long)
+                self.lamp_lit = torch.zeros(self.num_envs, dtype=torch.bool)
             self._init_progress(env_idx)
             self.scanned[env_idx] = False
             self.in_zone[env_idx] = False
             self.all_home[env_idx] = True
             self.trip_scanned[env_idx] = False
             self.last_scan_step[env_idx] = -10 * LAMP_STEPS
+            self.lamp_lit[env_idx] = False
             tray = torch.tensor(TRAY_XY) + (torch.rand(b, 2) * 2 - 1) * TRAY_JITTER
             self.tray_xy[env_idx] = tray
             self._place(self.tray, torch.cat([tray, torch.full((b, 1), TRAY_HALF[2])], -1))
@@ -188,7 +190,9 @@ class GroceryCheckoutEnv(MemoryTaskEnv):
         time_up = step + 1 >= self.episode_steps
         self.failed = self.failed | (time_up & ~(all_home & (self.stage_reached == 3)))
         lit = step + 1 - self.last_scan_step < LAMP_STEPS
-        self._move_actors([(self.lamp_light, self._lamp_xyz(lit))])
+        if bool((lit != self.lamp_lit).any()):
+            self._move_actors([(self.lamp_light, self._lamp_xyz(lit))])
+        self.lamp_lit = lit
 
     def evaluate(self):
         home = self.all_home

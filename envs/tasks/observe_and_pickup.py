@@ -27,7 +27,7 @@ BIN_INNER = (0.045, 0.065)  # inner half sizes
 BIN_WALL = (0.005, 0.01)  # half thickness, half height
 BIN_FLOOR = 0.004  # floor thickness
 STAND_XY = (0.145, 0.0)
-STAND_HALF = (0.035, 0.035, 0.02)
+STAND_HALF = (0.03, 0.03, 0.006)
 DISPLAY_STEPS = 60  # 3 s at the 20 Hz control rate
 
 
