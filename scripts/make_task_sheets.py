@@ -7,7 +7,7 @@
 Key moments: the start, the cue while it is shown and just after it is gone
 (lights, displayed object, scanner lamp), every decision point (the end of the
 wait at the neutral pose, where different histories look the same), every
-stage reached, and the last step. Writes ``<out>/<task>.png`` per task and
+stage reached, and the end of the episode. Writes ``<out>/<task>.png`` per task and
 ``<out>/sheets.json`` (task, seed, moments with step, label and stage).
 """
 
@@ -27,7 +27,7 @@ from tqdm import tqdm  # noqa: E402
 
 from nativemem_rl.collectors.episodes import run_episode  # noqa: E402
 from nativemem_rl.envs import MEMORY_TASKS, VIEWS, make_env, make_expert  # noqa: E402
-from nativemem_rl.envs.tasks.common import RETURN_STEPS  # noqa: E402
+from nativemem_rl.envs.tasks.common import NEUTRAL_TCP, RETURN_STEPS  # noqa: E402
 
 MAX_COLUMNS = 10
 
@@ -52,20 +52,28 @@ def cue_moments(task: str, rollout) -> list[tuple[int, str]]:
 def key_moments(task: str, rollout) -> list[tuple[int, str]]:
     length = rollout.shape[0]
     priv = rollout["privileged"]
-    decisions = torch.nonzero(priv["steps_since_event"][:, 0] == RETURN_STEPS + priv["delay_steps"][:, 0])
+    # The end of a wait at the neutral pose (PutBackBlock does not wait before its first move).
+    at_neutral = (priv["tcp_pos"] - torch.tensor(NEUTRAL_TCP)).norm(dim=-1) < 0.01
+    decisions = torch.nonzero((priv["steps_since_event"][:, 0] == RETURN_STEPS + priv["delay_steps"][:, 0])
+                              & at_neutral)
     moments = [(0, "start")] + cue_moments(task, rollout)
     moments += [(t, f"decision {k + 1}") for k, t in enumerate(decisions.reshape(-1).tolist())]
     stage = rollout["stage"].reshape(-1)
     moments += [(t, f"S{int(stage[t])} reached") for t in (torch.nonzero(stage[1:] != stage[:-1]).reshape(-1) + 1).tolist()]
-    moments.append((length - 1, "last step"))
+    moments.append((length, "end"))  # the observation after the last action
     merged: dict[int, str] = {}
-    for t, label in sorted(m for m in moments if 0 <= m[0] < length):
+    for t, label in sorted(m for m in moments if 0 <= m[0] <= length):
         merged[t] = f"{merged[t]}, {label}" if t in merged else label
     picked = sorted(merged.items())
     while len(picked) > MAX_COLUMNS:  # drop plain stage frames first, then thin evenly
         plain = [i for i, (_, label) in enumerate(picked) if label.startswith("S") and i not in (0, len(picked) - 1)]
         picked.pop(plain[0] if plain else len(picked) // 2)
     return picked
+
+
+def frame(rollout, t: int):
+    """The observation at step t; t == len(rollout) is the one after the last action."""
+    return rollout[t] if t < rollout.shape[0] else rollout[-1]["next"]
 
 
 def sheet(task: str, rollout, moments, path: Path) -> None:
@@ -76,9 +84,11 @@ def sheet(task: str, rollout, moments, path: Path) -> None:
         for r, view in enumerate(views):
             ax = axes[r][c]
             ax.axis("off")
-            ax.imshow(rollout[VIEWS[view][1]][t].permute(1, 2, 0).cpu().numpy())
+            obs = frame(rollout, t)
+            ax.imshow(obs[VIEWS[view][1]].permute(1, 2, 0).cpu().numpy())
             if r == 0:
-                ax.set_title(f"t={t} S{int(rollout['stage'][t])}\n{label}", fontsize=7)
+                outcome = " (success)" if bool(obs["success"]) else " (failed)" if bool(obs["fail"]) else ""
+                ax.set_title(f"t={t} S{int(obs['stage'])}\n{label}{outcome}", fontsize=7)
         axes[0][0].text(-0.08, 0.5, "base", transform=axes[0][0].transAxes, rotation=90, va="center", fontsize=8)
         axes[1][0].text(-0.08, 0.5, "wrist", transform=axes[1][0].transAxes, rotation=90, va="center", fontsize=8)
     fig.suptitle(f"{task}: expert episode, key moments (decision = end of the wait at the neutral pose)", fontsize=8)
@@ -106,7 +116,7 @@ def main(argv=None) -> int:
         last = rollout[-1]["next"]
         results.append({"task": task, "seed": args.seed, "png": str(out / f"{task}.png"),
                         "success": bool(last["success"]), "length": int(rollout.shape[0]),
-                        "moments": [{"step": t, "label": label, "stage": int(rollout["stage"][t])}
+                        "moments": [{"step": t, "label": label, "stage": int(frame(rollout, t)["stage"])}
                                     for t, label in moments]})
         print(f"{task}: {len(moments)} moments, success={results[-1]['success']} -> {out / f'{task}.png'}")
     merged = {r["task"]: r for r in results}
