@@ -15,13 +15,15 @@ from pathlib import Path
 import torch
 from tqdm import tqdm
 from torchrl.collectors import Collector
+from torchrl.envs import TransformedEnv
 
 from nativemem_rl.envs import strip_privileged
 from nativemem_rl.envs.factory import make_scheduled_env
 from nativemem_rl.envs.maniskill_env import episode_seed
+from nativemem_rl.memory import MemoryTokens
 
 from .mcap_episodes import EpisodeFileError, read_metadata, write_episode
-from .policies import SCRIPTED, make_policy
+from .policies import SCRIPTED, is_checkpoint, load_learned, make_policy
 
 EPISODE_FILE = re.compile(r"^episode_(\d{6})\.mcap$")
 CONTROL_FREQ = 20  # ManiSkill's default control frequency for these tasks
@@ -47,10 +49,15 @@ class CollectConfig:
     jpeg_quality: int = 90
     task_kwargs: dict = field(default_factory=dict)
     progress: bool = True
+    # memory queue of a checkpoint policy that has a memory tokenizer
+    memory_capacity: int = 32
+    memory_every: int = 5
 
     def __post_init__(self):
         checks = [("episodes", self.episodes >= 1, ">= 1"), ("workers", self.workers >= 1, ">= 1"),
-                  ("policy", self.policy in SCRIPTED, f"one of {list(SCRIPTED)}"),
+                  ("policy", self.policy in SCRIPTED or is_checkpoint(self.policy),
+                   f"one of {list(SCRIPTED)} or a checkpoint folder"),
+                  ("memory_every", self.memory_every >= 1, ">= 1"), ("memory_capacity", self.memory_capacity >= 2, ">= 2"),
                   ("obs_mode", self.obs_mode in ("rgb", "state"), "'rgb' or 'state'"),
                   ("image_format", self.image_format in ("png", "jpeg"), "'png' or 'jpeg'"),
                   ("jpeg_quality", 1 <= self.jpeg_quality <= 100, "in 1..100"),
@@ -136,6 +143,11 @@ def _collect_pass(cfg: CollectConfig, out: Path, todo: list[int], result: Collec
     env = make_scheduled_env(cfg.task, schedules, seed=cfg.seed, obs_mode=cfg.obs_mode, image_size=cfg.image_size,
                              **cfg.task_kwargs)
     policy = make_policy(cfg.policy, cfg.task, env.action_spec, seed=cfg.seed, expert_labels=cfg.expert_labels)
+    if is_checkpoint(cfg.policy):
+        tokenizer = load_learned(cfg.policy)[1]
+        if tokenizer is not None:  # the memory queue the policy reads, updated at its own rate
+            env = TransformedEnv(env, MemoryTokens(tokenizer, capacity=cfg.memory_capacity,
+                                                   update_every=cfg.memory_every))
     collector = Collector(env, policy, frames_per_batch=64 * workers, total_frames=-1, trajs_per_batch=1,
                           traj_format="cat", auto_register_policy_transforms=False)
     wanted, unscheduled = set(todo), 0
@@ -148,7 +160,7 @@ def _collect_pass(cfg: CollectConfig, out: Path, todo: list[int], result: Collec
                 if unscheduled > 2 * workers + len(todo):
                     break
                 continue
-            episode = strip_privileged(trajectory.exclude("collector", "episode_index"))
+            episode = strip_privileged(trajectory.exclude("collector", "episode_index", "memory", "vla_action"))
             success = bool(episode["next", "success"][-1])
             write_episode(episode_path(out, index), episode, {
                 "task": cfg.task, "episode_index": index, "seed": episode_seed(index, cfg.seed),

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torchrl.collectors import RandomPolicy
@@ -31,17 +33,51 @@ class ExpertLabeller(TensorDictModuleBase):
         return tensordict
 
 
+class FirstActionOfChunk(TensorDictModuleBase):
+    """A chunk-predicting VLA queried every step, executing the first action (receding horizon).
+
+    Chunked execution at a lower query rate is the evaluator's business; for
+    collection and DAgger every visited state gets a fresh prediction.
+    """
+
+    def __init__(self, policy):
+        super().__init__()
+        self.policy = policy
+        self.in_keys = list(policy.in_keys)
+        self.out_keys = ["action", *policy.out_keys]
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        tensordict = self.policy(tensordict)
+        tensordict.set("action", tensordict.get(("vla_action", "chunk"))[..., 0, :].clamp(-1.0, 1.0))
+        return tensordict
+
+
+def is_checkpoint(name: str) -> bool:
+    return Path(name).is_dir() and (Path(name) / "config.json").is_file()
+
+
+def load_learned(path: str):
+    """(policy executing first chunk actions, its memory tokenizer or None, checkpoint meta)."""
+    from nativemem_rl.checkpoint import load_checkpoint
+
+    policy, tokenizer, meta = load_checkpoint(path)
+    policy.eval()
+    return FirstActionOfChunk(policy), tokenizer, meta
+
+
 def make_policy(name: str, task: str, action_spec, *, seed: int = 0, expert_labels: bool = False):
-    """``expert`` | ``memory-free`` | ``random`` (a checkpoint loader arrives with the model)."""
+    """``expert`` | ``memory-free`` | ``random`` | a checkpoint folder (see ``load_learned``)."""
     if name == "expert":
         policy = make_expert(task, seed=seed)
     elif name == "memory-free":
         policy = make_expert(task, memory_free=True, seed=seed)
     elif name == "random":
         policy = RandomPolicy(action_spec)
+    elif is_checkpoint(name):
+        policy = load_learned(name)[0]
     else:
-        raise ValueError(f"unknown policy {name!r}; choose one of {list(SCRIPTED)} "
-                         "(learned-policy checkpoints need nativemem_rl's model, not part of this release)")
+        raise ValueError(f"unknown policy {name!r}; choose one of {list(SCRIPTED)} or a checkpoint folder "
+                         "(one holding config.json and weights.safetensors)")
     if expert_labels:
         policy = ExpertLabeller(policy, make_expert(task, seed=seed))
     return policy

@@ -106,7 +106,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--episodes", type=int)
     p.add_argument("--out", help="folder for episode_NNNNNN.mcap files")
     p.add_argument("--workers", type=int, help="env processes (ParallelEnv workers); default 1")
-    p.add_argument("--policy", help="expert (default) | memory-free | random")
+    p.add_argument("--policy", help="expert (default) | memory-free | random | a checkpoint folder")
     p.add_argument("--expert-labels", action="store_true", default=None,
                    help="also store the expert's action at every state")
     p.add_argument("--resume", action="store_true", default=None, help="complete an interrupted collection in --out")

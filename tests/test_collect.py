@@ -131,3 +131,23 @@ def test_expert_labels_at_the_states_a_random_policy_visits(tmp_path):
         state["action"] = actions[t][None]
         state = env.step(state)["next"]
     env.close()
+
+
+def test_checkpoint_policy_with_memory_collects_with_expert_labels(tmp_path):
+    from nativemem_rl.checkpoint import save_checkpoint
+    from nativemem_rl.config import NativeMemConfig
+    from nativemem_rl.language import Vocabulary
+    from nativemem_rl.memory_tokenizer import MemoryTokenizer
+    from nativemem_rl.policy import NativeMemPolicy
+
+    cfg = NativeMemConfig(image_size=64, patch_size=16, vision_width=32, vision_depth=1, vision_heads=2, width=32,
+                          depth=1, heads=2, head_depth=1, chunk_size=4, flow_steps=2)
+    policy = NativeMemPolicy(cfg, Vocabulary.from_instructions(["move the block to the centre pad"]))
+    save_checkpoint(tmp_path / "ckpt", policy, MemoryTokenizer.from_policy(policy))
+    out = tmp_path / "rollouts"
+    result = collect(CollectConfig(task=TASK, episodes=1, out=str(out), policy=str(tmp_path / "ckpt"),
+                                   expert_labels=True, memory_capacity=4, memory_every=5, progress=False))
+    td, meta = read_episode(out / "episode_000000.mcap")
+    assert result.written == [0] and meta["policy"] == str(tmp_path / "ckpt")
+    assert ("expert", "action") in td.keys(include_nested=True)
+    assert td["action"].abs().max() <= 1.0 and not torch.allclose(td["action"], td["expert", "action"])

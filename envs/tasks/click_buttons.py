@@ -70,6 +70,7 @@ class ClickButtonsEnv(MemoryTaskEnv):
                 self.instructions[i] = f"press the {names[0]}, then the {names[1]}, then the {names[2]} button"
 
     def _after_control_step(self):
+        self._sync_from_sim()
         started = self._press_events(self.button_xy)  # [B, 3]
         any_press = started.any(-1) & ~self.failed & (self.stage_reached < 3)
         expected = self.order.gather(1, self.stage_reached.clamp(max=2)[:, None])[:, 0]

@@ -102,6 +102,7 @@ class PutBackBlockEnv(MemoryTaskEnv):
                                         "then put the block back on the pad it came from")
 
     def _after_control_step(self):
+        self._sync_from_sim()
         grasped = self.agent.is_grasping(self.block)
         block = self.block.pose.p
         on_centre = resting_on(block, self.centre_xy[:, None], grasped)[:, 0]
