@@ -71,14 +71,14 @@ fi
 
 if ! "$PY" -c 'import torch' 2>/dev/null; then
   say "installing torch==2.13.0 (CPU wheel)"
-  "$PY" -m pip install -q torch==2.13.0
+  "$PY" -m pip install -q torch==2.13.0 2>&1 | { grep -v "^WARNING: Location" || true; }
 fi
 
 stamp=.venv/.nativemem-installed
 want=$(cat pyproject.toml | sha256sum | cut -d' ' -f1)
 if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
   say "installing nativemem_rl (editable) and its dependencies"
-  "$PY" -m pip install -q -e '.[dev]'
+  "$PY" -m pip install -q -e '.[dev]' 2>&1 | { grep -v "^WARNING: Location" || true; }
   echo "$want" > "$stamp"
 else
   say "nativemem_rl already installed: ok"
