@@ -1,0 +1,188 @@
+"""Training configuration: one dataclass per concern, YAML maps onto them 1:1.
+
+``configs/train/stage{0,1,2}.yaml`` has the sections ``model`` (``NativeMemConfig``),
+``data`` (``DataConfig``), ``optim`` (``OptimConfig``), ``stage`` (``StageConfig``) and
+``run`` (``RunConfig``). ``load_train_config(path, ["optim.lr=1e-4", ...])``
+applies ``key=value`` overrides (dotted keys, values parsed as YAML scalars);
+an unknown key or a value of the wrong type is an error naming the dotted key.
+For stages 1 and 2 the model comes from the ``stage.init`` checkpoint; a
+``model`` section that disagrees with it is an error (see ``training``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import yaml
+
+from .config import NativeMemConfig, from_dict
+
+STAGES = (0, 1, 2)
+
+
+@dataclass
+class DataConfig:
+    cache: str = ""                       # dataset cache folder (`nativemem dataset build` output)
+    exclude_tasks: tuple[str, ...] = ()   # tasks never sampled (stage 1 holds out GroceryCheckout)
+    batch_size: int = 32
+    memory_every: int = 4                 # memory update rate, control steps between memory frames
+    window: int = 4                       # stage 1: recent frames besides the first and the current one
+    capacity: int = 16                    # stage 2: memory slots (first frame + most recent frames)
+
+
+@dataclass
+class OptimConfig:
+    steps: int = 1000                     # optimizer steps of the stage
+    lr: float = 3e-4                      # peak learning rate (AdamW)
+    weight_decay: float = 0.01
+    warmup_steps: int = 50                # linear warm-up from 0 to lr ...
+    min_lr_ratio: float = 0.1             # ... then cosine decay to lr * min_lr_ratio at `steps`
+    clip_norm: float = 1.0                # global gradient-norm clip (<= 0: no clipping)
+
+
+@dataclass
+class StageConfig:
+    stage: int = 0                        # 0: single-frame VLA; 1: memory tokenizer; 2: fine-tune with memory
+    init: str = ""                        # checkpoint to start from (stage 1: stage 0's, stage 2: stage 1's)
+    train_vision: bool = True             # stages 0 and 2: also train the VLA's vision encoder
+    token_cache: str = ""                 # stage 2: q̂ cache file; "" = the one of init's tokenizer in data.cache
+
+
+@dataclass
+class RunConfig:
+    out: str = "runs/train"               # run folder: checkpoints/, logs/, result.json
+    seed: int = 0
+    threads: int = 1                      # torch CPU threads (1 is fastest for tiny models on a loaded machine)
+    checkpoint_every: int = 100           # optimizer steps between checkpoints (the last step always saves)
+    keep_checkpoints: int = 3             # most recent checkpoints kept
+    log_every: int = 10                   # optimizer steps between logged scalars
+    eval_every: int = 0                   # optimizer steps between calls of the evaluation hook (0: never)
+    resume: bool = True                   # continue from the newest checkpoint in out/checkpoints
+    progress: bool = True                 # tqdm progress bar with loss and steps/s
+    tensorboard: bool = True              # also log to TensorBoard when it is installed
+
+
+@dataclass
+class TrainConfig:
+    model: NativeMemConfig = field(default_factory=NativeMemConfig)
+    data: DataConfig = field(default_factory=DataConfig)
+    optim: OptimConfig = field(default_factory=OptimConfig)
+    stage: StageConfig = field(default_factory=StageConfig)
+    run: RunConfig = field(default_factory=RunConfig)
+
+    def __post_init__(self):
+        problems = []
+        if self.stage.stage not in STAGES:
+            problems.append(f"stage.stage must be one of {STAGES}, got {self.stage.stage}")
+        if self.stage.stage in (1, 2) and not self.stage.init:
+            problems.append(f"stage.init: stage {self.stage.stage} starts from a checkpoint of stage "
+                            f"{self.stage.stage - 1}")
+        for key, value in [("data.batch_size", self.data.batch_size), ("data.memory_every", self.data.memory_every),
+                           ("data.capacity", self.data.capacity), ("optim.steps", self.optim.steps),
+                           ("run.checkpoint_every", self.run.checkpoint_every), ("run.log_every", self.run.log_every),
+                           ("run.threads", self.run.threads), ("run.keep_checkpoints", self.run.keep_checkpoints)]:
+            if value < 1:
+                problems.append(f"{key} must be >= 1, got {value}")
+        if self.data.window < 0 or self.optim.warmup_steps < 0 or self.run.eval_every < 0:
+            problems.append("data.window, optim.warmup_steps and run.eval_every must be >= 0")
+        if self.data.capacity < 2 and self.stage.stage == 2:
+            problems.append(f"data.capacity must be >= 2 for stage 2, got {self.data.capacity}")
+        if not 0.0 <= self.optim.min_lr_ratio <= 1.0:
+            problems.append(f"optim.min_lr_ratio must be in [0, 1], got {self.optim.min_lr_ratio}")
+        if self.optim.lr <= 0:
+            problems.append(f"optim.lr must be > 0, got {self.optim.lr}")
+        if problems:
+            raise ValueError("train config: " + "; ".join(problems))
+
+    def to_dict(self) -> dict:
+        out = {"model": self.model.to_dict()}
+        for name in ("data", "optim", "stage", "run"):
+            section = dataclasses.asdict(getattr(self, name))
+            out[name] = {k: list(v) if isinstance(v, tuple) else v for k, v in section.items()}
+        return out
+
+    @classmethod
+    def from_dict(cls, values: dict) -> "TrainConfig":
+        if not isinstance(values, dict):
+            raise TypeError(f"train config: expected a mapping of sections, got {type(values).__name__}")
+        sections = {f.name: f for f in dataclasses.fields(cls)}
+        unknown = sorted(set(values) - set(sections))
+        if unknown:
+            raise KeyError(f"unknown section(s) {unknown}; known sections are {sorted(sections)}")
+        hints = typing.get_type_hints(cls)
+        built = {}
+        for name, section in values.items():
+            section = section if section is not None else {}
+            if isinstance(section, dict):
+                known = {f.name for f in dataclasses.fields(hints[name])}
+                bad = sorted(set(section) - known)
+                if bad:
+                    raise KeyError(f"unknown key(s) {[f'{name}.{k}' for k in bad]}; "
+                                   f"known keys of {name} are {sorted(known)}")
+            try:
+                built[name] = from_dict(hints[name], section)
+            except TypeError as err:  # from_dict names the field: "lr: expected a number ..."
+                raise TypeError(f"{name}.{err}") from err
+            except ValueError as err:
+                raise ValueError(f"{name}: {err}") from err
+        return cls(**built)
+
+
+def parse_override(text: str) -> tuple[list[str], object]:
+    """``"optim.lr=1e-4"`` -> (["optim", "lr"], 0.0001); the value is read as a YAML scalar."""
+    key, sep, raw = text.partition("=")
+    if not sep or not key.strip():
+        raise ValueError(f"override {text!r}: expected section.key=value, e.g. optim.lr=1e-4")
+    parts = key.strip().split(".")
+    if len(parts) != 2 or not all(parts):
+        raise KeyError(f"override {text!r}: key must be section.field (e.g. optim.lr), got {key!r}")
+    value = yaml.safe_load(raw) if raw.strip() else ""
+    if isinstance(value, str) and _looks_numeric(value):  # YAML 1.1 reads "1e-4" as a string
+        value = float(value)
+    return parts, value
+
+
+def _looks_numeric(text: str) -> bool:
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True
+
+
+def apply_overrides(values: dict, overrides: list[str]) -> dict:
+    values = {k: dict(v or {}) for k, v in values.items()}
+    for text in overrides:
+        (section, name), value = parse_override(text)
+        values.setdefault(section, {})[name] = value
+    return values
+
+
+def read_yaml(path: str | Path) -> dict:
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"config file {path} does not exist")
+    values = yaml.safe_load(path.read_text()) or {}
+    if not isinstance(values, dict):
+        raise ValueError(f"{path}: expected a mapping of sections (model, data, optim, stage, run)")
+    return values
+
+
+def load_train_config(path: str | Path | None = None, overrides: list[str] = (),
+                      base: dict | None = None) -> tuple[TrainConfig, dict]:
+    """-> (config, the raw section dict it came from, overrides applied). Errors name the file and key."""
+    values = read_yaml(path) if path else dict(base or {})
+    values = apply_overrides(values, list(overrides))
+    try:
+        return TrainConfig.from_dict(values), values
+    except (KeyError, TypeError, ValueError) as err:
+        where = f"{path}: " if path else ""
+        message = err.args[0] if isinstance(err, KeyError) and err.args else str(err)
+        raise type(err)(f"{where}{message}") from err
+
+
+__all__ = ["DataConfig", "OptimConfig", "StageConfig", "RunConfig", "TrainConfig", "load_train_config",
+           "parse_override", "apply_overrides"]

@@ -1,0 +1,474 @@
+"""Stage 0/1/2 training on ``torchrl.trainers.Trainer``.
+
+Trainer is collector-centric: it iterates a collector, and for every collected
+batch runs ``optim_steps_per_batch`` optimisation steps whose sub-batches come
+from ``process_optim_batch`` hooks (``ReplayBufferTrainer.sample`` in TorchRL's
+own recipes). Behaviour cloning here is offline, so the "collector" is
+``OfflineSteps``: one empty batch per optimizer step, counted as one frame. A
+replay-buffer-style hook then samples dataset rows and turns them into the
+stage's loss input, exactly where TorchRL's offline recipes sample their
+buffer. Frames therefore equal optimizer steps, which is what the progress
+bar, ``log_interval`` and the checkpoint interval count.
+
+Hooks registered (``Trainer.register_op``):
+
+- ``process_optim_batch``: ``StepSampler`` rows -> ``batches.loss_batch``
+- ``post_optim``: the learning-rate schedule (linear warm-up, cosine decay)
+- ``post_optim_complete_log``: loss, grad norm, lr, steps/s -> CSV (and
+  TensorBoard if installed) and the progress bar
+- ``post_steps``: checkpoint every ``run.checkpoint_every`` steps, and the
+  periodic evaluation callable (``evaluate(policy, tokenizer, step) -> dict``)
+
+Gradient clipping is Trainer's own (``DefaultOptimizationStepper``,
+``clip_norm``). A checkpoint is ``checkpoint.save_checkpoint`` (safetensors +
+JSON, with the resolved ``TrainConfig`` in ``extra``) plus ``trainer_state.pt``:
+optimizer, schedule, RNG states and log bookkeeping, all plain tensors and
+dicts, read back with ``torch.load(weights_only=True)``, so a resumed run
+continues with bit-identical losses.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import shutil
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.trainers import Trainer
+from torchrl.trainers.trainers import DefaultOptimizationStepper
+
+from .batches import loss_batch
+from .checkpoint import CheckpointError, load_checkpoint, read_meta, save_checkpoint, weights_hash
+from .config import NativeMemConfig
+from .language import Vocabulary
+from .losses import ActionLoss, Stage1MemoryLoss, Stage2FinetuneLoss
+from .memory_tokenizer import MemoryTokenizer
+from .policy import NativeMemPolicy
+from .token_cache import cache_path, read_token_cache
+from .train_config import TrainConfig
+
+STATE_FILE = "trainer_state.pt"
+STATE_VERSION = 1
+MODEL_DIR = "model"  # the finished stage: out/model (a plain model checkpoint)
+
+Evaluate = Callable[[NativeMemPolicy, "MemoryTokenizer | None", int], dict]
+
+
+# -- data ------------------------------------------------------------------------------------------------
+class OfflineSteps:
+    """The Trainer's "collector" for offline training: one empty batch per remaining optimizer step."""
+
+    init_random_frames = 0
+
+    def __init__(self, start: int, total: int):
+        self.start, self.total = start, total
+
+    def __iter__(self):
+        for _ in range(self.start, self.total):
+            yield TensorDict({}, batch_size=[1])
+
+    def set_seed(self, seed, static_seed=False):
+        return seed
+
+    def shutdown(self):
+        pass
+
+
+def _task_matches(task: str, names) -> bool:
+    return any(task == n or task.split("-v")[0] == n.split("-v")[0] for n in names)
+
+
+class StepSampler:
+    """Uniform single-step samples of an ``EpisodeDataset``, as ``step_buffer`` gives them (rows with
+    ``"index"`` and ``("history", "index" | "mask")``), restricted to the episodes of allowed tasks and
+    drawn from a generator whose state goes into the checkpoint."""
+
+    def __init__(self, dataset, *, batch_size: int, every: int, capacity: int, exclude_tasks=(), seed: int = 0):
+        from .collectors.dataset import history_indices
+
+        self.dataset, self.batch_size, self.every, self.capacity = dataset, batch_size, every, capacity
+        self._history = history_indices
+        keep = [i for i, f in enumerate(dataset.manifest["files"]) if not _task_matches(f["task"], exclude_tasks)]
+        if not keep:
+            raise ValueError(f"data.exclude_tasks {list(exclude_tasks)} leaves no episode in {dataset.path}")
+        self.rows = torch.cat([torch.arange(int(dataset.starts[i]), int(dataset.starts[i] + dataset.lengths[i]))
+                               for i in keep])
+        self.generator = torch.Generator().manual_seed(seed)
+
+    def sample(self) -> TensorDictBase:
+        pick = torch.randint(len(self.rows), (self.batch_size,), generator=self.generator)
+        index = self.rows[pick]
+        rows = self.dataset.data[index]
+        rows.set("index", index)
+        h_index, h_mask = self._history(rows, self.dataset.starts, every=self.every, capacity=self.capacity)
+        rows.set(("history", "index"), h_index)
+        rows.set(("history", "mask"), h_mask)
+        return rows
+
+
+def check_data_fits_model(dataset, model: NativeMemConfig) -> None:
+    data = dataset.data
+    for view in model.views:
+        key = ("observation", view)
+        if key not in data.keys(include_nested=True):
+            raise ValueError(f"model.views: dataset {dataset.path} has no {view!r} images")
+        side = data.get(key).shape[-1]
+        if side != model.image_size:
+            raise ValueError(f"model.image_size is {model.image_size} but {dataset.path} has {side}x{side} images")
+    state = data.get(("observation", "state")).shape[-1]
+    if state != model.state_dim:
+        raise ValueError(f"model.state_dim is {model.state_dim} but {dataset.path} has state size {state}")
+    action = data.get("action").shape[-1]
+    if action != model.action_dim:
+        raise ValueError(f"model.action_dim is {model.action_dim} but {dataset.path} has action size {action}")
+
+
+# -- learning rate ---------------------------------------------------------------------------------------
+def lr_factor(step: int, *, warmup: int, total: int, min_ratio: float) -> float:
+    """Linear warm-up to 1 over ``warmup`` steps, then cosine decay to ``min_ratio`` at ``total``."""
+    if warmup and step < warmup:
+        return (step + 1) / warmup
+    progress = min(1.0, (step - warmup) / max(1, total - warmup))
+    return min_ratio + (1 - min_ratio) * 0.5 * (1 + math.cos(math.pi * progress))
+
+
+# -- logging ---------------------------------------------------------------------------------------------
+class Loggers:
+    """TorchRL's CSVLogger, plus its TensorboardLogger when tensorboard is installed; Trainer calls
+    ``log_scalar`` on whatever logger it holds."""
+
+    def __init__(self, log_dir: Path, exp_name: str, tensorboard: bool):
+        from torchrl.record.loggers.csv import CSVLogger
+
+        self.loggers = [CSVLogger(exp_name=exp_name, log_dir=str(log_dir))]
+        self.csv_dir = log_dir / exp_name / "scalars"
+        if tensorboard:
+            try:
+                import tensorboard  # noqa: F401
+                from torchrl.record.loggers.tensorboard import TensorboardLogger
+
+                self.loggers.append(TensorboardLogger(exp_name=exp_name, log_dir=str(log_dir / "tensorboard")))
+            except ImportError:
+                pass
+
+    def log_scalar(self, name, value, step=None):
+        for logger in self.loggers:
+            logger.log_scalar(name, float(value), step=step)
+
+    def truncate_after(self, step: int) -> None:
+        """On resume: drop CSV rows logged after the checkpoint (they will be logged again)."""
+        for path in self.csv_dir.glob("*.csv"):
+            rows = [r for r in path.read_text().splitlines() if r and int(float(r.split(",")[0])) <= step]
+            path.write_text("".join(r + "\n" for r in rows))
+
+
+class TrainLog:
+    """``post_optim_complete_log`` hook: per-step losses kept here; every ``log_every`` steps the loss,
+    grad norm, lr and steps/s go to the loggers and the progress bar."""
+
+    def __init__(self, trainer: Trainer, optimizer, log_every: int):
+        self.trainer, self.optimizer, self.log_every = trainer, optimizer, log_every
+        self.losses: list[tuple[int, float]] = []
+        self._mark = (None, time.perf_counter())
+
+    def __call__(self, optim_steps: int, average_losses: TensorDictBase | None):
+        step = self.trainer.collected_frames
+        loss = float(average_losses["loss_action"])
+        self.losses.append((step, loss))
+        last_step, last_time = self._mark
+        now = time.perf_counter()
+        out = {"loss_action": loss, "grad_norm": float(average_losses.get("grad_norm", torch.tensor(0.0))),
+               "lr": self.optimizer.param_groups[0]["lr"], "log_pbar": True}
+        if last_step is None:
+            self._mark = (step, now)
+        elif step - last_step >= self.log_every:
+            self.steps_per_s = (step - last_step) / (now - last_time)
+            self._mark = (step, now)
+        if hasattr(self, "steps_per_s"):
+            out["steps_per_s"] = self.steps_per_s
+        return out
+
+
+# -- the stages ------------------------------------------------------------------------------------------
+@dataclass
+class StageModel:
+    loss: torch.nn.Module
+    policy: NativeMemPolicy
+    tokenizer: MemoryTokenizer | None
+    memory: str                     # loss_batch memory mode: none | frames | cached
+    capacity: int                   # history slots sampled per row
+    token_cache: torch.Tensor | None = None
+    info: dict = field(default_factory=dict)
+
+
+def _model_matches(given: dict, model: NativeMemConfig, source: str) -> None:
+    saved = model.to_dict()
+    for key, value in (given or {}).items():
+        value = list(value) if isinstance(value, tuple) else value
+        if key in saved and saved[key] != value:
+            raise ValueError(f"model.{key}={value!r} but the checkpoint {source} has {saved[key]!r} "
+                             "(stages 1 and 2 keep the model of their init checkpoint)")
+
+
+def build_stage(cfg: TrainConfig, dataset, *, resume_from: Path | None = None,
+                given_model: dict | None = None) -> StageModel:
+    stage = cfg.stage.stage
+    if resume_from is not None:
+        policy, tokenizer, _ = load_checkpoint(resume_from)
+    elif stage == 0:
+        policy = NativeMemPolicy(cfg.model, Vocabulary.from_instructions(dataset.instructions))
+        tokenizer = None
+    else:
+        policy, tokenizer, _ = load_checkpoint(cfg.stage.init)
+        _model_matches(given_model, policy.config, cfg.stage.init)
+        if stage == 1:
+            # the VLA of stage 0 is frozen; E_mem starts as its encoder, W_mem as its own projection
+            tokenizer = MemoryTokenizer.from_policy(policy)
+            policy.init_memory_projection()
+        elif tokenizer is None:
+            raise CheckpointError(f"stage.init {cfg.stage.init} holds no memory tokenizer; stage 2 starts from "
+                                  "a stage 1 checkpoint")
+    cfg.model = policy.config
+    if stage == 0:
+        return StageModel(ActionLoss(policy, train_vision=cfg.stage.train_vision), policy, None, "none", 1)
+    if stage == 1:
+        return StageModel(Stage1MemoryLoss(policy, tokenizer), policy, tokenizer, "frames", cfg.data.window + 1)
+    digest = weights_hash(tokenizer)
+    path = Path(cfg.stage.token_cache) if cfg.stage.token_cache else cache_path(cfg.data.cache, digest)
+    tokens, info = read_token_cache(path, cfg.data.cache, expect_hash=digest)
+    if tokens.shape[0] != len(dataset) or tokens.shape[1] != len(policy.config.views):
+        raise ValueError(f"token cache {path} has shape {list(tokens.shape)}, the dataset has {len(dataset)} rows "
+                         f"and the model {len(policy.config.views)} views")
+    loss = Stage2FinetuneLoss(policy, tokenizer, train_vision=cfg.stage.train_vision)
+    return StageModel(loss, policy, tokenizer, "cached", cfg.data.capacity, tokens, {"token_cache": str(path), **info})
+
+
+# -- checkpoints -----------------------------------------------------------------------------------------
+def checkpoint_dir(out: Path, step: int) -> Path:
+    return out / "checkpoints" / f"step_{step:07d}"
+
+
+def latest_checkpoint(out: str | Path) -> Path | None:
+    folders = sorted((Path(out) / "checkpoints").glob("step_*"))
+    for folder in reversed(folders):
+        if (folder / STATE_FILE).is_file() and (folder / "config.json").is_file():
+            return folder
+    return None
+
+
+def completed_model(out: str | Path) -> Path | None:
+    """out/model if it is a readable checkpoint of a finished run (the pipeline's "output is valid")."""
+    folder = Path(out) / MODEL_DIR
+    try:
+        meta = read_meta(folder)
+    except CheckpointError:
+        return None
+    extra = meta.get("extra", {})
+    return folder if extra.get("complete") and (folder / "model.safetensors").is_file() else None
+
+
+def _comparable(config: dict) -> dict:
+    out = {k: v for k, v in config.items() if k != "run"}
+    out["optim"] = {k: v for k, v in out["optim"].items() if k != "steps"}
+    return out
+
+
+def _first_difference(a: dict, b: dict, prefix="") -> str | None:
+    for key in sorted(set(a) | set(b)):
+        x, y = a.get(key), b.get(key)
+        if isinstance(x, dict) and isinstance(y, dict):
+            found = _first_difference(x, y, f"{prefix}{key}.")
+            if found:
+                return found
+        elif x != y:
+            return f"{prefix}{key} ({y!r} in the checkpoint, {x!r} now)"
+    return None
+
+
+class Checkpointer:
+    """``post_steps`` hook: every ``checkpoint_every`` steps and at the last one, write a checkpoint."""
+
+    def __init__(self, trainer: Trainer, cfg: TrainConfig, stage: StageModel, optimizer, scheduler,
+                 sampler: StepSampler, log: TrainLog):
+        self.trainer, self.cfg, self.stage = trainer, cfg, stage
+        self.optimizer, self.scheduler, self.sampler, self.log = optimizer, scheduler, sampler, log
+        self.out = Path(cfg.run.out)
+        self.saved: list[str] = []
+
+    def __call__(self):
+        step = self.trainer.collected_frames
+        if step % self.cfg.run.checkpoint_every == 0 or step == self.cfg.optim.steps:
+            self.save(step)
+
+    def extra(self, step: int) -> dict:
+        recent = [loss for _, loss in self.log.losses[-self.cfg.run.log_every:]]
+        return {"train_config": self.cfg.to_dict(), "stage": self.cfg.stage.stage, "step": step,
+                "total_steps": self.cfg.optim.steps, "complete": step >= self.cfg.optim.steps,
+                "loss_recent": sum(recent) / len(recent) if recent else None,
+                "tokenizer_hash": weights_hash(self.stage.tokenizer) if self.stage.tokenizer is not None else None,
+                **({"token_cache": self.stage.info.get("token_cache")} if self.stage.memory == "cached" else {})}
+
+    def save(self, step: int) -> Path:
+        folder = checkpoint_dir(self.out, step)
+        save_checkpoint(folder, self.stage.policy, self.stage.tokenizer, extra=self.extra(step))
+        state = {"version": STATE_VERSION, "step": step, "optimizer": self.optimizer.state_dict(),
+                 "scheduler": self.scheduler.state_dict(), "torch_rng": torch.get_rng_state(),
+                 "sampler_rng": self.sampler.generator.get_state(), "last_log": dict(self.trainer._last_log),
+                 "losses": torch.tensor(self.log.losses, dtype=torch.float64).reshape(-1, 2)}
+        tmp = folder / f".{STATE_FILE}.tmp"
+        torch.save(state, tmp)
+        tmp.replace(folder / STATE_FILE)
+        self.saved.append(str(folder))
+        for old in sorted((self.out / "checkpoints").glob("step_*"))[:-self.cfg.run.keep_checkpoints]:
+            shutil.rmtree(old, ignore_errors=True)
+        if step >= self.cfg.optim.steps:
+            final = self.out / MODEL_DIR
+            shutil.rmtree(final, ignore_errors=True)
+            save_checkpoint(final, self.stage.policy, self.stage.tokenizer, extra=self.extra(step))
+        return folder
+
+
+def load_trainer_state(folder: Path) -> dict:
+    state = torch.load(folder / STATE_FILE, weights_only=True)  # plain tensors and dicts only
+    if state.get("version") != STATE_VERSION:
+        raise CheckpointError(f"{folder / STATE_FILE}: trainer state version {state.get('version')!r}, "
+                              f"this code reads {STATE_VERSION}")
+    return state
+
+
+class PeriodicEvaluation:
+    """``post_steps`` hook: call ``evaluate(policy, tokenizer, step)`` every ``eval_every`` steps; its
+    scalars are logged as ``eval/<name>``. The evaluation issue plugs its evaluator in here."""
+
+    def __init__(self, trainer: Trainer, stage: StageModel, evaluate: Evaluate, every: int):
+        self.trainer, self.stage, self.evaluate, self.every = trainer, stage, evaluate, every
+        self.results: list[dict] = []
+
+    def __call__(self):
+        step = self.trainer.collected_frames
+        if step % self.every:
+            return
+        loss = self.stage.loss
+        loss.eval()
+        try:
+            result = self.evaluate(self.stage.policy, self.stage.tokenizer, step) or {}
+        finally:
+            loss.train()
+        self.results.append({"step": step, **result})
+        if self.trainer.logger is not None:
+            for name, value in result.items():
+                if isinstance(value, (int, float)):
+                    self.trainer.logger.log_scalar(f"eval/{name}", value, step=step)
+
+
+# -- the entry point -------------------------------------------------------------------------------------
+def train(cfg: TrainConfig, *, evaluate: Evaluate | None = None, given_model: dict | None = None,
+          stop_after: int | None = None) -> dict:
+    """Run (or resume) one stage; returns the result dict also written to ``run.out/result.json``.
+
+    ``stop_after`` ends the run early after that many total steps, as a kill would (used by tests)."""
+    from .collectors.dataset import EpisodeDataset
+
+    out = Path(cfg.run.out)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(cfg.run.threads)
+    try:
+        dataset = EpisodeDataset(cfg.data.cache)
+        resume_from = latest_checkpoint(out) if cfg.run.resume else None
+        state = None
+        if resume_from is not None:
+            saved = read_meta(resume_from)["extra"].get("train_config", {})
+            now = cfg.to_dict()
+            if cfg.stage.stage:  # stages 1 and 2 take the model from their init checkpoint
+                now["model"] = saved.get("model", {})
+            diff = _first_difference(_comparable(now), _comparable(saved)) if saved else "train_config (missing)"
+            if diff:
+                raise ValueError(f"cannot resume {resume_from}: its config differs at {diff}; "
+                                 "use another run.out or run.resume=false")
+            state = load_trainer_state(resume_from)
+        torch.manual_seed(cfg.run.seed)
+        stage = build_stage(cfg, dataset, resume_from=resume_from, given_model=given_model)
+        check_data_fits_model(dataset, stage.policy.config)
+        start = state["step"] if state else 0
+        if start >= cfg.optim.steps and completed_model(out):
+            return json.loads((out / "result.json").read_text()) if (out / "result.json").is_file() else {
+                "out": str(out), "model": str(out / MODEL_DIR), "steps": start, "skipped": True}
+
+        loss = stage.loss.train()
+        optimizer = torch.optim.AdamW(loss.trainable_parameters(), lr=cfg.optim.lr,
+                                      weight_decay=cfg.optim.weight_decay)
+        o = cfg.optim
+        scheduler = torch.optim.lr_scheduler.LambdaLR(
+            optimizer, lambda s: lr_factor(s, warmup=o.warmup_steps, total=o.steps, min_ratio=o.min_lr_ratio))
+        sampler = StepSampler(dataset, batch_size=cfg.data.batch_size, every=cfg.data.memory_every,
+                              capacity=stage.capacity, exclude_tasks=cfg.data.exclude_tasks, seed=cfg.run.seed)
+        loggers = Loggers(out / "logs", f"stage{cfg.stage.stage}", cfg.run.tensorboard)
+        total = cfg.optim.steps if stop_after is None else min(cfg.optim.steps, stop_after)
+        trainer = Trainer(collector=OfflineSteps(start, total), total_frames=total, frame_skip=1,
+                          optim_steps_per_batch=1, loss_module=loss, optimizer=optimizer,
+                          optimization_stepper=DefaultOptimizationStepper(), logger=loggers,
+                          clip_grad_norm=True, clip_norm=o.clip_norm if o.clip_norm > 0 else None,
+                          progress_bar=cfg.run.progress, log_interval=cfg.run.log_every - 1,
+                          auto_log_optim_steps=False)
+        log = TrainLog(trainer, optimizer, cfg.run.log_every)
+        if state:
+            optimizer.load_state_dict(state["optimizer"])
+            scheduler.load_state_dict(state["scheduler"])
+            torch.set_rng_state(state["torch_rng"])
+            sampler.generator.set_state(state["sampler_rng"])
+            trainer.collected_frames = trainer._optim_count = start
+            trainer._last_log = dict(state["last_log"])
+            log.losses = [(int(s), float(v)) for s, v in state["losses"].tolist()]
+            loggers.truncate_after(start)
+
+        data, views = dataset.data, [("observation", v) for v in stage.policy.config.views]
+
+        def sample_loss_batch(_batch: TensorDictBase) -> TensorDictBase:
+            rows = sampler.sample()
+            return loss_batch(data, rows, lengths=dataset.lengths, vocabulary=stage.policy.vocabulary,
+                              instructions=dataset.instructions, horizon=stage.policy.config.chunk_size,
+                              max_words=stage.policy.config.max_words, memory=stage.memory,
+                              token_cache=stage.token_cache, views=views)
+
+        checkpointer = Checkpointer(trainer, cfg, stage, optimizer, scheduler, sampler, log)
+        trainer.register_op("process_optim_batch", sample_loss_batch)
+        trainer.register_op("post_optim", scheduler.step)
+        trainer.register_op("post_optim_complete_log", log)
+        trainer.register_op("post_steps", checkpointer)
+        evaluation = None
+        if evaluate is not None and cfg.run.eval_every:
+            evaluation = PeriodicEvaluation(trainer, stage, evaluate, cfg.run.eval_every)
+            trainer.register_op("post_steps", evaluation)
+        began = time.perf_counter()
+        trainer.train()
+        seconds = time.perf_counter() - began
+        if trainer.progress_bar:
+            trainer._pbar.close()
+        steps_now = trainer.collected_frames - start
+        losses = [v for _, v in log.losses]
+        head = losses[:cfg.run.log_every]
+        tail = losses[-cfg.run.log_every:]
+        result = {"stage": cfg.stage.stage, "out": str(out), "steps": trainer.collected_frames,
+                  "total_steps": cfg.optim.steps, "resumed_from": str(resume_from) if resume_from else None,
+                  "steps_this_run": steps_now, "seconds": round(seconds, 2),
+                  "steps_per_s": round(steps_now / seconds, 3) if seconds > 0 else None,
+                  "loss_first": sum(head) / len(head) if head else None,
+                  "loss_last": sum(tail) / len(tail) if tail else None,
+                  "trainable_parameters": sum(p.numel() for p in loss.trainable_parameters()),
+                  "checkpoints": checkpointer.saved, "logs": str(loggers.csv_dir),
+                  "model": str(out / MODEL_DIR) if completed_model(out) else None,
+                  "evaluations": evaluation.results if evaluation else [], **stage.info}
+        (out / "result.json").write_text(json.dumps(result, indent=2))
+        result["losses"] = log.losses
+        return result
+    finally:
+        torch.set_num_threads(threads)
+
+
+__all__ = ["train", "build_stage", "StepSampler", "OfflineSteps", "lr_factor", "latest_checkpoint",
+           "completed_model", "load_trainer_state"]
