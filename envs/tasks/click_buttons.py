@@ -80,16 +80,6 @@ class ClickButtonsEnv(MemoryTaskEnv):
         self.stage_reached = self.stage_reached + good.long()
         self._mark_event(good)
 
-    def evaluate(self):
-        return {
-            "success": self.stage_reached == 3,
-            "fail": self.failed.clone(),
-            "stage": self.stage_reached.clone(),
-        }
-
-    def _get_obs_extra(self, info: dict):
-        return dict(tcp_pose=self.agent.tcp_pose.raw_pose)
-
     def privileged_state(self) -> dict:
         return {
             **self._robot_privileged(),

@@ -56,6 +56,7 @@ class MemoryTaskEnv(BaseEnv):
     # plus the inserted delays, with a 30% margin or more (see episode_steps).
     BASE_STEPS = 200
     DELAYS_PER_EPISODE = 1
+    NUM_STAGES = 3  # the last stage is success
 
     def __init__(self, *args, robot_uids="panda_wristcam", robot_init_qpos_noise=0.02,
                  delay_steps: int = 0, **kwargs):
@@ -186,6 +187,17 @@ class MemoryTaskEnv(BaseEnv):
     def privileged_state(self) -> dict:
         """Sim state and recorded progress the scripted expert reads (batched tensors)."""
         raise NotImplementedError
+
+    def evaluate(self):
+        """Pure read-out of the progress recorded by ``_after_control_step``."""
+        return {
+            "success": self.stage_reached == self.NUM_STAGES,
+            "fail": self.failed.clone(),
+            "stage": self.stage_reached.clone(),
+        }
+
+    def _get_obs_extra(self, info: dict):
+        return dict(tcp_pose=self.agent.tcp_pose.raw_pose)
 
     def compute_dense_reward(self, obs, action, info):
         return info["stage"].float() - 2.0 * info["fail"].float()

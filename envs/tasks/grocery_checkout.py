@@ -202,9 +202,6 @@ class GroceryCheckoutEnv(MemoryTaskEnv):
             "stage": self.stage_reached.clone(),
         }
 
-    def _get_obs_extra(self, info: dict):
-        return dict(tcp_pose=self.agent.tcp_pose.raw_pose)
-
     def privileged_state(self) -> dict:
         pos, grasped, home = self._item_state()
         return {

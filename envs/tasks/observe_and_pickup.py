@@ -64,6 +64,7 @@ class ObserveAndPickupEnv(MemoryTaskEnv):
     Stages: S1 the matching object grasped, S2 it rests in the bin (success).
     """
 
+    NUM_STAGES = 2
     BASE_STEPS = 170 + DISPLAY_STEPS
     DELAYS_PER_EPISODE = 1
 
@@ -174,16 +175,6 @@ class ObserveAndPickupEnv(MemoryTaskEnv):
         for i, cand in enumerate(self.candidates):
             placed |= (self.target_kind == i) & self._in_bin(cand.pose.p, grasped[:, i], i)
         self.stage_reached = torch.where(ok & placed & (self.stage_reached == 1), 2, self.stage_reached)
-
-    def evaluate(self):
-        return {
-            "success": self.stage_reached == 2,
-            "fail": self.failed.clone(),
-            "stage": self.stage_reached.clone(),
-        }
-
-    def _get_obs_extra(self, info: dict):
-        return dict(tcp_pose=self.agent.tcp_pose.raw_pose)
 
     def privileged_state(self) -> dict:
         return {

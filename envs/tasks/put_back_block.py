@@ -118,16 +118,6 @@ class PutBackBlockEnv(MemoryTaskEnv):
         self.failed = self.failed | (put_back & ~correct)
         self._mark_event(pressed)
 
-    def evaluate(self):
-        return {
-            "success": self.stage_reached == 3,
-            "fail": self.failed.clone(),
-            "stage": self.stage_reached.clone(),
-        }
-
-    def _get_obs_extra(self, info: dict):
-        return dict(tcp_pose=self.agent.tcp_pose.raw_pose)
-
     def privileged_state(self) -> dict:
         return {
             **self._robot_privileged(),

@@ -152,16 +152,6 @@ class SwapBlocksEnv(MemoryTaskEnv):
         self.stage_reached = torch.where(judge & swapped, 3, self.stage_reached)
         self.failed = self.failed | (judge & ~swapped)
 
-    def evaluate(self):
-        return {
-            "success": self.stage_reached == 3,
-            "fail": self.failed.clone(),
-            "stage": self.stage_reached.clone(),
-        }
-
-    def _get_obs_extra(self, info: dict):
-        return dict(tcp_pose=self.agent.tcp_pose.raw_pose)
-
     def privileged_state(self) -> dict:
         pads, grasped = self._block_pads()
         return {
