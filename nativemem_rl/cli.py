@@ -89,6 +89,69 @@ def tasks(args) -> int:
     return 0
 
 
+def train_cmd(args) -> int:
+    """Train one stage (0, 1 or 2) from a YAML config with key=value overrides; resumes from out/checkpoints."""
+    from nativemem_rl.train_config import load_train_config
+    from nativemem_rl.training import train
+
+    cfg, raw = load_train_config(args.config, args.overrides)
+    if args.no_progress:
+        cfg.run.progress = False
+    result = train(cfg, given_model=raw.get("model"))
+    result.pop("losses", None)
+    print(f"stage {result['stage']}: {result['steps']}/{result['total_steps']} steps, "
+          f"{result['steps_per_s']} steps/s, loss {result['loss_first']} -> {result['loss_last']}; "
+          f"model {result['model']}; logs {result['logs']}; result {Path(result['out']) / 'result.json'}")
+    print(json.dumps(result))
+    return 0
+
+
+def cache_tokens_cmd(args) -> int:
+    """Store q̂ of every frame-view of a dataset cache, computed by a stage 1 tokenizer, next to the cache."""
+    from nativemem_rl.token_cache import write_token_cache
+
+    result = write_token_cache(args.tokenizer, args.data, batch_size=args.batch_size, progress=not args.no_progress,
+                               force=args.force)
+    state = "written" if result["computed"] else "already there"
+    print(f"token cache {result['path']} {state}: {result['rows']} rows x {len(result['views'])} views, "
+          f"tokenizer {result['tokenizer_hash'][:16]}")
+    print(json.dumps(result))
+    return 0
+
+
+def pipeline_cmd(args) -> int:
+    """collect -> dataset -> stage 0 -> stage 1 -> cache tokens -> stage 2; finished steps are skipped."""
+    from nativemem_rl.pipeline import run_pipeline
+
+    out = args.out or f"runs/pipeline_{args.task.split('-v')[0]}_{args.preset}"
+    report = run_pipeline(args.task, args.preset, out, progress=not args.no_progress, overrides=args.overrides)
+    print(Path(out, "pipeline.md").read_text())
+    print(json.dumps(report))
+    return 0
+
+
+def add_training_verbs(sub) -> None:
+    p = sub.add_parser("train", help=train_cmd.__doc__, description=train_cmd.__doc__)
+    p.add_argument("--config", required=True, help="configs/train/stage{0,1,2}.yaml")
+    p.add_argument("overrides", nargs="*", metavar="key=value", help="dotted overrides, e.g. optim.lr=1e-4")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=train_cmd)
+    p = sub.add_parser("cache-tokens", help=cache_tokens_cmd.__doc__, description=cache_tokens_cmd.__doc__)
+    p.add_argument("--tokenizer", required=True, help="checkpoint folder with a memory tokenizer (stage 1 model)")
+    p.add_argument("--data", required=True, help="dataset cache folder; the cache file is written inside it")
+    p.add_argument("--batch-size", type=int, default=64)
+    p.add_argument("--force", action="store_true", help="recompute even if a valid cache is there")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=cache_tokens_cmd)
+    p = sub.add_parser("pipeline", help=pipeline_cmd.__doc__, description=pipeline_cmd.__doc__)
+    p.add_argument("--task", required=True, help="e.g. PutBackBlock-v1")
+    p.add_argument("--preset", required=True, choices=["cpu-small", "tiny"])
+    p.add_argument("--out", help="run folder (default runs/pipeline_<task>_<preset>)")
+    p.add_argument("overrides", nargs="*", metavar="key=value", help="applied to every stage, e.g. run.threads=2")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=pipeline_cmd)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="nativemem", description="NativeMEM on TorchRL and ManiSkill3")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -126,6 +189,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=dataset_cmd)
     p = sub.add_parser("tasks", help=tasks.__doc__, description=tasks.__doc__)
     p.set_defaults(func=tasks)
+    add_training_verbs(sub)
     return parser
 
 

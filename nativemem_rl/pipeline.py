@@ -1,0 +1,120 @@
+"""The whole method on one task: collect -> dataset cache -> stage 0 -> stage 1 -> q̂ cache -> stage 2.
+
+Each step is skipped when its output is already there and valid: episodes
+(``collect(resume=True)`` completes a partial set), the dataset cache (rebuilt
+only when an episode file changed), a stage's ``out/stageN/model`` checkpoint
+marked complete, and the token cache tagged with the stage 1 tokenizer's hash.
+An interrupted stage resumes from its newest checkpoint.
+
+Stage configs are ``configs/train/stage{0,1,2}.yaml`` with the preset's
+``key=value`` overrides on top (then the caller's), so the YAML files stay the
+single description of a stage. Presets:
+
+- ``tiny``: 3 episodes at 32x32, a ~90 k-parameter model, a few dozen steps per
+  stage (a smoke run of every piece; a minute or two on 2 cores).
+- ``cpu-small``: 16 episodes at 64x64, the default ~1.7 M-parameter model with
+  16x16 patches, sized so the pipeline fits in about 90 minutes on 2 cores.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+from .train_config import load_train_config
+
+CONFIG_DIR = Path(__file__).resolve().parents[1] / "configs" / "train"
+
+TINY_MODEL = ["model.image_size=32", "model.patch_size=16", "model.vision_width=32", "model.vision_depth=1",
+              "model.vision_heads=2", "model.width=32", "model.depth=2", "model.heads=2", "model.head_depth=1",
+              "model.chunk_size=4", "model.mlp_ratio=2.0"]
+
+PRESETS = {
+    "tiny": {
+        "collect": {"episodes": 3, "image_size": 32, "workers": 1},
+        "common": ["data.batch_size=8", "run.log_every=5", "run.checkpoint_every=10", "data.memory_every=4",
+                   "optim.warmup_steps=5", "optim.lr=3e-3", "run.threads=1"],
+        "stages": {0: TINY_MODEL + ["optim.steps=40"], 1: ["optim.steps=20", "data.window=2"],
+                   2: ["optim.steps=20", "data.capacity=6"]},
+    },
+    "cpu-small": {
+        "collect": {"episodes": 16, "image_size": 64, "workers": 2},
+        "common": ["data.batch_size=32", "run.log_every=20", "run.checkpoint_every=250", "data.memory_every=8",
+                   "run.threads=2"],
+        "stages": {0: ["model.image_size=64", "model.patch_size=16", "optim.steps=1500"],
+                   1: ["optim.steps=600", "data.window=3"],
+                   2: ["optim.steps=1200", "data.capacity=12"]},
+    },
+}
+
+
+def stage_config(stage: int, preset: str, out: Path, overrides=()):
+    p = PRESETS[preset]
+    path = CONFIG_DIR / f"stage{stage}.yaml"
+    base = [f"data.cache={out / 'cache'}", f"run.out={out / f'stage{stage}'}"]
+    if stage:
+        base.append(f"stage.init={out / f'stage{stage - 1}' / 'model'}")
+    return load_train_config(path if path.is_file() else None, base + p["common"] + p["stages"][stage]
+                             + list(overrides), base={"stage": {"stage": stage}})
+
+
+def run_pipeline(task: str, preset: str, out: str | Path, *, progress: bool = True, overrides=()) -> dict:
+    """-> a report dict (also written to ``out/pipeline.json`` and ``out/pipeline.md``)."""
+    from .collectors.collect import CollectConfig, collect
+    from .collectors.dataset import build_cache
+    from .token_cache import write_token_cache
+    from .training import completed_model, train
+
+    if preset not in PRESETS:
+        raise ValueError(f"--preset must be one of {sorted(PRESETS)}, got {preset!r}")
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    steps, began = [], time.perf_counter()
+
+    def record(name, skipped, t0, **info):
+        steps.append({"step": name, "skipped": skipped, "seconds": round(time.perf_counter() - t0, 2), **info})
+        print(f"[pipeline] {name}: {'already done' if skipped else 'done'} in {steps[-1]['seconds']:.1f} s")
+
+    t0 = time.perf_counter()
+    c = PRESETS[preset]["collect"]
+    result = collect(CollectConfig(task=task, episodes=c["episodes"], out=str(out / "demos"), workers=c["workers"],
+                                   image_size=c["image_size"], obs_mode="rgb", resume=True, progress=progress))
+    record("collect", not result.written, t0, episodes=c["episodes"], written=len(result.written),
+           successes=result.successes)
+    t0 = time.perf_counter()
+    built = build_cache(out / "demos", out / "cache")
+    record("dataset", not built.rebuilt, t0, rows=built.steps)
+
+    for stage in (0, 1, 2):
+        if stage == 2:
+            t0 = time.perf_counter()
+            cached = write_token_cache(out / "stage1" / "model", out / "cache", progress=progress)
+            record("cache-tokens", not cached["computed"], t0, path=cached["path"],
+                   tokenizer_hash=cached["tokenizer_hash"])
+        t0 = time.perf_counter()
+        extra = []
+        if stage == 1 and task.split("-v")[0] == "GroceryCheckout":
+            extra = ["data.exclude_tasks=[]"]  # a GroceryCheckout-only run has nothing else to learn from
+        cfg, raw = stage_config(stage, preset, out, extra + list(overrides))
+        cfg.run.progress = progress
+        done = completed_model(cfg.run.out)
+        r = train(cfg, given_model=raw.get("model")) if not done else json.loads(
+            (Path(cfg.run.out) / "result.json").read_text())
+        record(f"stage{stage}", bool(done), t0, steps=r.get("steps"), steps_per_s=r.get("steps_per_s"),
+               loss_first=r.get("loss_first"), loss_last=r.get("loss_last"), model=r.get("model"))
+
+    report = {"task": task, "preset": preset, "out": str(out), "seconds": round(time.perf_counter() - began, 1),
+              "steps": steps, "model": str(out / "stage2" / "model")}
+    (out / "pipeline.json").write_text(json.dumps(report, indent=2))
+    lines = [f"# pipeline {task} ({preset})", "", "| step | skipped | seconds | steps/s | loss first -> last |",
+             "|---|---|---|---|---|"]
+    for s in steps:
+        loss = (f"{s['loss_first']:.3f} -> {s['loss_last']:.3f}" if s.get("loss_last") is not None else "")
+        lines.append(f"| {s['step']} | {s['skipped']} | {s['seconds']} | {s.get('steps_per_s') or ''} | {loss} |")
+    lines.append(f"\ntotal {report['seconds']} s; final model {report['model']}")
+    (out / "pipeline.md").write_text("\n".join(lines) + "\n")
+    return report
+
+
+__all__ = ["PRESETS", "run_pipeline", "stage_config"]
