@@ -53,4 +53,4 @@ def test_collect_config_errors_name_the_key_and_the_allowed_values(tmp_path):
     assert out.returncode == 2 and "unknown task id 'NoSuchTask-v0'" in out.stderr and "PutBackBlock-v1" in out.stderr
     out = run_cli("collect", "--task", "PutBackBlock-v1", "--episodes", "1", "--out", str(tmp_path / "o"),
                   "--policy", "ppo")
-    assert out.returncode == 2 and "policy='ppo' (must be one of ['expert', 'memory-free', 'random'])" in out.stderr
+    assert out.returncode == 2 and "policy='ppo' (must be one of ['expert', 'memory-free', 'random'] or a checkpoint" in out.stderr
