@@ -1,0 +1,193 @@
+"""Stage 0/1/2 training on real (tiny) episodes: CLI runs, checkpoints and logs, exact resume, the token
+cache's tokenizer tag, config errors, and the tiny pipeline end to end."""
+
+import contextlib
+import io
+import json
+from pathlib import Path
+
+import pytest
+import torch
+
+from nativemem_rl.checkpoint import load_checkpoint, read_meta, save_checkpoint, weights_hash
+from nativemem_rl.cli import main
+from nativemem_rl.collectors.collect import CollectConfig, collect
+from nativemem_rl.collectors.dataset import EpisodeDataset, build_cache
+from nativemem_rl.pipeline import TINY_MODEL
+from nativemem_rl.token_cache import TokenCacheError, write_token_cache
+from nativemem_rl.train_config import load_train_config
+from nativemem_rl.training import completed_model, latest_checkpoint, load_trainer_state, lr_factor, train
+from tiny_models import one_thread  # noqa: F401  (module fixture)
+
+CONFIGS = Path(__file__).resolve().parents[1] / "configs" / "train"
+FAST = ["data.batch_size=8", "optim.warmup_steps=5", "optim.lr=3e-3", "run.log_every=5", "run.threads=1",
+        "run.progress=false"]
+
+
+@pytest.fixture(scope="module")
+def cache(tmp_path_factory):
+    """Two real PutBackBlock episodes at 32x32, as a dataset cache."""
+    root = tmp_path_factory.mktemp("demos")
+    result = collect(CollectConfig(task="PutBackBlock-v1", episodes=2, out=str(root / "demos"), obs_mode="rgb",
+                                   image_size=32, workers=1, progress=False))
+    assert result.successes == 2
+    build_cache(root / "demos", root / "cache")
+    return root / "cache"
+
+
+def mean(values):
+    return sum(values) / len(values)
+
+
+@pytest.fixture(scope="module")
+def stages(cache, tmp_path_factory):
+    """stage 0 -> stage 1 -> cache-tokens -> stage 2 through the CLI; the results of each."""
+    root = tmp_path_factory.mktemp("stages")
+    results = {}
+    common = [f"data.cache={cache}", *FAST]
+    argv = {0: ["--config", str(CONFIGS / "stage0.yaml"), *TINY_MODEL, *common, f"run.out={root / 's0'}",
+                "optim.steps=60", "run.checkpoint_every=30"],
+            1: ["--config", str(CONFIGS / "stage1.yaml"), *common, f"run.out={root / 's1'}", "optim.steps=60",
+                f"stage.init={root / 's0' / 'model'}", "data.window=2", "run.checkpoint_every=30"],
+            2: ["--config", str(CONFIGS / "stage2.yaml"), *common, f"run.out={root / 's2'}", "optim.steps=40",
+                f"stage.init={root / 's1' / 'model'}", "data.capacity=6", "run.checkpoint_every=20"]}
+    for stage in (0, 1, 2):
+        if stage == 2:
+            out = io.StringIO()
+            with contextlib.redirect_stdout(out):
+                assert main(["cache-tokens", "--tokenizer", str(root / "s1" / "model"), "--data", str(cache),
+                             "--no-progress"]) == 0
+            results["cache"] = json.loads(out.getvalue().strip().splitlines()[-1])
+        out = io.StringIO()
+        with contextlib.redirect_stdout(out):
+            assert main(["train", *argv[stage]]) == 0
+        results[stage] = json.loads(out.getvalue().strip().splitlines()[-1])
+    results["root"] = root
+    return results
+
+
+def test_stages_write_checkpoints_and_logs_and_losses_fall(stages, cache):
+    for stage in (0, 1, 2):
+        r = stages[stage]
+        assert r["steps"] == r["total_steps"]
+        model = Path(r["model"])
+        meta = read_meta(model)
+        assert meta["extra"]["complete"] and meta["extra"]["train_config"]["stage"]["stage"] == stage
+        assert (model / "model.safetensors").is_file() and (model / "vocabulary.json").is_file()
+        assert len(r["checkpoints"]) == 2 and all((Path(c) / "trainer_state.pt").is_file() for c in r["checkpoints"])
+        rows = [line.split(",") for line in (Path(r["logs"]) / "loss_action.csv").read_text().splitlines()]
+        steps = [int(s) for s, _ in rows]
+        assert steps == list(range(5, r["total_steps"] + 1, 5))
+        losses = [float(v) for _, v in rows]
+        assert mean(losses[-3:]) < mean(losses[:3]), (stage, losses)
+    # the stages hand over the right parts
+    _, tok1, meta1 = load_checkpoint(stages[1]["model"])
+    _, tok2, meta2 = load_checkpoint(stages[2]["model"])
+    assert tok1 is not None and weights_hash(tok1) == weights_hash(tok2) == stages["cache"]["tokenizer_hash"]
+    assert meta2["extra"]["tokenizer_hash"] == stages["cache"]["tokenizer_hash"]
+    assert Path(stages["cache"]["path"]).parent == cache
+    assert stages["cache"]["rows"] == len(EpisodeDataset(cache))
+
+
+def test_resume_continues_with_identical_losses(cache, tmp_path):
+    def config(out):
+        cfg, _ = load_train_config(CONFIGS / "stage0.yaml", [*TINY_MODEL, f"data.cache={cache}", *FAST,
+                                                              f"run.out={out}", "optim.steps=10",
+                                                              "run.checkpoint_every=4", "run.log_every=2"])
+        return cfg
+
+    whole = train(config(tmp_path / "whole"))["losses"]
+    killed = train(config(tmp_path / "killed"), stop_after=6)["losses"]  # steps 5 and 6 are lost with the kill
+    assert killed == whole[:6]
+    assert latest_checkpoint(tmp_path / "killed").name == "step_0000004"
+    state = load_trainer_state(latest_checkpoint(tmp_path / "killed"))
+    assert state["step"] == 4
+    resumed = train(config(tmp_path / "killed"))
+    assert resumed["resumed_from"].endswith("step_0000004") and resumed["steps_this_run"] == 6
+    assert resumed["losses"] == whole  # bit-identical, not approximately
+    csv = (tmp_path / "killed" / "logs" / "stage0" / "scalars" / "loss_action.csv").read_text().splitlines()
+    assert [int(r.split(",")[0]) for r in csv] == [2, 4, 6, 8, 10]
+    # a finished run is not trained again; a changed config does not resume silently
+    assert completed_model(tmp_path / "killed")
+    changed = config(tmp_path / "killed")
+    changed.optim.lr = 1e-4
+    with pytest.raises(ValueError, match="optim.lr"):
+        train(changed)
+
+
+def test_stage2_refuses_a_cache_made_by_another_tokenizer(stages, cache, tmp_path, capfd):
+    policy, tokenizer, meta = load_checkpoint(stages[1]["model"])
+    with torch.no_grad():
+        tokenizer.query.add_(0.01)
+    other = save_checkpoint(tmp_path / "other_stage1", policy, tokenizer, extra=meta["extra"])
+    own, theirs = weights_hash(tokenizer), stages["cache"]["tokenizer_hash"]
+    argv = ["train", "--config", str(CONFIGS / "stage2.yaml"), f"data.cache={cache}", *FAST, "optim.steps=2",
+            f"run.out={tmp_path / 's2'}", f"stage.init={other}", f"stage.token_cache={stages['cache']['path']}"]
+    assert main(argv) == 2
+    err = capfd.readouterr().err
+    assert own in err and theirs in err and err.count("\n") == 1
+    # without an explicit file stage 2 looks for this tokenizer's own cache, and says how to make it
+    assert main(argv[:-1]) == 2
+    assert "cache-tokens" in capfd.readouterr().err
+    made = write_token_cache(other, cache)
+    assert made["computed"] and made["tokenizer_hash"] == own and made["path"] != stages["cache"]["path"]
+    cfg, _ = load_train_config(CONFIGS / "stage2.yaml", [f"data.cache={cache}", *FAST, "optim.steps=2",
+                                                         f"run.out={tmp_path / 's2b'}", f"stage.init={other}"])
+    assert train(cfg)["tokenizer_hash"] == own
+    with pytest.raises(TokenCacheError, match=own):
+        cfg.stage.token_cache = stages["cache"]["path"]
+        cfg.run.out = str(tmp_path / "s2c")
+        train(cfg)
+
+
+@pytest.mark.parametrize("override, message", [
+    ("optim.lrr=1", "optim.lrr"),
+    ("optim.lr=fast", "optim.lr: expected a number"),
+    ("data.batch_size=2.5", "data.batch_size: expected an integer"),
+    ("model.views=[image, side]", "views"),
+    ("model.width=33", "width"),
+    ("trainer.steps=3", "unknown section"),
+    ("optim=3", "section.field"),
+    ("steps", "section.key=value"),
+    ("data.batch_size=0", "data.batch_size must be >= 1"),
+])
+def test_config_errors_name_the_key(override, message, capfd):
+    assert main(["train", "--config", str(CONFIGS / "stage0.yaml"), override]) == 2
+    err = capfd.readouterr().err
+    assert message in err and err.count("\n") == 1, err
+
+
+def test_config_file_errors_and_stage1_model_mismatch(stages, cache, tmp_path, capfd):
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("stage: {stage: 0}\noptim: {steps: 10, momentum: 0.9}\n")
+    assert main(["train", "--config", str(bad)]) == 2
+    err = capfd.readouterr().err
+    assert "bad.yaml" in err and "optim.momentum" in err
+    assert main(["train", "--config", str(tmp_path / "missing.yaml")]) == 2
+    assert "does not exist" in capfd.readouterr().err
+    assert main(["train", "--config", str(CONFIGS / "stage1.yaml"), f"data.cache={cache}", *FAST,
+                 f"stage.init={stages[0]['model']}", f"run.out={tmp_path / 's1'}", "model.width=64"]) == 2
+    assert "model.width" in capfd.readouterr().err
+    resolved = read_meta(stages[1]["model"])["extra"]["train_config"]
+    assert resolved["model"]["width"] == 32 and resolved["data"]["window"] == 2  # the checkpoint's model, resolved
+
+
+def test_lr_schedule_warms_up_then_decays_to_the_floor():
+    f = [lr_factor(s, warmup=4, total=20, min_ratio=0.1) for s in range(21)]
+    assert f[:4] == [0.25, 0.5, 0.75, 1.0] and f[4] == 1.0
+    assert all(a >= b for a, b in zip(f[4:], f[5:])) and f[20] == pytest.approx(0.1)
+
+
+def test_tiny_pipeline_end_to_end_then_skips_everything(tmp_path, capfd):
+    out = tmp_path / "pipe"
+    assert main(["pipeline", "--task", "PutBackBlock-v1", "--preset", "tiny", "--out", str(out), "--no-progress"]) == 0
+    report = json.loads(capfd.readouterr().out.strip().splitlines()[-1])
+    assert [s["step"] for s in report["steps"]] == ["collect", "dataset", "stage0", "stage1", "cache-tokens",
+                                                    "stage2"]
+    assert not any(s["skipped"] for s in report["steps"])
+    for stage in (0, 1, 2):
+        assert completed_model(out / f"stage{stage}")
+    assert (out / "pipeline.md").is_file() and json.loads((out / "pipeline.json").read_text()) == report
+    assert main(["pipeline", "--task", "PutBackBlock-v1", "--preset", "tiny", "--out", str(out), "--no-progress"]) == 0
+    again = json.loads(capfd.readouterr().out.strip().splitlines()[-1])
+    assert all(s["skipped"] for s in again["steps"])
