@@ -12,8 +12,10 @@ single description of a stage. Presets:
 
 - ``tiny``: 3 episodes at 32x32, a ~90 k-parameter model, a few dozen steps per
   stage (a smoke run of every piece; a minute or two on 2 cores).
-- ``cpu-small``: 16 episodes at 64x64, the default ~1.7 M-parameter model with
-  16x16 patches, sized so the pipeline fits in about 90 minutes on 2 cores.
+- ``cpu-small``: 32 episodes at 64x64, the default model (16x16 patches, width
+  128) at batch 32 and 1 thread; measured here 3.6 / 2.0 / 3.6 steps/s for
+  stages 0 / 1 / 2, so 4000 / 2000 / 3000 steps take about 19 / 17 / 14 minutes
+  and the whole pipeline about an hour (of the 90-minute budget) on 2 cores.
 """
 
 from __future__ import annotations
@@ -39,12 +41,12 @@ PRESETS = {
                    2: ["optim.steps=20", "data.capacity=6"]},
     },
     "cpu-small": {
-        "collect": {"episodes": 16, "image_size": 64, "workers": 2},
+        "collect": {"episodes": 32, "image_size": 64, "workers": 2},
         "common": ["data.batch_size=32", "run.log_every=20", "run.checkpoint_every=250", "data.memory_every=8",
-                   "run.threads=2"],
-        "stages": {0: ["model.image_size=64", "model.patch_size=16", "optim.steps=1500"],
-                   1: ["optim.steps=600", "data.window=3"],
-                   2: ["optim.steps=1200", "data.capacity=12"]},
+                   "run.threads=1"],  # 2 threads ran ~7x slower on the loaded 2-core machine
+        "stages": {0: ["model.image_size=64", "model.patch_size=16", "optim.steps=4000"],
+                   1: ["optim.steps=2000", "data.window=3"],
+                   2: ["optim.steps=3000", "data.capacity=12"]},
     },
 }
 
