@@ -23,7 +23,7 @@ class NativeMemConfig:
     state_dim: int = 16                  # proprioceptive state size
     action_dim: int = 4                  # one action (dx, dy, dz, gripper)
     chunk_size: int = 8                  # H: actions predicted per chunk
-    max_words: int = 16                  # instruction words kept (longer ones are cut)
+    max_words: int = 24                  # instruction words kept (longer ones are cut; PutBackBlock has 20)
     # -- vision encoder (ViT, one view at a time; its width is the memory-token dim D) --
     patch_size: int = 16                 # patch side; (image_size / patch_size)^2 tokens per view
     vision_width: int = 128
