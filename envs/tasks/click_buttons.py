@@ -71,14 +71,7 @@ class ClickButtonsEnv(MemoryTaskEnv):
 
     def _after_control_step(self):
         self._sync_from_sim()
-        started = self._press_events(self.button_xy)  # [B, 3]
-        any_press = started.any(-1) & ~self.failed & (self.stage_reached < 3)
-        expected = self.order.gather(1, self.stage_reached.clamp(max=2)[:, None])[:, 0]
-        correct = started.gather(1, expected[:, None])[:, 0] & (started.sum(-1) == 1)
-        self.failed = self.failed | (any_press & ~correct)
-        good = any_press & correct
-        self.stage_reached = self.stage_reached + good.long()
-        self._mark_event(good)
+        self._press_in_order(self._press_events(self.button_xy), self.order)
 
     def privileged_state(self) -> dict:
         return {

@@ -100,14 +100,7 @@ class ClickButtonsHardEnv(MemoryTaskEnv):
         if bool((t <= CUE_STEPS).any()):
             lit = self._lit_button(t)
             self._move_actors([(light, self._light_xyz(i, lit == i)) for i, light in enumerate(self.lights)])
-        started = self._press_events(self.button_xy)  # [B, 3]
-        any_press = started.any(-1) & ~self.failed & (self.stage_reached < 3)
-        expected = self.order.gather(1, self.stage_reached.clamp(max=2)[:, None])[:, 0]
-        correct = started.gather(1, expected[:, None])[:, 0] & (started.sum(-1) == 1)
-        self.failed = self.failed | (any_press & ~correct)
-        good = any_press & correct
-        self.stage_reached = self.stage_reached + good.long()
-        self._mark_event(good)
+        self._press_in_order(self._press_events(self.button_xy), self.order)
 
     def privileged_state(self) -> dict:
         return {

@@ -170,6 +170,20 @@ class MemoryTaskEnv(BaseEnv):
         self.was_pressing = any_now
         return started
 
+    def _press_in_order(self, started: torch.Tensor, order: torch.Tensor) -> None:
+        """Advance the stage on a press of the next button in ``order`` [B, N]; fail on any other press.
+
+        ``started`` [B, N] are this step's press events (``_press_events``).
+        """
+        last = order.shape[1]
+        any_press = started.any(-1) & ~self.failed & (self.stage_reached < last)
+        expected = order.gather(1, self.stage_reached.clamp(max=last - 1)[:, None])[:, 0]
+        correct = started.gather(1, expected[:, None])[:, 0] & (started.sum(-1) == 1)
+        self.failed = self.failed | (any_press & ~correct)
+        good = any_press & correct
+        self.stage_reached = self.stage_reached + good.long()
+        self._mark_event(good)
+
     def steps_since_event(self) -> torch.Tensor:
         return self.elapsed_steps.to(torch.long) - self.last_event_step
 
