@@ -7,6 +7,7 @@ setup:
 
 run: setup
 	$(PY) -m nativemem_rl.cli quickstart --out runs/quickstart
+	$(PY) -m nativemem_rl.cli pipeline --task PutBackBlock-v1 --preset tiny --out runs/quickstart/pipeline
 
 test: setup
 	$(PY) -m pytest -q tests
