@@ -5,7 +5,6 @@ from __future__ import annotations
 import torch
 
 from mani_skill.utils.registration import register_env
-from mani_skill.utils.structs.pose import Pose
 
 from .common import BUTTON_HALF_HEIGHT, COLORS, MemoryTaskEnv
 
@@ -14,6 +13,21 @@ BUTTON_NAMES = ("red", "green", "blue")
 GRID_X = (-0.04, 0.03, 0.10)
 GRID_Y = (-0.11, 0.0, 0.11)
 CELL_JITTER = 0.01
+
+
+def place_buttons(env: MemoryTaskEnv, env_idx: torch.Tensor) -> None:
+    """Buttons in three distinct grid cells (jittered) and a random press order, for the sub-envs in env_idx.
+
+    Shared by ClickButtons and ClickButtonsHard; writes ``env.button_xy`` and ``env.order``.
+    """
+    b = len(env_idx)
+    cells = torch.rand(b, 9).argsort(-1)[:, :3]
+    grid = torch.tensor([[x, y] for x in GRID_X for y in GRID_Y])
+    xy = grid[cells] + (torch.rand(b, 3, 2) * 2 - 1) * CELL_JITTER
+    env.button_xy[env_idx] = xy
+    env.order[env_idx] = torch.rand(b, 3).argsort(-1)
+    for i, button in enumerate(env.buttons):
+        env._place(button, torch.cat([xy[:, i], torch.full((b, 1), BUTTON_HALF_HEIGHT)], -1))
 
 
 @register_env("ClickButtons-v1", max_episode_steps=400)
@@ -57,15 +71,8 @@ class ClickButtonsEnv(MemoryTaskEnv):
                 self.button_xy = torch.zeros(self.num_envs, 3, 2)
                 self.order = torch.zeros(self.num_envs, 3, dtype=torch.long)
             self._init_progress(env_idx)
-            cells = torch.rand(b, 9).argsort(-1)[:, :3]
-            grid = torch.tensor([[x, y] for x in GRID_X for y in GRID_Y])
-            xy = grid[cells] + (torch.rand(b, 3, 2) * 2 - 1) * CELL_JITTER
-            self.button_xy[env_idx] = xy
-            self.order[env_idx] = torch.rand(b, 3).argsort(-1)
-            for i, button in enumerate(self.buttons):
-                p = torch.cat([xy[:, i], torch.full((b, 1), BUTTON_HALF_HEIGHT)], -1)
-                button.set_pose(Pose.create_from_pq(p, torch.tensor([1.0, 0, 0, 0]).expand(b, 4)))
-            for row, i in enumerate(env_idx.tolist()):
+            place_buttons(self, env_idx)
+            for i in env_idx.tolist():
                 names = [BUTTON_NAMES[j] for j in self.order[i].tolist()]
                 self.instructions[i] = f"press the {names[0]}, then the {names[1]}, then the {names[2]} button"
 

@@ -6,7 +6,7 @@ import torch
 
 from mani_skill.utils.registration import register_env
 
-from .click_buttons import CELL_JITTER, GRID_X, GRID_Y
+from .click_buttons import place_buttons
 from .common import BUTTON_HALF, BUTTON_HALF_HEIGHT, HIDDEN_Z, MemoryTaskEnv
 
 BUTTON_COLOR = (0.55, 0.45, 0.12, 1.0)  # dull amber, the same for all three
@@ -66,13 +66,7 @@ class ClickButtonsHardEnv(MemoryTaskEnv):
             self._init_progress(env_idx)
             # The end of the light show is the first event (see steps_since_event).
             self.last_event_step[env_idx] = CUE_STEPS
-            cells = torch.rand(b, 9).argsort(-1)[:, :3]
-            grid = torch.tensor([[x, y] for x in GRID_X for y in GRID_Y])
-            xy = grid[cells] + (torch.rand(b, 3, 2) * 2 - 1) * CELL_JITTER
-            self.button_xy[env_idx] = xy
-            self.order[env_idx] = torch.rand(b, 3).argsort(-1)
-            for i, button in enumerate(self.buttons):
-                self._place(button, torch.cat([xy[:, i], torch.full((b, 1), BUTTON_HALF_HEIGHT)], -1))
+            place_buttons(self, env_idx)
             lit = self._lit_button(torch.zeros(b, dtype=torch.long), env_idx)
             for i, light in enumerate(self.lights):
                 self._place(light, self._light_xyz(i, lit == i, env_idx))
