@@ -17,8 +17,11 @@ topic                  schema                     content
 
 Frame ``t`` is logged at simulation time ``t / control_freq``; the outcome of
 step ``t`` at the time of frame ``t + 1``. The episode metadata (task id, seed,
-env kwargs, controller, control frequency, package versions) is an MCAP
-metadata record named ``episode``.
+env kwargs, controller, control frequency, package versions, the views and
+topics written) is an MCAP metadata record named ``episode``. Chunks carry their
+CRC and the data section its own (which covers the metadata record); a file that
+is damaged, crafted or incomplete in any way is refused by ``read_episode`` with
+an ``EpisodeFileError`` naming it (tests/test_fuzz_mcap.py, docs/RELIABILITY.md).
 """
 
 from __future__ import annotations
@@ -110,12 +113,15 @@ def write_episode(path: str | Path, episode: TensorDictBase, meta: dict, *, imag
         raise ValueError(f"image_format must be 'png' or 'jpeg', got {image_format!r}")
     path = Path(path)
     if episode.ndim != 1 or episode.shape[0] < 1:
-        raise ValueError(f"{path}: an episode needs shape [T>=1], got {list(episode.shape)}")
+        raise EpisodeFileError(path, f"not written: an episode needs shape [T>=1], got {list(episode.shape)} "
+                                     "(a zero-length episode holds no step)")
     freq = float(meta.get("control_freq", 20))
     length = episode.shape[0]
     tmp = path.with_name(f".{path.name}.tmp")
     with open(tmp, "wb") as stream:
-        writer = Writer(stream)
+        # enable_data_crcs: the metadata and header records sit outside the chunks, whose own CRCs
+        # do not cover them; without the data-section CRC a flipped byte there is read silently.
+        writer = Writer(stream, enable_data_crcs=True)
         writer.start(profile="", library="nativemem_rl")
         channels = {}
 
@@ -172,7 +178,7 @@ def write_episode(path: str | Path, episode: TensorDictBase, meta: dict, *, imag
         elif bool(nxt.get("fail")[-1]):
             event("fail", length)
         full_meta = {"format_version": FORMAT_VERSION, "length": length, "image_format": image_format,
-                     "views": [CAMERA_TOPICS[k] for k in CAMERA_TOPICS if k in keys],
+                     "views": [CAMERA_TOPICS[k] for k in CAMERA_TOPICS if k in keys], "topics": sorted(channels),
                      "packages": package_versions(), **meta}
         writer.add_metadata("episode", {k: json.dumps(v) for k, v in full_meta.items()})
         writer.finish()
@@ -190,8 +196,18 @@ def _decode_image(msg, path, topic) -> torch.Tensor:
     return torch.from_numpy(arr).permute(2, 0, 1).contiguous()
 
 
+def _reader(data: bytes) -> NonSeekingReader:
+    # Read from memory: a corrupt length field then yields a short read (an error) instead of a
+    # file read that allocates the gigabytes it asks for; no record can be longer than the file.
+    return NonSeekingReader(io.BytesIO(data), validate_crcs=True, record_size_limit=max(1, len(data)))
+
+
 def read_episode(path: str | Path) -> tuple[TensorDict, dict]:
-    """Read an episode back as the [T] TensorDict it was written from, plus its metadata."""
+    """Read an episode back as the [T] TensorDict it was written from, plus its metadata.
+
+    Anything that is not a whole, well-formed episode raises ``EpisodeFileError`` naming the
+    file and the problem; no other exception type escapes for a bad file.
+    """
     path = Path(path)
     if not path.is_file():
         raise EpisodeFileError(path, "no such file")
@@ -199,41 +215,74 @@ def read_episode(path: str | Path) -> tuple[TensorDict, dict]:
     meta_raw = None
     decoders = DecoderFactory()
     try:
-        with open(path, "rb") as stream:
-            reader = NonSeekingReader(stream, validate_crcs=True)
-            for schema, channel, message in reader.iter_messages():
-                want = SCHEMAS.get(channel.topic)
-                if want is None:
-                    continue
-                if schema is None or schema.name != want:
-                    raise EpisodeFileError(path, f"channel {channel.topic} has schema "
-                                                 f"{getattr(schema, 'name', None)!r}, expected {want!r}")
-                decoder = decoders.decoder_for(channel.message_encoding, schema)
-                messages.setdefault(channel.topic, []).append(decoder(message.data))
-            stream.seek(0)
-            for record in NonSeekingReader(stream, validate_crcs=True).iter_metadata():
-                if record.name == "episode":
-                    meta_raw = record.metadata
+        data = path.read_bytes()
+        for schema, channel, message in _reader(data).iter_messages():
+            want = SCHEMAS.get(channel.topic)
+            if want is None:
+                continue
+            if schema is None or schema.name != want:
+                raise EpisodeFileError(path, f"channel {channel.topic} has schema "
+                                             f"{getattr(schema, 'name', None)!r}, expected {want!r}")
+            decoder = decoders.decoder_for(channel.message_encoding, schema)
+            if decoder is None:
+                raise EpisodeFileError(path, f"channel {channel.topic} has message encoding "
+                                             f"{channel.message_encoding!r}, expected 'protobuf'")
+            messages.setdefault(channel.topic, []).append(decoder(message.data))
+        for record in _reader(data).iter_metadata():
+            if record.name == "episode":
+                meta_raw = record.metadata
     except EpisodeFileError:
         raise
     except (McapError, EOFError, ValueError, KeyError, OSError) as err:
         raise EpisodeFileError(path, f"corrupt or truncated MCAP ({type(err).__name__}: {err})") from err
-    except Exception as err:  # noqa: BLE001 - protobuf/zstd raise many types on flipped bytes
+    except Exception as err:  # noqa: BLE001 - protobuf/zstd/struct raise many types on flipped bytes
         raise EpisodeFileError(path, f"corrupt MCAP ({type(err).__name__}: {err})") from err
     if meta_raw is None:
         raise EpisodeFileError(path, "episode metadata record missing")
+    meta = _parse_metadata(path, meta_raw)
     try:
-        meta = {k: json.loads(v) for k, v in meta_raw.items()}
+        return _episode_from_messages(path, messages, meta), meta
+    except EpisodeFileError:
+        raise
+    except Exception as err:  # noqa: BLE001 - well-formed records, malformed content (a crafted file)
+        raise EpisodeFileError(path, f"malformed episode content ({type(err).__name__}: {err})") from err
+
+
+def _parse_metadata(path: Path, raw: dict) -> dict:
+    try:
+        meta = {k: json.loads(v) for k, v in raw.items()}
     except json.JSONDecodeError as err:
         raise EpisodeFileError(path, f"episode metadata is not valid JSON ({err})") from err
-    missing = [t for t in REQUIRED_TOPICS if t not in messages]
-    missing += [t for t in meta.get("views", []) if t not in messages]
+    if meta.get("format_version") != FORMAT_VERSION:
+        raise EpisodeFileError(path, f"episode format version {meta.get('format_version')!r}, "
+                                     f"this code reads {FORMAT_VERSION!r}")
+    missing = [k for k in ("task", "length", "views") if k not in meta]
+    if missing:
+        raise EpisodeFileError(path, f"episode metadata lacks {missing}")
+    if not isinstance(meta["task"], str) or isinstance(meta["length"], bool) or not isinstance(meta["length"], int):
+        raise EpisodeFileError(path, f"episode metadata task {meta['task']!r} / length {meta['length']!r} "
+                                     "are not a string and an integer")
+    return meta
+
+
+def _episode_from_messages(path: Path, messages: dict, meta: dict) -> TensorDict:
+    views = meta.get("views", [])
+    if not isinstance(views, list) or any(v not in CAMERA_TOPICS.values() for v in views):
+        raise EpisodeFileError(path, f"metadata views {views!r} are not a list of {list(CAMERA_TOPICS.values())}")
+    if ACTION_TOPIC not in messages and meta["length"] == 0:
+        raise EpisodeFileError(path, "zero-length episode: metadata length 0 and no /action message "
+                                     "(an episode needs >= 1 step)")
+    # "topics" lists every channel written (older files lack it): a dropped optional channel is caught too
+    missing = [t for t in dict.fromkeys([*REQUIRED_TOPICS, *views, *meta.get("topics", [])]) if t not in messages]
     if missing:
         raise EpisodeFileError(path, f"missing channel(s) {missing}")
+    unlisted = [t for t in CAMERA_TOPICS.values() if t in messages and t not in views]
+    if unlisted:
+        raise EpisodeFileError(path, f"camera channel(s) {unlisted} are not in the metadata views {views}")
     length = len(messages[ACTION_TOPIC])
-    if length == 0 or meta.get("length") != length:
+    if meta.get("length") != length:
         raise EpisodeFileError(path, f"episode length {length} does not match metadata length {meta.get('length')}")
-    counts = {t: len(messages[t]) for t in [STATE_TOPIC, *meta.get("views", [])]}
+    counts = {t: len(messages[t]) for t in [STATE_TOPIC, *views]}
     counts[STEP_TOPIC] = len(messages[STEP_TOPIC])
     if EXPERT_TOPIC in messages:
         counts[EXPERT_TOPIC] = len(messages[EXPERT_TOPIC]) + 1
@@ -242,13 +291,20 @@ def read_episode(path: str | Path) -> tuple[TensorDict, dict]:
         raise EpisodeFileError(path, f"message counts {bad} do not match {length} steps")
 
     def vectors(topic, field):
-        return torch.tensor([list(m[field]) for m in messages[topic]], dtype=torch.float32)
+        values = torch.tensor([list(m[field]) for m in messages[topic]], dtype=torch.float32)
+        if values.ndim != 2:
+            raise EpisodeFileError(path, f"channel {topic}: field {field!r} is not one vector per message")
+        return values
 
     td = TensorDict({}, batch_size=[length])
     nxt = TensorDict({}, batch_size=[length])
     for key, topic in CAMERA_TOPICS.items():
-        if topic in meta.get("views", []):
-            frames = torch.stack([_decode_image(m, path, topic) for m in messages[topic]])
+        if topic in views:
+            frames = [_decode_image(m, path, topic) for m in messages[topic]]
+            sizes = sorted({tuple(f.shape) for f in frames})
+            if len(sizes) != 1:
+                raise EpisodeFileError(path, f"channel {topic}: frames of different sizes {sizes}")
+            frames = torch.stack(frames)
             td.set(key, frames[:-1])
             nxt.set(key, frames[1:])
     states = vectors(STATE_TOPIC, "state")
@@ -264,17 +320,20 @@ def read_episode(path: str | Path) -> tuple[TensorDict, dict]:
             td.set(name, values[:-1].reshape(length, 1))
     td.set("next", nxt)
     td.set("language_instruction", NonTensorStack.from_list([meta.get("instruction", "")] * length))
-    return td, meta
+    return td
 
 
 def read_metadata(path: str | Path) -> dict:
     """Only the episode metadata record (cheap: no images decoded)."""
     path = Path(path)
     try:
-        with open(path, "rb") as stream:
-            for record in NonSeekingReader(stream, validate_crcs=True).iter_metadata():
-                if record.name == "episode":
-                    return {k: json.loads(v) for k, v in record.metadata.items()}
+        raw = None
+        for record in _reader(path.read_bytes()).iter_metadata():
+            if record.name == "episode":
+                raw = record.metadata
+                break
     except Exception as err:  # noqa: BLE001
         raise EpisodeFileError(path, f"corrupt or truncated MCAP ({type(err).__name__}: {err})") from err
-    raise EpisodeFileError(path, "episode metadata record missing")
+    if raw is None:
+        raise EpisodeFileError(path, "episode metadata record missing")
+    return _parse_metadata(path, raw)
