@@ -41,7 +41,7 @@ from torchrl.modules.vla import VLAWrapperBase
 from .action_heads import make_action_head
 from .config import NativeMemConfig
 from .language import Vocabulary
-from .transformer import Block, key_padding, sinusoidal
+from .transformer import Block, key_padding, reuse_context_kv, sinusoidal
 from .vision import VisionEncoder
 
 
@@ -170,6 +170,9 @@ class NativeMemPolicy(VLAWrapperBase):
     def memory_tokens(self, memory: Memory):
         """M_t: q̂ [B, L, V, D] -> [b_mem, {m_τ^v}] tokens [B, 1 + L*V, width], valid."""
         q_hat, mask, step = memory
+        used = mask.bool().any(0)
+        if not bool(used.all()):  # a preallocated queue not yet full: cost follows the frames held, not capacity
+            q_hat, mask, step = q_hat[:, used], mask[:, used], step[:, used]
         b, slots, views = q_hat.shape[:3]
         if views != len(self.config.views):
             raise ValueError(f"memory has {views} views per slot, the policy has {len(self.config.views)}")
@@ -204,7 +207,8 @@ class NativeMemPolicy(VLAWrapperBase):
 
     def sample_chunk(self, images, state, words, memory: Memory | None = None, *, random: bool = False):
         context, valid = self.encode(images, state, words, memory)
-        return self.head.sample(context, valid, random=random)
+        with reuse_context_kv(self.head):  # every Euler step attends to the same backbone tokens
+            return self.head.sample(context, valid, random=random)
 
     # -- VLAWrapperBase hook ---------------------------------------------------------------
     def _predict_chunk(self, tensordict: TensorDictBase) -> torch.Tensor:

@@ -3,11 +3,17 @@
 Masks follow SDPA's boolean convention: ``True`` = this key takes part. A
 key-padding mask ``[B, S]`` is broadcast to ``[B, 1, 1, S]`` (all heads, all
 queries); a masked key gets exactly zero attention weight.
+
+``reuse_context_kv(module)`` lets every cross-attention inside ``module``
+project a given context tensor to keys and values once per block: the flow
+head's Euler steps all attend to the same backbone tokens, and recomputing
+those K/V each step was most of the history-dependent cost of the head.
 """
 
 from __future__ import annotations
 
 import math
+from contextlib import contextmanager
 
 import torch
 import torch.nn.functional as F
@@ -42,15 +48,47 @@ class Attention(nn.Module):
         self.q = nn.Linear(width, width)
         self.kv = nn.Linear(width, 2 * width)
         self.out = nn.Linear(width, width)
+        self._context_kv: dict | None = None  # {id(context): (context, version, k, v)} inside reuse_context_kv
+
+    def keys_values(self, context: torch.Tensor):
+        cache = self._context_kv
+        if cache is not None:
+            hit = cache.get(id(context))
+            if hit is not None and hit[0] is context and hit[1] == context._version:
+                return hit[2], hit[3]
+        k, v = self.kv(context).view(context.shape[0], context.shape[1], 2, self.heads, -1).permute(2, 0, 3, 1, 4)
+        if cache is not None:
+            cache[id(context)] = (context, context._version, k, v)
+        return k, v
 
     def forward(self, x: torch.Tensor, context: torch.Tensor | None = None,
                 mask: torch.Tensor | None = None) -> torch.Tensor:
-        context = x if context is None else context
         b, n, w = x.shape
         q = self.q(x).view(b, n, self.heads, -1).transpose(1, 2)
-        k, v = self.kv(context).view(b, context.shape[1], 2, self.heads, -1).permute(2, 0, 3, 1, 4)
+        if context is None:  # self-attention: x changes every call, nothing to reuse
+            k, v = self.kv(x).view(b, n, 2, self.heads, -1).permute(2, 0, 3, 1, 4)
+        else:
+            k, v = self.keys_values(context)
         y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
         return self.out(y.transpose(1, 2).reshape(b, n, w))
+
+
+@contextmanager
+def reuse_context_kv(module: nn.Module):
+    """Inside this block, each cross-attention of ``module`` computes K/V of a context tensor once.
+
+    Exactly the same numbers as without it (the same projection of the same
+    tensor); a context changed in place is projected again. The cache is
+    dropped on exit, so weights updated between blocks are never stale.
+    """
+    layers = [m for m in module.modules() if isinstance(m, Attention)]
+    for layer in layers:
+        layer._context_kv = {}
+    try:
+        yield
+    finally:
+        for layer in layers:
+            layer._context_kv = None
 
 
 class MLP(nn.Sequential):
