@@ -7,6 +7,8 @@ import json
 import sys
 from pathlib import Path
 
+from nativemem_rl.sb3_baseline import add_sb3_verb
+
 
 def quickstart(args) -> int:
     """Collect expert demonstrations to MCAP, print the dataset summary, draw a contact sheet."""
@@ -190,6 +192,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("tasks", help=tasks.__doc__, description=tasks.__doc__)
     p.set_defaults(func=tasks)
     add_training_verbs(sub)
+    add_sb3_verb(sub)
     return parser
 
 
