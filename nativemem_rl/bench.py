@@ -203,8 +203,9 @@ def bench_cmd(args) -> int:
             + ([] if args.progress else ["--no-progress"]))
         results[name] = script.run(script_args)
         results[name]["command"] = command
+        json_path = figures / "benchmarks.json"
+        json_path.write_text(json.dumps(results, indent=2))  # what is done so far survives a later failure
     results["seconds"] = round(time.time() - started, 1)
-    json_path = figures / "benchmarks.json"
     json_path.write_text(json.dumps(results, indent=2))
     pngs = plot(results, figures)
     md = out / "BENCHMARKS.md"

@@ -31,25 +31,25 @@ from nativemem_rl import bench
 from nativemem_rl.batches import cached_memory, history_frames, history_steps
 from nativemem_rl.losses import Stage1MemoryLoss, Stage2FinetuneLoss
 
-ROWS = 512
+ROWS = 512  # plus room for the longest history
 EVERY = 4  # memory_every of the stage configs
 
 
-def synthetic_rows(cfg, device: str):
+def synthetic_rows(cfg, rows: int):
     g = torch.Generator().manual_seed(0)
     size = cfg.image_size
-    data = TensorDict({("observation", v): torch.randint(0, 256, (ROWS, 3, size, size), dtype=torch.uint8,
-                                                         generator=g) for v in cfg.views}, batch_size=[ROWS])
-    data.set("step", torch.arange(ROWS))
-    data.set(("observation", "state"), torch.randn(ROWS, cfg.state_dim, generator=g))
-    cache = torch.randn(ROWS, len(cfg.views), cfg.vision_width, generator=g)
+    data = TensorDict({("observation", v): torch.randint(0, 256, (rows, 3, size, size), dtype=torch.uint8,
+                                                         generator=g) for v in cfg.views}, batch_size=[rows])
+    data.set("step", torch.arange(rows))
+    data.set(("observation", "state"), torch.randn(rows, cfg.state_dim, generator=g))
+    cache = torch.randn(rows, len(cfg.views), cfg.vision_width, generator=g)
     return data, cache
 
 
 def make_batch(policy, data, cache, batch: int, slots: int, memory: str, g: torch.Generator) -> TensorDict:
     """Rows at random ``index`` with ``slots`` history frames each (first frame + every EVERY-th before it)."""
     cfg = policy.config
-    index = torch.randint(slots * EVERY, ROWS, (batch,), generator=g)
+    index = torch.randint(slots * EVERY, len(data), (batch,), generator=g)
     h_index = (index[:, None] - EVERY * torch.arange(slots - 1, -1, -1)[None]).clamp_min(0)
     h_index[:, 0] = 0  # the pinned first frame
     h_mask = torch.ones(batch, slots, dtype=torch.bool)
@@ -102,7 +102,7 @@ def run(args) -> dict:
     capacities = [int(x) for x in (args.capacities or ("16" if quick else "16,64,256")).split(",")]
     windows = [int(x) for x in (args.windows or ("1,4" if quick else "1,2,4,8,16")).split(",")]
     native, _, tokenizer = bench.default_models(device)
-    data, cache = synthetic_rows(native.config, device)
+    data, cache = synthetic_rows(native.config, ROWS + EVERY * max(capacities + [w + 2 for w in windows]))
     stage2 = Stage2FinetuneLoss(native, tokenizer)
     jobs = [("stage2", c) for c in capacities] + [("stage1", w) for w in windows]
     bar = tqdm(total=len(capacities) * 2 * (steps + 1) + len(windows) * (steps + 1), desc="train",
