@@ -49,6 +49,8 @@ class CollectConfig:
     jpeg_quality: int = 90
     task_kwargs: dict = field(default_factory=dict)
     progress: bool = True
+    noise_std: float = 0.0      # expert policy: Gaussian noise on its motion (DART); pair with expert_labels
+    beta: float = 0.0           # checkpoint policy: probability that the expert acts instead (DAgger)
     # memory queue of a checkpoint policy that has a memory tokenizer
     memory_capacity: int = 32
     memory_every: int = 5
@@ -58,6 +60,7 @@ class CollectConfig:
                   ("policy", self.policy in SCRIPTED or is_checkpoint(self.policy),
                    f"one of {list(SCRIPTED)} or a checkpoint folder"),
                   ("memory_every", self.memory_every >= 1, ">= 1"), ("memory_capacity", self.memory_capacity >= 2, ">= 2"),
+                  ("noise_std", self.noise_std >= 0, ">= 0"), ("beta", 0 <= self.beta <= 1, "in [0, 1]"),
                   ("obs_mode", self.obs_mode in ("rgb", "state"), "'rgb' or 'state'"),
                   ("image_format", self.image_format in ("png", "jpeg"), "'png' or 'jpeg'"),
                   ("jpeg_quality", 1 <= self.jpeg_quality <= 100, "in 1..100"),
@@ -142,7 +145,8 @@ def _collect_pass(cfg: CollectConfig, out: Path, todo: list[int], result: Collec
     schedules = [todo[w::workers] for w in range(workers)]
     env = make_scheduled_env(cfg.task, schedules, seed=cfg.seed, obs_mode=cfg.obs_mode, image_size=cfg.image_size,
                              **cfg.task_kwargs)
-    policy = make_policy(cfg.policy, cfg.task, env.action_spec, seed=cfg.seed, expert_labels=cfg.expert_labels)
+    policy = make_policy(cfg.policy, cfg.task, env.action_spec, seed=cfg.seed, expert_labels=cfg.expert_labels,
+                         noise_std=cfg.noise_std, beta=cfg.beta)
     if is_checkpoint(cfg.policy):
         tokenizer = load_learned(cfg.policy)[1]
         if tokenizer is not None:  # the memory queue the policy reads, updated at its own rate
@@ -165,6 +169,7 @@ def _collect_pass(cfg: CollectConfig, out: Path, todo: list[int], result: Collec
             write_episode(episode_path(out, index), episode, {
                 "task": cfg.task, "episode_index": index, "seed": episode_seed(index, cfg.seed),
                 "collection_seed": cfg.seed, "policy": cfg.policy, "expert_labels": cfg.expert_labels,
+                "noise_std": cfg.noise_std, "beta": cfg.beta,
                 "env_kwargs": {"obs_mode": cfg.obs_mode, "image_size": cfg.image_size, **cfg.task_kwargs},
                 "controller": "pd_ee_delta_pos", "control_freq": CONTROL_FREQ,
                 "instruction": episode["language_instruction"][0], "success": success,

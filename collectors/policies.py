@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torchrl.collectors import RandomPolicy
@@ -31,6 +32,45 @@ class ExpertLabeller(TensorDictModuleBase):
         tensordict = self.policy(tensordict)
         tensordict.set(self.label_key, label)
         return tensordict
+
+
+class NoisyExpert(TensorDictModuleBase):
+    """DART-style behaviour policy: the expert's action plus Gaussian noise on the motion (dx, dy, dz).
+
+    The gripper command is left clean. Collected with ``expert_labels`` the clean
+    expert action at every visited state is stored too, so the learner sees the
+    states a slightly-off policy reaches, labelled with how to recover.
+    """
+
+    def __init__(self, expert, std: float, seed: int = 0):
+        super().__init__()
+        self.expert, self.std = expert, float(std)
+        self.in_keys, self.out_keys = list(expert.in_keys), ["action"]
+        self._generator = torch.Generator().manual_seed(seed)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        action = self.expert(tensordict).get("action")
+        noise = torch.randn(action.shape, generator=self._generator) * self.std
+        noise[..., 3:] = 0
+        return tensordict.set("action", (action + noise.to(action.device)).clamp(-1.0, 1.0))
+
+
+class BetaMixture(TensorDictModuleBase):
+    """DAgger's behaviour policy: each step and env, the expert acts with probability ``beta``."""
+
+    def __init__(self, policy, expert, beta: float, seed: int = 0):
+        super().__init__()
+        self.policy, self.expert, self.beta = policy, expert, float(beta)
+        self.in_keys = list(dict.fromkeys([*getattr(policy, "in_keys", []), *expert.in_keys]))
+        self.out_keys = list(getattr(policy, "out_keys", ["action"]))
+        self._generator = torch.Generator().manual_seed(seed)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        expert = self.expert(tensordict.select(*self.expert.in_keys).clone(False)).get("action")
+        tensordict = self.policy(tensordict)
+        action = tensordict.get("action")
+        pick = torch.rand(action.shape[:-1], generator=self._generator).to(action.device) < self.beta
+        return tensordict.set("action", torch.where(pick[..., None], expert.to(action.device), action))
 
 
 class FirstActionOfChunk(TensorDictModuleBase):
@@ -65,16 +105,24 @@ def load_learned(path: str):
     return FirstActionOfChunk(policy), tokenizer, meta
 
 
-def make_policy(name: str, task: str, action_spec, *, seed: int = 0, expert_labels: bool = False):
-    """``expert`` | ``memory-free`` | ``random`` | a checkpoint folder (see ``load_learned``)."""
+def make_policy(name: str, task: str, action_spec, *, seed: int = 0, expert_labels: bool = False,
+                noise_std: float = 0.0, beta: float = 0.0):
+    """``expert`` | ``memory-free`` | ``random`` | a checkpoint folder (see ``load_learned``).
+
+    ``noise_std`` > 0 makes the expert a ``NoisyExpert``; ``beta`` > 0 mixes the expert into a
+    checkpoint policy (``BetaMixture``); ``expert_labels`` stores the clean expert action."""
     if name == "expert":
         policy = make_expert(task, seed=seed)
+        if noise_std > 0:
+            policy = NoisyExpert(policy, noise_std, seed=seed)
     elif name == "memory-free":
         policy = make_expert(task, memory_free=True, seed=seed)
     elif name == "random":
         policy = RandomPolicy(action_spec)
     elif is_checkpoint(name):
         policy = load_learned(name)[0]
+        if beta > 0:
+            policy = BetaMixture(policy, make_expert(task, seed=seed), beta, seed=seed)
     else:
         raise ValueError(f"unknown policy {name!r}; choose one of {list(SCRIPTED)} or a checkpoint folder "
                          "(one holding config.json and weights.safetensors)")

@@ -16,16 +16,21 @@ from torchrl.data.vla import ACTION_CHUNK_KEY, ACTION_IS_PAD_KEY
 from .language import Vocabulary
 
 
-def action_chunks(data: TensorDictBase, index: torch.Tensor, lengths: torch.Tensor, horizon: int):
-    """Expert chunks a_t..a_{t+H-1} of the rows at storage ``index``; past the episode end the
-    last action repeats and ``is_pad`` is True. Returns ([B, H, A], [B, H])."""
+TARGET_KEYS = {"action": "action", "expert": ("expert", "action")}
+
+
+def action_chunks(data: TensorDictBase, index: torch.Tensor, lengths: torch.Tensor, horizon: int,
+                  target: str = "action"):
+    """Chunks a_t..a_{t+H-1} (``target``: executed actions or expert labels) of the rows at storage
+    ``index``; past the episode end the last action repeats and ``is_pad`` is True. -> ([B, H, A], [B, H])."""
     step = data.get("step")[index]
     length = lengths[data.get("episode")[index]]
     ahead = torch.arange(horizon)
     is_pad = step[:, None] + ahead[None] >= length[:, None]
     last = index + (length - 1 - step)
     rows = torch.minimum(index[:, None] + ahead[None], last[:, None])
-    return data.get("action")[rows.reshape(-1)].reshape(*rows.shape, -1).float(), is_pad
+    actions = data.get(TARGET_KEYS[target])
+    return actions[rows.reshape(-1)].reshape(*rows.shape, -1).float(), is_pad
 
 
 def with_current_frame(history_index: torch.Tensor, history_mask: torch.Tensor, index: torch.Tensor):
@@ -60,12 +65,12 @@ def cached_memory(token_cache: torch.Tensor, history_index: torch.Tensor, histor
 def loss_batch(data: TensorDictBase, rows: TensorDictBase, *, lengths: torch.Tensor, vocabulary: Vocabulary,
                instructions: list[str], horizon: int, max_words: int, memory: str = "none",
                token_cache: torch.Tensor | None = None,
-               views=(("observation", "image"), ("observation", "wrist_image"))) -> TensorDict:
+               views=(("observation", "image"), ("observation", "wrist_image")), target: str = "action") -> TensorDict:
     """Rows sampled by ``step_buffer`` -> a TensorDict for ``ActionLoss`` (``memory="none"``),
     ``Stage1MemoryLoss`` (``"frames"``: history + current frame as images) or
     ``Stage2FinetuneLoss`` (``"cached"``: q̂ looked up in ``token_cache``)."""
     index = rows.get("index")
-    chunk, is_pad = action_chunks(data, index, lengths, horizon)
+    chunk, is_pad = action_chunks(data, index, lengths, horizon, target)
     words = vocabulary.encode_batch(instructions, max_words)[rows.get("instruction_id")]
     out = TensorDict({"observation": {"state": rows.get(("observation", "state")).float()},
                       ("language", "tokens"): words, ACTION_CHUNK_KEY: chunk, ACTION_IS_PAD_KEY: is_pad},

@@ -65,6 +65,8 @@ def save_checkpoint(folder: str | Path, policy: NativeMemPolicy, tokenizer: Memo
         tensors.update(_tensors("tokenizer", tokenizer))
     meta = {"format": FORMAT, "version": VERSION, "model": policy.config.to_dict(),
             "has_tokenizer": tokenizer is not None, "extra": extra or {}}
+    if tokenizer is not None:
+        meta["tokenizer_pool"] = tokenizer.pool
     _write(folder / WEIGHTS, lambda p: save_file(tensors, str(p), metadata={"format": FORMAT,
                                                                             "version": str(VERSION)}))
     _write(folder / CONFIG, lambda p: p.write_text(json.dumps(meta, indent=2)))
@@ -129,6 +131,6 @@ def load_checkpoint(folder: str | Path) -> tuple[NativeMemPolicy, MemoryTokenize
     load_weights(policy, tensors, "policy", source=str(folder / WEIGHTS))
     tokenizer = None
     if meta.get("has_tokenizer"):
-        tokenizer = MemoryTokenizer.from_policy(policy)
+        tokenizer = MemoryTokenizer.from_policy(policy, meta.get("tokenizer_pool", "query"))
         load_weights(tokenizer, tensors, "tokenizer", source=str(folder / WEIGHTS))
     return policy, tokenizer, meta

@@ -7,6 +7,7 @@ import json
 import sys
 from pathlib import Path
 
+from nativemem_rl.bench import add_bench_verb
 from nativemem_rl.sb3_baseline import add_sb3_verb
 
 
@@ -132,6 +133,74 @@ def pipeline_cmd(args) -> int:
     return 0
 
 
+def eval_cmd(args) -> int:
+    """Evaluate a policy on held-out episodes with vectorized envs: success (95% CI), stages, failures, latency."""
+    from nativemem_rl.evaluation import EvalConfig, evaluate
+
+    out = args.out or str(Path(args.policy if Path(args.policy).is_dir() else "runs") / f"eval_{args.task}")
+    cfg = EvalConfig(task=args.task, policy=args.policy, episodes=args.episodes, num_envs=args.num_envs,
+                     seed=args.seed, query_every=args.query_every, memory_capacity=args.memory_capacity,
+                     memory_every=args.memory_every, use_memory=not args.no_memory, out=out,
+                     check_heldout=not args.no_heldout_check, progress=not args.no_progress)
+    report = evaluate(cfg)
+    print(Path(out, "eval.md").read_text().split("\n| episode")[0])
+    print(f"written: {out}/eval.json, eval.md, eval.png, episodes.png")
+    report.pop("episode_records")
+    print(json.dumps(report))
+    return 0
+
+
+def add_eval_verbs(sub) -> None:
+    from nativemem_rl.evaluation import HELDOUT_SEED
+
+    p = sub.add_parser("eval", help=eval_cmd.__doc__, description=eval_cmd.__doc__)
+    p.add_argument("--policy", required=True, help="checkpoint folder, or expert | memory-free | random")
+    p.add_argument("--task", required=True, help="e.g. PutBackBlock-v1")
+    p.add_argument("--episodes", type=int, default=50, help="held-out episodes 0..N-1 of --seed (default 50)")
+    p.add_argument("--num-envs", type=int, default=2, help="env worker processes (CPU) or batched envs (GPU)")
+    p.add_argument("--seed", type=int, default=HELDOUT_SEED,
+                   help=f"evaluation collection seed (default {HELDOUT_SEED}); checked against the training seeds")
+    p.add_argument("--query-every", type=int, default=0,
+                   help="control steps per policy query, executed from the chunk (default: half the chunk)")
+    p.add_argument("--memory-capacity", type=int, default=0, help="memory slots (default: as trained)")
+    p.add_argument("--memory-every", type=int, default=0, help="memory update period in steps (default: as trained)")
+    p.add_argument("--no-memory", action="store_true", help="run a memory checkpoint without its memory")
+    p.add_argument("--no-heldout-check", action="store_true", help="skip the training-seed overlap check")
+    p.add_argument("--out", help="report folder (default <policy>/eval_<task>)")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=eval_cmd)
+    p = sub.add_parser("dagger", help=dagger_cmd.__doc__, description=dagger_cmd.__doc__)
+    p.add_argument("--policy", required=True, help="stage 2 checkpoint folder to start from")
+    p.add_argument("--task", required=True)
+    p.add_argument("--out", required=True, help="run folder: data/, cache/, iter_NN/, dagger.json/.md/.png")
+    p.add_argument("--iters", type=int, default=3)
+    p.add_argument("--episodes-per-iter", type=int, default=16)
+    p.add_argument("--beta", default="0.5,0.25,0",
+                   help="expert-mixing probability per iteration: comma list (last repeats) or exp:BASE")
+    p.add_argument("--steps-per-iter", type=int, default=500, help="stage 2 optimizer steps per iteration")
+    p.add_argument("--eval-episodes", type=int, default=50)
+    p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--bc-baseline", action="store_true",
+                   help="also run behaviour cloning with as many new (noisy-expert) labels, for the comparison plot")
+    p.add_argument("overrides", nargs="*", metavar="key=value", help="stage 2 config overrides")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=dagger_cmd)
+
+
+def dagger_cmd(args) -> int:
+    """DAgger: roll out a stage 2 policy (beta-mixed with the expert), label every state, aggregate, fine-tune, evaluate."""
+    from nativemem_rl.dagger import DaggerConfig, run_dagger
+
+    cfg = DaggerConfig(policy=args.policy, task=args.task, out=args.out, iters=args.iters,
+                       episodes_per_iter=args.episodes_per_iter, beta=args.beta, steps_per_iter=args.steps_per_iter,
+                       eval_episodes=args.eval_episodes, workers=args.workers, bc_baseline=args.bc_baseline,
+                       progress=not args.no_progress, overrides=args.overrides)
+    report = run_dagger(cfg)
+    print(Path(args.out, "dagger.md").read_text())
+    print(json.dumps(report))
+    return 0
+
+
 def add_training_verbs(sub) -> None:
     p = sub.add_parser("train", help=train_cmd.__doc__, description=train_cmd.__doc__)
     p.add_argument("--config", required=True, help="configs/train/stage{0,1,2}.yaml")
@@ -192,7 +261,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("tasks", help=tasks.__doc__, description=tasks.__doc__)
     p.set_defaults(func=tasks)
     add_training_verbs(sub)
+    add_eval_verbs(sub)
     add_sb3_verb(sub)
+    add_bench_verb(sub)
     return parser
 
 

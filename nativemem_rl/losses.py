@@ -149,16 +149,20 @@ class Stage1MemoryLoss(_NativeActionLoss):
 
     default_keys = _AcceptedKeys
 
-    def __init__(self, policy: NativeMemPolicy, tokenizer: MemoryTokenizer, *, reduction: str = "mean"):
+    def __init__(self, policy: NativeMemPolicy, tokenizer: MemoryTokenizer, *, reduction: str = "mean",
+                 train_vla: bool = False):
         super().__init__(policy, reduction=reduction)
         self.tokenizer = tokenizer
+        self.train_vla = train_vla  # the "unfrozen VLA during stage 1" ablation
         self._apply_freezing()
 
     def _trainable(self):
-        return list(self.tokenizer.named_parameters(prefix="tokenizer")) + self.policy.parameter_groups()["memory"]
+        policy = (list(self.policy.named_parameters(prefix="policy")) if self.train_vla
+                  else self.policy.parameter_groups()["memory"])
+        return list(self.tokenizer.named_parameters(prefix="tokenizer")) + policy
 
     def _frozen_modules(self):
-        return [self.policy]
+        return [] if self.train_vla else [self.policy]
 
     def _memory_keys(self):
         k = self.tensor_keys

@@ -12,7 +12,10 @@ single description of a stage. Presets:
 
 - ``tiny``: 3 episodes at 32x32, a ~90 k-parameter model, a few dozen steps per
   stage (a smoke run of every piece; a minute or two on 2 cores).
-- ``cpu-small``: 32 episodes at 64x64, the default model (16x16 patches, width
+- ``cpu-small``: 64 episodes at 64x64 of the expert with DART noise (std 0.05 on its motion: 0.1 already broke 1 of 4 PutBackBlock episodes, 0.2 all; the
+  clean expert action of every visited state is stored and is what every stage imitates:
+  ``data.target=expert``; clean demonstrations alone gave 0/10 closed-loop successes on
+  PutBackBlock although the policy matched the expert to 0.05 on the expert's own states), the default model (16x16 patches, width
   128) at batch 32 and 1 thread; measured here 3.6 / 2.0 / 3.6 steps/s for
   stages 0 / 1 / 2, so 4000 / 2000 / 3000 steps take about 19 / 17 / 14 minutes
   and the whole pipeline about an hour (of the 90-minute budget) on 2 cores.
@@ -34,19 +37,19 @@ TINY_MODEL = ["model.image_size=32", "model.patch_size=16", "model.vision_width=
 
 PRESETS = {
     "tiny": {
-        "collect": {"episodes": 3, "image_size": 32, "workers": 1},
+        "collect": {"episodes": 3, "image_size": 32, "workers": 1, "noise_std": 0.05, "expert_labels": True},
         "common": ["data.batch_size=8", "run.log_every=5", "run.checkpoint_every=10", "data.memory_every=4",
-                   "optim.warmup_steps=5", "optim.lr=3e-3", "run.threads=1"],
+                   "optim.warmup_steps=5", "optim.lr=3e-3", "run.threads=1", "data.target=expert"],
         "stages": {0: TINY_MODEL + ["optim.steps=40"], 1: ["optim.steps=20", "data.window=2"],
                    2: ["optim.steps=20", "data.capacity=6"]},
     },
     "cpu-small": {
-        "collect": {"episodes": 32, "image_size": 64, "workers": 2},
+        "collect": {"episodes": 64, "image_size": 64, "workers": 2, "noise_std": 0.05, "expert_labels": True},
         "common": ["data.batch_size=32", "run.log_every=20", "run.checkpoint_every=250", "data.memory_every=8",
-                   "run.threads=1"],  # 2 threads ran ~7x slower on the loaded 2-core machine
+                   "run.threads=1", "data.target=expert"],  # 2 threads ran ~7x slower on the loaded 2-core machine
         "stages": {0: ["model.image_size=64", "model.patch_size=16", "optim.steps=4000"],
                    1: ["optim.steps=2000", "data.window=3"],
-                   2: ["optim.steps=3000", "data.capacity=12"]},
+                   2: ["optim.steps=3000", "data.capacity=16"]},
     },
 }
 
@@ -80,8 +83,8 @@ def run_pipeline(task: str, preset: str, out: str | Path, *, progress: bool = Tr
 
     t0 = time.perf_counter()
     c = PRESETS[preset]["collect"]
-    result = collect(CollectConfig(task=task, episodes=c["episodes"], out=str(out / "demos"), workers=c["workers"],
-                                   image_size=c["image_size"], obs_mode="rgb", resume=True, progress=progress))
+    result = collect(CollectConfig(task=task, out=str(out / "demos"), obs_mode="rgb", resume=True, progress=progress,
+                                   **c))
     record("collect", not result.written, t0, episodes=c["episodes"], written=len(result.written),
            successes=result.successes)
     t0 = time.perf_counter()

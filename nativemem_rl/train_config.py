@@ -31,6 +31,8 @@ class DataConfig:
     memory_every: int = 4                 # memory update rate, control steps between memory frames
     window: int = 4                       # stage 1: recent frames besides the first and the current one
     capacity: int = 16                    # stage 2: memory slots (first frame + most recent frames)
+    target: str = "action"                # action chunks to imitate: "action" (executed) or "expert"
+                                          # (the expert label of each visited state: DART / DAgger data)
 
 
 @dataclass
@@ -49,6 +51,7 @@ class StageConfig:
     init: str = ""                        # checkpoint to start from (stage 1: stage 0's, stage 2: stage 1's)
     train_vision: bool = True             # stages 0 and 2: also train the VLA's vision encoder
     token_cache: str = ""                 # stage 2: q̂ cache file; "" = the one of init's tokenizer in data.cache
+    train_vla: bool = False               # stage 1 ablation: also train the VLA (the paper freezes it)
 
 
 @dataclass
@@ -88,12 +91,16 @@ class TrainConfig:
                 problems.append(f"{key} must be >= 1, got {value}")
         if self.data.window < 0 or self.optim.warmup_steps < 0 or self.run.eval_every < 0:
             problems.append("data.window, optim.warmup_steps and run.eval_every must be >= 0")
+        if self.data.target not in ("action", "expert"):
+            problems.append(f"data.target must be 'action' or 'expert', got {self.data.target!r}")
         if self.data.capacity < 2 and self.stage.stage == 2:
             problems.append(f"data.capacity must be >= 2 for stage 2, got {self.data.capacity}")
         if not 0.0 <= self.optim.min_lr_ratio <= 1.0:
             problems.append(f"optim.min_lr_ratio must be in [0, 1], got {self.optim.min_lr_ratio}")
         if self.optim.lr <= 0:
             problems.append(f"optim.lr must be > 0, got {self.optim.lr}")
+        if self.optim.weight_decay < 0:
+            problems.append(f"optim.weight_decay must be >= 0, got {self.optim.weight_decay}")
         if problems:
             raise ValueError("train config: " + "; ".join(problems))
 
@@ -126,8 +133,9 @@ class TrainConfig:
                 built[name] = from_dict(hints[name], section)
             except TypeError as err:  # from_dict names the field: "lr: expected a number ..."
                 raise TypeError(f"{name}.{err}") from err
-            except ValueError as err:
-                raise ValueError(f"{name}: {err}") from err
+            except ValueError as err:  # "lr: expected a finite number" -> "optim.lr: ..."; checks of the model
+                field_error = str(err).split(":")[0] in {f.name for f in dataclasses.fields(hints[name])}
+                raise ValueError(f"{name}.{err}" if field_error else f"{name}: {err}") from err
         return cls(**built)
 
 

@@ -111,8 +111,11 @@ class StepSampler:
         return rows
 
 
-def check_data_fits_model(dataset, model: NativeMemConfig) -> None:
+def check_data_fits_model(dataset, model: NativeMemConfig, target: str = "action") -> None:
     data = dataset.data
+    if target == "expert" and ("expert", "action") not in data.keys(include_nested=True):
+        raise ValueError(f"data.target=expert but {dataset.path} has no expert labels: collect with "
+                         "--expert-labels (every episode of the folder needs them)")
     for view in model.views:
         key = ("observation", view)
         if key not in data.keys(include_nested=True):
@@ -237,7 +240,8 @@ def build_stage(cfg: TrainConfig, dataset, *, resume_from: Path | None = None,
     if stage == 0:
         return StageModel(ActionLoss(policy, train_vision=cfg.stage.train_vision), policy, None, "none", 1)
     if stage == 1:
-        return StageModel(Stage1MemoryLoss(policy, tokenizer), policy, tokenizer, "frames", cfg.data.window + 1)
+        loss = Stage1MemoryLoss(policy, tokenizer, train_vla=cfg.stage.train_vla)
+        return StageModel(loss, policy, tokenizer, "frames", cfg.data.window + 1)
     digest = weights_hash(tokenizer)
     path = Path(cfg.stage.token_cache) if cfg.stage.token_cache else cache_path(cfg.data.cache, digest)
     tokens, info = read_token_cache(path, cfg.data.cache, expect_hash=digest)
@@ -393,7 +397,7 @@ def train(cfg: TrainConfig, *, evaluate: Evaluate | None = None, given_model: di
             state = load_trainer_state(resume_from)
         torch.manual_seed(cfg.run.seed)
         stage = build_stage(cfg, dataset, resume_from=resume_from, given_model=given_model)
-        check_data_fits_model(dataset, stage.policy.config)
+        check_data_fits_model(dataset, stage.policy.config, cfg.data.target)
         start = state["step"] if state else 0
         if start >= cfg.optim.steps and completed_model(out):
             return json.loads((out / "result.json").read_text()) if (out / "result.json").is_file() else {
@@ -433,7 +437,7 @@ def train(cfg: TrainConfig, *, evaluate: Evaluate | None = None, given_model: di
             return loss_batch(data, rows, lengths=dataset.lengths, vocabulary=stage.policy.vocabulary,
                               instructions=dataset.instructions, horizon=stage.policy.config.chunk_size,
                               max_words=stage.policy.config.max_words, memory=stage.memory,
-                              token_cache=stage.token_cache, views=views)
+                              token_cache=stage.token_cache, views=views, target=cfg.data.target)
 
         checkpointer = Checkpointer(trainer, cfg, stage, optimizer, scheduler, sampler, log)
         trainer.register_op("process_optim_batch", sample_loss_batch)

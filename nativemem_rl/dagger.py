@@ -1,0 +1,203 @@
+"""DAgger-style online fine-tuning of a stage 2 NativeMEM checkpoint.
+
+Iteration i:
+
+1. roll out the current policy mixed with the expert (``BetaMixture``: the expert acts with
+   probability beta_i) on fresh episodes of collection seed ``seed + i``; the closed-loop
+   expert labels every visited state (``("expert", "action")``);
+2. add the episodes to the dataset: ``out/data`` holds hard links to the original episode
+   files and to every iteration's rollouts (no copy, nothing rewritten), rebuilt into
+   ``out/cache`` and its q̂ token cache (the tokenizer stays frozen, so cached q̂ stay valid);
+3. continue stage 2 from the current checkpoint on the aggregated data (``data.target=expert``);
+4. evaluate on the held-out episodes.
+
+With ``bc_baseline=True`` a second chain continues stage 2 from the same start on the same
+number of new expert labels collected by the noisy expert instead of the policy (behaviour
+cloning with as many labels), so the plot compares the two at equal label counts.
+Finished iterations are skipped when the command is run again.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from .checkpoint import read_meta
+from .collectors.collect import CollectConfig, collect
+from .collectors.dataset import build_cache, episode_files
+from .evaluation import HELDOUT_SEED, EvalConfig, evaluate
+from .token_cache import write_token_cache
+from .train_config import TrainConfig
+
+DAGGER_SEED = 2000  # iteration i collects with seed DAGGER_SEED + i (BC baseline: + 500)
+
+
+def parse_beta(schedule: str, iters: int) -> list[float]:
+    """"0.5,0.25,0" -> one beta per iteration (the last value repeats); "exp:0.5" -> 0.5, 0.25, ..."""
+    try:
+        if schedule.startswith("exp:"):
+            base = float(schedule[4:])
+            betas = [base ** (i + 1) for i in range(iters)]
+        else:
+            values = [float(v) for v in schedule.split(",") if v.strip()]
+            betas = [values[min(i, len(values) - 1)] for i in range(iters)]
+    except (ValueError, IndexError):
+        raise ValueError(f"--beta {schedule!r}: expected comma-separated numbers or exp:BASE") from None
+    if any(not 0 <= b <= 1 for b in betas):
+        raise ValueError(f"--beta {schedule!r}: every beta must be in [0, 1], got {betas}")
+    return betas
+
+
+@dataclass
+class DaggerConfig:
+    policy: str                  # stage 2 checkpoint to start from
+    task: str
+    out: str
+    iters: int = 3
+    episodes_per_iter: int = 16
+    beta: str = "0.5,0.25,0"
+    steps_per_iter: int = 500    # stage 2 optimizer steps per iteration
+    eval_episodes: int = 50
+    eval_seed: int = HELDOUT_SEED
+    workers: int = 2
+    bc_baseline: bool = False
+    noise_std: float = 0.3       # BC baseline's noisy expert
+    progress: bool = True
+    overrides: list = field(default_factory=list)
+
+    def __post_init__(self):
+        bad = [f"{k}={getattr(self, k)!r} (must be >= 1)" for k in ("iters", "episodes_per_iter", "steps_per_iter",
+                                                                     "eval_episodes", "workers") if getattr(self, k) < 1]
+        if bad:
+            raise ValueError("dagger config: " + "; ".join(bad))
+        meta = read_meta(self.policy)
+        stage = meta.get("extra", {}).get("train_config", {}).get("stage", {}).get("stage")
+        if not meta.get("has_tokenizer") or stage != 2:
+            raise ValueError(f"dagger --policy {self.policy}: expected a stage 2 checkpoint with a memory tokenizer "
+                             f"(got stage {stage}, tokenizer {bool(meta.get('has_tokenizer'))})")
+        self.betas = parse_beta(self.beta, self.iters)
+
+
+def _link_episodes(src: Path, data: Path, prefix: int) -> None:
+    """Hard-link every episode file of ``src`` into ``data`` as episode_<prefix><index>.mcap."""
+    data.mkdir(parents=True, exist_ok=True)
+    for path in episode_files(src):
+        target = data / f"episode_{prefix * 100_000 + int(path.stem.split('_')[1]):06d}.mcap"
+        if not target.exists():
+            try:
+                os.link(path, target)
+            except OSError:  # another file system: copy (the source stays untouched either way)
+                shutil.copy2(path, target)
+
+
+def _stage2_config(start: str, cache: Path, out: Path, steps: int, overrides) -> TrainConfig:
+    from .train_config import load_train_config
+
+    saved = read_meta(start)["extra"]["train_config"]
+    base = {k: v for k, v in saved.items() if k != "model"}
+    base["stage"] = {**saved["stage"], "init": str(start), "token_cache": ""}
+    base["data"] = {**saved["data"], "cache": str(cache), "target": "expert"}
+    base["optim"] = {**saved["optim"], "steps": steps, "warmup_steps": min(saved["optim"]["warmup_steps"], steps // 10)}
+    base["run"] = {**saved["run"], "out": str(out), "progress": False}
+    return load_train_config(None, list(overrides), base=base)
+
+
+def _chain(cfg: DaggerConfig, name: str, label: str, seed_offset: int, demos: Path) -> list[dict]:
+    from .training import completed_model, train
+
+    root = Path(cfg.out) / name
+    data, cache = root / "data", root / "cache"
+    _link_episodes(demos, data, 0)
+    start = read_meta(cfg.policy)
+    current, history = cfg.policy, []
+    capacity = start["extra"]["train_config"]["data"]["capacity"]
+    every = start["extra"]["train_config"]["data"]["memory_every"]
+    image_size = start["model"]["image_size"]
+    for i, beta in enumerate(cfg.betas):
+        it = root / f"iter_{i:02d}"
+        seed = DAGGER_SEED + seed_offset + i
+        if label == "dagger":
+            collect_cfg = CollectConfig(task=cfg.task, episodes=cfg.episodes_per_iter, out=str(it / "rollouts"),
+                                        workers=cfg.workers, policy=current, beta=beta, expert_labels=True,
+                                        seed=seed, image_size=image_size, resume=True, progress=cfg.progress,
+                                        memory_capacity=capacity, memory_every=every)
+        else:
+            collect_cfg = CollectConfig(task=cfg.task, episodes=cfg.episodes_per_iter, out=str(it / "rollouts"),
+                                        workers=cfg.workers, policy="expert", noise_std=cfg.noise_std,
+                                        expert_labels=True, seed=seed, image_size=image_size, resume=True,
+                                        progress=cfg.progress)
+        collected = collect(collect_cfg)
+        _link_episodes(it / "rollouts", data, i + 1)
+        built = build_cache(data, cache)
+        write_token_cache(current, cache, progress=cfg.progress)
+        train_cfg, raw = _stage2_config(current, cache, it / "train", cfg.steps_per_iter, cfg.overrides)
+        if not completed_model(train_cfg.run.out):
+            train(train_cfg)
+        current = str(it / "train" / "model")
+        report = evaluate(EvalConfig(task=cfg.task, policy=current, episodes=cfg.eval_episodes, num_envs=cfg.workers,
+                                     seed=cfg.eval_seed, out=str(it / "eval"), progress=cfg.progress))
+        manifest = json.loads((cache / "manifest.json").read_text())
+        history.append({"chain": label, "iteration": i, "beta": beta, "model": current,
+                        "rollout_successes": collected.successes + 0, "episodes": built.episodes,
+                        "expert_labels": manifest["total_steps"], "success_rate": report["success_rate"],
+                        "ci_low": report["ci_low"], "ci_high": report["ci_high"]})
+        print(f"[dagger] {label} iteration {i}: beta {beta}, {manifest['total_steps']} labels, "
+              f"success {report['success_rate']:.2f} [{report['ci_low']:.2f}, {report['ci_high']:.2f}]")
+    return history
+
+
+def run_dagger(cfg: DaggerConfig) -> dict:
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    saved = read_meta(cfg.policy)["extra"]["train_config"]
+    demos = Path(json.loads((Path(saved["data"]["cache"]) / "manifest.json").read_text())["source"])
+    start = evaluate(EvalConfig(task=cfg.task, policy=cfg.policy, episodes=cfg.eval_episodes, num_envs=cfg.workers,
+                                seed=cfg.eval_seed, out=str(out / "eval_start"), progress=cfg.progress))
+    start_labels = json.loads((Path(saved["data"]["cache"]) / "manifest.json").read_text())["total_steps"]
+    first = {"iteration": -1, "beta": None, "model": cfg.policy, "expert_labels": start_labels,
+             "success_rate": start["success_rate"], "ci_low": start["ci_low"], "ci_high": start["ci_high"]}
+    rows = [{"chain": "dagger", **first}] + _chain(cfg, "dagger", "dagger", 0, demos)
+    if cfg.bc_baseline:
+        rows += [{"chain": "bc", **first}] + _chain(cfg, "bc", "bc", 500, demos)
+    report = {"task": cfg.task, "start": cfg.policy, "betas": cfg.betas, "rows": rows}
+    (out / "dagger.json").write_text(json.dumps(report, indent=2))
+    plot_dagger(rows, out / "dagger.png", cfg.task)
+    lines = [f"# DAgger {cfg.task} from {cfg.policy}", "", "| chain | iteration | beta | expert labels | success (95% CI) |",
+             "|---|---|---|---|---|"]
+    lines += [f"| {r['chain']} | {r['iteration']} | {r['beta']} | {r['expert_labels']} | {r['success_rate']:.0%} "
+              f"({r['ci_low']:.0%}-{r['ci_high']:.0%}) |" for r in rows]
+    (out / "dagger.md").write_text("\n".join(lines) + "\n")
+    return report
+
+
+def plot_dagger(rows: list[dict], path: Path, task: str) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(8, 3))
+    for chain in dict.fromkeys(r["chain"] for r in rows):
+        rs = [r for r in rows if r["chain"] == chain]
+        err = [[r["success_rate"] - r["ci_low"] for r in rs], [r["ci_high"] - r["success_rate"] for r in rs]]
+        axes[0].errorbar([r["iteration"] + 1 for r in rs], [r["success_rate"] for r in rs], yerr=err, marker="o",
+                         capsize=3, label=chain)
+        axes[1].errorbar([r["expert_labels"] for r in rs], [r["success_rate"] for r in rs], yerr=err, marker="o",
+                         capsize=3, label=chain)
+    axes[0].set_xlabel("iteration (0 = start)")
+    axes[1].set_xlabel("expert labels in the dataset")
+    for ax in axes:
+        ax.set_ylabel("held-out success")
+        ax.set_ylim(-0.02, 1.02)
+        ax.legend(fontsize=7)
+    fig.suptitle(f"DAgger on {task}", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+__all__ = ["DaggerConfig", "run_dagger", "parse_beta"]

@@ -1,0 +1,395 @@
+"""Vectorized evaluation on held-out episodes: success with a 95% CI, cumulative stage success, failures, latency.
+
+Episodes are the indices ``0..episodes-1`` of an evaluation seed (default
+``HELDOUT_SEED``); episode ``i`` is reset with ``episode_seed(i, seed)`` whichever
+worker plays it, so two policies evaluated with the same seed meet the same
+scenes episode by episode (``torchrl.collectors.paired_comparison`` then
+compares them). Before running, the reset seeds are checked against every
+episode seed of the checkpoint's training data (the dataset manifests of each
+stage, following ``stage.init``); an overlap is an error.
+
+A NativeMEM checkpoint runs as in the paper's real-time inference:
+``MemoryTokens`` updates the memory queue at its own rate inside the env (every
+control step it is due), the policy is queried every ``query_every`` control
+steps for a chunk, and TorchRL's ``MultiAction`` executes that many actions of
+the chunk step by step. Scripted and other per-step policies are queried every
+step. The latency of every policy query (one batched forward for all envs) is
+recorded.
+
+Rollouts come from a TorchRL ``Collector`` with ``trajs_per_batch=1`` over a
+``ParallelEnv`` (one batched ManiSkill env on a GPU), as collection does. We do
+not run them through ``torchrl.collectors.Evaluator``: its episode sampling
+("first_done" / "per_env") cannot guarantee one fixed set of episode indices
+when workers reset from a schedule; its statistics (``bootstrap_estimate``,
+``paired_comparison``) are used as they are.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torchrl.collectors import Collector, bootstrap_estimate, paired_comparison
+from torchrl.envs import Compose, MultiAction, StepCounter, TransformedEnv
+from tqdm import tqdm
+
+from .collectors.dataset import MANIFEST
+from .collectors.policies import SCRIPTED, is_checkpoint, make_policy
+from .envs.factory import make_scheduled_env
+from .envs.maniskill_env import episode_seed
+from .memory import MemoryTokens
+
+HELDOUT_SEED = 1000  # collection seed of evaluation episodes; training collections use small seeds
+CHUNK_KEY = "action_chunk"  # the actions MultiAction executes, [*B, query_every, A]
+NONFINITE_KEY = ("eval", "nonfinite_action")
+
+
+def num_stages(task: str) -> int:
+    from mani_skill.utils.registration import REGISTERED_ENVS
+
+    if task not in REGISTERED_ENVS:
+        raise ValueError(f"unknown task {task!r}")
+    return int(getattr(REGISTERED_ENVS[task].cls, "NUM_STAGES", 1))
+
+
+# -- policies as the evaluator runs them ---------------------------------------------------------------
+class _TimedPolicy(TensorDictModuleBase):
+    """Times every query; a non-finite action is replaced by 0 (hold still) and flagged for that env only."""
+
+    def __init__(self, policy, out_key):
+        super().__init__()
+        self.policy, self.out_key = policy, out_key
+        self.in_keys = list(getattr(policy, "in_keys", []))
+        self.out_keys = [out_key, NONFINITE_KEY]
+        self.latencies: list[float] = []
+
+    def act(self, tensordict: TensorDictBase) -> torch.Tensor:
+        return self.policy(tensordict).get("action")
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        t0 = time.perf_counter()
+        action = self.act(tensordict)
+        self.latencies.append(time.perf_counter() - t0)
+        batch = tensordict.batch_dims
+        finite = torch.isfinite(action).flatten(batch).all(-1)
+        action = torch.where(finite.reshape(*finite.shape, *[1] * (action.ndim - batch)), action,
+                             torch.zeros_like(action))
+        tensordict.set(self.out_key, action)
+        tensordict.set(NONFINITE_KEY, (~finite).reshape(*finite.shape, 1))
+        return tensordict
+
+
+class StepPolicy(_TimedPolicy):
+    """A per-step policy (writes ``"action"``), queried every control step."""
+
+    def __init__(self, policy):
+        super().__init__(policy, "action")
+
+
+class ChunkPolicy(_TimedPolicy):
+    """A chunk VLA queried every ``query_every`` steps; the first ``query_every`` actions are executed."""
+
+    def __init__(self, policy, query_every: int):
+        chunk = policy.config.chunk_size
+        if not 1 <= query_every <= chunk:
+            raise ValueError(f"query_every must be in 1..{chunk} (the chunk size), got {query_every}")
+        super().__init__(policy, CHUNK_KEY)
+        self.query_every = query_every
+
+    def act(self, tensordict: TensorDictBase) -> torch.Tensor:
+        chunk = self.policy(tensordict).get(("vla_action", "chunk"))
+        return chunk[..., : self.query_every, :].clamp(-1.0, 1.0)
+
+
+class UniformRandom(TensorDictModuleBase):
+    """Uniform actions in [-1, 1] for whatever batch the env has (the chance-level reference)."""
+
+    in_keys, out_keys = [], ["action"]
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        return tensordict.set("action", torch.rand(*tensordict.batch_size, 4) * 2 - 1)
+
+
+# -- configuration -------------------------------------------------------------------------------------
+@dataclass
+class EvalConfig:
+    task: str
+    policy: str                         # a checkpoint folder, or expert | memory-free | random
+    episodes: int = 50
+    num_envs: int = 2
+    seed: int = HELDOUT_SEED
+    query_every: int = 0                # control steps per policy query (0: half the chunk)
+    memory_capacity: int = 0            # 0: the capacity the checkpoint was trained with
+    memory_every: int = 0               # 0: the memory rate the checkpoint was trained with
+    use_memory: bool = True             # False: run a memory checkpoint without its memory (ablation)
+    out: str = ""
+    sheet_episodes: int = 2             # episodes drawn in the contact sheet
+    check_heldout: bool = True
+    progress: bool = True
+    task_kwargs: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        checks = [("episodes", self.episodes >= 1, ">= 1"), ("num_envs", self.num_envs >= 1, ">= 1"),
+                  ("query_every", self.query_every >= 0, ">= 0"), ("seed", self.seed >= 0, ">= 0"),
+                  ("memory_capacity", self.memory_capacity == 0 or self.memory_capacity >= 2, "0 or >= 2"),
+                  ("memory_every", self.memory_every >= 0, ">= 0"),
+                  ("seed", episode_seed(self.episodes - 1, self.seed) < 2**32,
+                   f"small enough that reset seeds stay below 2**32, i.e. <= {2**32 // 1_000_003 - 1}"),
+                  ("policy", self.policy in SCRIPTED or is_checkpoint(self.policy),
+                   f"one of {list(SCRIPTED)} or a checkpoint folder")]
+        bad = [f"{name}={getattr(self, name)!r} (must be {rule})" for name, ok, rule in checks if not ok]
+        if bad:
+            raise ValueError("eval config: " + "; ".join(bad))
+        num_stages(self.task)
+
+
+# -- held-out check -------------------------------------------------------------------------------------
+def training_seeds(checkpoint: str | Path) -> tuple[set[int], list[str]]:
+    """Episode seeds of every dataset the checkpoint chain was trained on -> (seeds, manifests read).
+
+    Follows ``stage.init`` back to stage 0; raises if a training cache cannot be found."""
+    from .checkpoint import read_meta
+
+    seeds, manifests, folder, seen = set(), [], Path(checkpoint), set()
+    while folder is not None and str(folder) not in seen:
+        seen.add(str(folder))
+        train_config = read_meta(folder).get("extra", {}).get("train_config")
+        if not train_config:
+            raise FileNotFoundError(f"{folder}: no train_config recorded, so its training seeds are unknown")
+        manifest = Path(train_config["data"]["cache"]) / MANIFEST
+        if not manifest.is_file():
+            raise FileNotFoundError(f"{folder} was trained on {manifest.parent}, which is not there: cannot check "
+                                    "that the evaluation episodes are held out (pass --no-heldout-check to skip)")
+        if str(manifest) not in manifests:
+            manifests.append(str(manifest))
+            seeds.update(int(f["seed"]) for f in json.loads(manifest.read_text())["files"])
+        init = train_config.get("stage", {}).get("init") or ""
+        folder = Path(init) if init and int(train_config["stage"]["stage"]) > 0 else None
+    return seeds, manifests
+
+
+# -- the evaluation -------------------------------------------------------------------------------------
+def _episode_record(trajectory: TensorDictBase, seed: int) -> dict:
+    nxt = trajectory.get("next")
+    success = bool(nxt.get("success")[-1])
+    stage = int(nxt.get("stage")[-1])
+    nonfinite = trajectory.get(NONFINITE_KEY, None)
+    if success:
+        reason = None
+    elif nonfinite is not None and bool(nonfinite.any()):
+        reason = "non-finite action"
+    elif bool(nxt.get("fail")[-1]):
+        reason = f"task failure at S{stage}"
+    else:
+        reason = f"time limit at S{stage}"
+    index = int(trajectory.get("episode_index")[0])
+    return {"episode_index": index, "seed": episode_seed(index, seed), "success": success, "stage": stage,
+            "length": int(nxt.get("step_count")[-1]), "failure": reason}
+
+
+def run_episodes(task: str, policy, *, episodes: int, num_envs: int = 2, seed: int = HELDOUT_SEED,
+                 image_size: int = 64, obs_mode: str = "rgb", memory: MemoryTokens | None = None,
+                 query_every: int = 1, progress: bool = True, keep: int = 0, task_kwargs=None):
+    """Roll ``policy`` (a ``StepPolicy`` or ``ChunkPolicy``) over episodes ``0..episodes-1`` of ``seed``.
+
+    -> (records sorted by episode index, the first ``keep`` trajectories, env steps/s)."""
+    workers = max(1, min(num_envs, episodes))
+    schedules = [list(range(episodes))[w::workers] for w in range(workers)]
+    env = make_scheduled_env(task, schedules, seed=seed, obs_mode=obs_mode, image_size=image_size,
+                             **(task_kwargs or {}))
+    transforms = ([memory] if memory is not None else []) + [StepCounter()]
+    if isinstance(policy, ChunkPolicy):  # transforms before MultiAction run at every control step
+        transforms.append(MultiAction(action_key="action", chunk_key=CHUNK_KEY, stack_rewards=False))
+    env = TransformedEnv(env, Compose(*transforms))
+    collector = Collector(env, policy, frames_per_batch=16 * workers, total_frames=-1, trajs_per_batch=1,
+                          traj_format="cat", auto_register_policy_transforms=False)
+    records, kept, wanted, steps = {}, {}, set(range(episodes)), 0
+    bar = tqdm(total=episodes, desc=f"eval {task}", unit="ep", disable=not progress)
+    began = time.perf_counter()
+    try:
+        with torch.no_grad():
+            for trajectory in collector:
+                index = int(trajectory.get("episode_index")[0])
+                if index not in wanted:
+                    continue
+                record = _episode_record(trajectory, seed)
+                records[index] = record
+                steps += record["length"]
+                if index < keep:
+                    kept[index] = trajectory.exclude("memory").clone()
+                wanted.discard(index)
+                bar.update(1)
+                bar.set_postfix(success=f"{sum(r['success'] for r in records.values()) / len(records):.2f}")
+                if not wanted:
+                    break
+    finally:
+        bar.close()
+        collector.shutdown()
+        if not env.is_closed:
+            env.close()
+    seconds = time.perf_counter() - began
+    return [records[i] for i in sorted(records)], [kept[i] for i in sorted(kept)], steps / max(seconds, 1e-9)
+
+
+def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float, float]:
+    """95% Wilson score interval of a success rate (stays informative at 0/n and n/n, unlike the bootstrap)."""
+    if n == 0:
+        return 0.0, 1.0
+    p = successes / n
+    centre, half = p + z * z / (2 * n), z * (p * (1 - p) / n + z * z / (4 * n * n)) ** 0.5
+    return max(0.0, (centre - half) / (1 + z * z / n)), min(1.0, (centre + half) / (1 + z * z / n))
+
+
+def summarize(records: list[dict], stages: int, latencies: list[float], *, generator_seed: int = 0) -> dict:
+    """Success with its 95% Wilson interval (and TorchRL's percentile bootstrap), stages, failures, latency."""
+    success = torch.tensor([float(r["success"]) for r in records])
+    boot = bootstrap_estimate(success, statistic="mean", confidence=0.95, num_resamples=2000,
+                              generator=torch.Generator().manual_seed(generator_seed))
+    low, high = wilson_interval(int(success.sum()), len(records))
+    stage = torch.tensor([r["stage"] for r in records])
+    failures: dict[str, int] = {}
+    for r in records:
+        if r["failure"]:
+            failures[r["failure"]] = failures.get(r["failure"], 0) + 1
+    lat = torch.tensor(latencies or [float("nan")]) * 1000
+    return {"episodes": len(records), "success_rate": float(boot["estimate"]), "ci_low": low, "ci_high": high,
+            "bootstrap_ci": [float(boot["ci_low"]), float(boot["ci_high"])],
+            "stage_success": {f"S{i}": float((stage >= i).float().mean()) for i in range(1, stages + 1)},
+            "mean_length": float(torch.tensor([float(r["length"]) for r in records]).mean()),
+            "failures": dict(sorted(failures.items())), "queries": len(latencies),
+            "latency_ms_median": float(lat.median()), "latency_ms_p95": float(lat.quantile(0.95))}
+
+
+def build_policy(cfg: EvalConfig):
+    """-> (evaluator policy, MemoryTokens or None, image size, description of how it runs)."""
+    if not is_checkpoint(cfg.policy):
+        scripted = UniformRandom() if cfg.policy == "random" else make_policy(cfg.policy, cfg.task, None, seed=cfg.seed)
+        return StepPolicy(scripted), None, 64, {"kind": "scripted", "query_every": 1}
+    from .checkpoint import load_checkpoint
+
+    policy, tokenizer, meta = load_checkpoint(cfg.policy)
+    policy.eval()
+    data = meta.get("extra", {}).get("train_config", {}).get("data", {})
+    query_every = cfg.query_every or max(1, policy.config.chunk_size // 2)
+    memory, how = None, {"kind": "checkpoint", "query_every": query_every, "memory": False,
+                         "stage": meta.get("extra", {}).get("train_config", {}).get("stage", {}).get("stage")}
+    if tokenizer is not None and cfg.use_memory:
+        capacity = cfg.memory_capacity or int(data.get("capacity", 16))
+        every = cfg.memory_every or int(data.get("memory_every", 4))
+        memory = MemoryTokens(tokenizer.eval(), capacity=capacity, update_every=every)
+        how.update(memory=True, memory_capacity=capacity, memory_every=every)
+    return ChunkPolicy(policy, query_every), memory, policy.config.image_size, how
+
+
+def evaluate(cfg: EvalConfig) -> dict:
+    """Run the evaluation; writes ``eval.json``, ``eval.md``, ``eval.png`` and ``episodes.png`` under ``cfg.out``."""
+    reset_seeds = {episode_seed(i, cfg.seed) for i in range(cfg.episodes)}
+    heldout = {"checked": False}
+    if is_checkpoint(cfg.policy) and cfg.check_heldout:
+        seeds, manifests = training_seeds(cfg.policy)
+        overlap = sorted(reset_seeds & seeds)
+        if overlap:
+            raise ValueError(f"evaluation seed {cfg.seed} reuses {len(overlap)} training episode seed(s) "
+                             f"(e.g. {overlap[:3]}) of {manifests}: choose another --seed")
+        heldout = {"checked": True, "training_episodes": len(seeds), "manifests": manifests, "overlap": 0}
+    policy, memory, image_size, how = build_policy(cfg)
+    records, kept, steps_per_s = run_episodes(
+        cfg.task, policy, episodes=cfg.episodes, num_envs=cfg.num_envs, seed=cfg.seed, image_size=image_size,
+        memory=memory, query_every=how["query_every"], progress=cfg.progress, keep=cfg.sheet_episodes,
+        task_kwargs=cfg.task_kwargs)
+    report = {"task": cfg.task, "policy": cfg.policy, "seed": cfg.seed, "num_envs": cfg.num_envs, **how,
+              "heldout": heldout, "env_steps_per_s": round(steps_per_s, 2),
+              **summarize(records, num_stages(cfg.task), policy.latencies), "episode_records": records}
+    if cfg.out:
+        write_report(report, kept, Path(cfg.out))
+    return report
+
+
+# -- outputs --------------------------------------------------------------------------------------------
+def markdown(report: dict) -> str:
+    r = report
+    stages = " / ".join(f"{k} {v:.0%}" for k, v in r["stage_success"].items())
+    lines = [f"# eval {r['task']}: {r['policy']}", "",
+             f"- success **{r['success_rate']:.1%}** (95% Wilson CI {r['ci_low']:.1%} - {r['ci_high']:.1%}) over "
+             f"{r['episodes']} held-out episodes (seed {r['seed']}, episodes 0-{r['episodes'] - 1})",
+             f"- cumulative stage success: {stages}", f"- mean episode length {r['mean_length']:.1f} control steps",
+             f"- failures: {r['failures'] or 'none'}",
+             f"- policy query latency (all {r['num_envs']} envs in one forward): median "
+             f"{r['latency_ms_median']:.1f} ms, p95 {r['latency_ms_p95']:.1f} ms over {r['queries']} queries; "
+             f"query every {r['query_every']} control steps; env steps/s {r['env_steps_per_s']}",
+             f"- memory: {'capacity %s, update every %s steps' % (r['memory_capacity'], r['memory_every']) if r.get('memory') else 'none'}",
+             f"- held out: {'checked against %d training episodes' % r['heldout']['training_episodes'] if r['heldout']['checked'] else 'not checked'}",
+             "", "| episode | seed | success | stage | length | failure |", "|---|---|---|---|---|---|"]
+    lines += [f"| {e['episode_index']} | {e['seed']} | {e['success']} | S{e['stage']} | {e['length']} | "
+              f"{e['failure'] or ''} |" for e in r["episode_records"]]
+    return "\n".join(lines) + "\n"
+
+
+def plot_report(report: dict, path: Path) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = list(report["stage_success"])
+    fig, ax = plt.subplots(figsize=(1.2 * len(names) + 2, 3))
+    ax.bar(names, [report["stage_success"][n] for n in names], color="tab:blue")
+    ax.errorbar([names[-1]], [report["success_rate"]], yerr=[[report["success_rate"] - report["ci_low"]],
+                                                              [report["ci_high"] - report["success_rate"]]],
+                fmt="none", ecolor="black", capsize=4, label="success 95% CI")
+    ax.set_ylim(0, 1.05)
+    ax.set_ylabel("cumulative stage success")
+    ax.set_title(f"{report['task']} ({report['episodes']} held-out episodes)", fontsize=9)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def write_report(report: dict, kept: list[TensorDictBase], out: Path) -> None:
+    from .visualize import contact_sheet
+
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "eval.json").write_text(json.dumps(report, indent=2))
+    (out / "eval.md").write_text(markdown(report))
+    plot_report(report, out / "eval.png")
+    if kept:
+        contact_sheet([(f"ep {int(t['episode_index'][0])}", t) for t in kept], out / "episodes.png")
+
+
+def compare(first: dict, second: dict) -> dict:
+    """Paired success difference of two reports over the same held-out episodes (``first - second``)."""
+    a = {e["episode_index"]: float(e["success"]) for e in first["episode_records"]}
+    b = {e["episode_index"]: float(e["success"]) for e in second["episode_records"]}
+    if first["seed"] != second["seed"] or set(a) != set(b):
+        raise ValueError("compare: the two evaluations must use the same seed and episodes")
+    keys = sorted(a)
+    result = paired_comparison(torch.tensor([a[k] for k in keys]), torch.tensor([b[k] for k in keys]),
+                               num_resamples=2000, generator=torch.Generator().manual_seed(0))
+    return {k: float(v) for k, v in result.items()}
+
+
+def periodic_evaluator(task: str, *, episodes: int = 10, num_envs: int = 2, seed: int = HELDOUT_SEED,
+                       query_every: int = 0, capacity: int = 16, every: int = 4):
+    """The trainer's ``evaluate(policy, tokenizer, step)`` hook, running this evaluator on the live model."""
+
+    def run(policy, tokenizer, step: int) -> dict:
+        memory = MemoryTokens(tokenizer, capacity=capacity, update_every=every) if tokenizer is not None else None
+        chunked = ChunkPolicy(policy, query_every or max(1, policy.config.chunk_size // 2))
+        records, _, _ = run_episodes(task, chunked, episodes=episodes, num_envs=num_envs, seed=seed,
+                                     image_size=policy.config.image_size, memory=memory, progress=False)
+        s = summarize(records, num_stages(task), chunked.latencies)
+        return {"success_rate": s["success_rate"], "mean_length": s["mean_length"],
+                **{f"stage_{k}": v for k, v in s["stage_success"].items()}}
+
+    return run
+
+
+__all__ = ["EvalConfig", "evaluate", "run_episodes", "summarize", "compare", "training_seeds", "ChunkPolicy",
+           "StepPolicy", "periodic_evaluator", "HELDOUT_SEED"]

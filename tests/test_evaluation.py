@@ -1,0 +1,91 @@
+"""The evaluator (held-out episodes, chunked execution with the memory queue, statistics) and DAgger, on the
+tiny pipeline's checkpoints, with real ManiSkill envs in ParallelEnv workers and a real Collector."""
+
+import json
+import math
+import os
+
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from nativemem_rl.cli import main
+from nativemem_rl.envs.maniskill_env import episode_seed
+from nativemem_rl.evaluation import (ChunkPolicy, EvalConfig, compare, evaluate, run_episodes, wilson_interval)
+
+TASK = "PutBackBlock-v1"
+
+
+def test_eval_cli_reports_heldout_episodes_stages_latency_and_files(tiny_run, tmp_path, capfd):
+    out = tmp_path / "eval"
+    assert main(["eval", "--policy", str(tiny_run / "stage2" / "model"), "--task", TASK, "--episodes", "3",
+                 "--num-envs", "2", "--out", str(out), "--no-progress"]) == 0
+    report = json.loads((out / "eval.json").read_text())
+    assert [e["episode_index"] for e in report["episode_records"]] == [0, 1, 2]
+    assert [e["seed"] for e in report["episode_records"]] == [episode_seed(i, 1000) for i in range(3)]
+    assert report["heldout"]["checked"] and report["heldout"]["training_episodes"] == 3
+    assert report["memory"] and report["memory_capacity"] == 6 and report["memory_every"] == 4
+    assert 0 <= report["ci_low"] <= report["success_rate"] <= report["ci_high"] <= 1
+    stages = list(report["stage_success"].values())
+    assert len(stages) == 3 and stages == sorted(stages, reverse=True)
+    assert report["queries"] > 0 and report["latency_ms_median"] > 0
+    for e in report["episode_records"]:
+        assert (e["failure"] is None) == e["success"]
+    for name in ("eval.md", "eval.png", "episodes.png"):
+        assert (out / name).stat().st_size > 0
+    assert "held out: checked against 3 training episodes" in (out / "eval.md").read_text()
+
+
+def test_eval_refuses_episodes_that_were_trained_on(tiny_run):
+    with pytest.raises(ValueError, match="reuses 3 training episode seed"):
+        evaluate(EvalConfig(task=TASK, policy=str(tiny_run / "stage2" / "model"), episodes=3, seed=0,
+                            progress=False))
+
+
+def test_expert_succeeds_random_fails_and_paired_comparison_says_so(tmp_path):
+    expert = evaluate(EvalConfig(task=TASK, policy="expert", episodes=2, num_envs=2, progress=False))
+    random = evaluate(EvalConfig(task=TASK, policy="random", episodes=2, num_envs=2, progress=False))
+    assert expert["success_rate"] == 1.0 and expert["stage_success"]["S3"] == 1.0 and not expert["failures"]
+    assert random["success_rate"] == 0.0 and sum(random["failures"].values()) == 2
+    assert all(e["length"] == 280 for e in random["episode_records"])  # the task's time limit
+    assert compare(expert, random)["estimate"] == 1.0
+
+
+def test_chunks_run_query_every_steps_per_policy_query(tiny_run):
+    from nativemem_rl.checkpoint import load_checkpoint
+
+    policy, _, _ = load_checkpoint(tiny_run / "stage0" / "model")
+    chunked = ChunkPolicy(policy.eval(), query_every=3)
+    records, kept, _ = run_episodes(TASK, chunked, episodes=1, num_envs=1, image_size=32, progress=False, keep=1)
+    length = records[0]["length"]
+    assert kept[0].shape[0] == math.ceil(length / 3)  # one outer (MultiAction) step per query
+    assert kept[0]["action_chunk"].shape[-2:] == (3, 4)
+
+
+def test_wilson_interval_is_informative_at_the_extremes():
+    low, high = wilson_interval(0, 50)
+    assert low == 0.0 and 0.05 < high < 0.1
+    low, high = wilson_interval(40, 50)
+    assert 0.66 < low < 0.8 < high < 0.9
+
+
+def test_dagger_aggregates_labelled_rollouts_and_fine_tunes(tiny_run, tmp_path, capfd):
+    start = tiny_run / "stage2" / "model"
+    out = tmp_path / "dagger"
+    assert main(["dagger", "--policy", str(start), "--task", TASK, "--out", str(out), "--iters", "1",
+                 "--episodes-per-iter", "2", "--steps-per-iter", "4", "--eval-episodes", "2", "--beta", "0.5",
+                 "--no-progress"]) == 0
+    report = json.loads((out / "dagger.json").read_text())
+    start_row, row = report["rows"]
+    data = sorted((out / "dagger" / "data").glob("episode_*.mcap"))
+    assert len(data) == 5 and row["episodes"] == 5
+    demo = tiny_run / "demos" / "episode_000000.mcap"
+    assert os.stat(demo).st_ino == os.stat(out / "dagger" / "data" / "episode_000000.mcap").st_ino  # linked
+    manifest = json.loads((out / "dagger" / "cache" / "manifest.json").read_text())
+    rollouts = [f for f in manifest["files"] if f["name"].startswith("episode_1")]
+    assert len(rollouts) == 2 and row["expert_labels"] == start_row["expert_labels"] + sum(f["length"] for f in rollouts)
+    before = load_file(str(start / "model.safetensors"))
+    after = load_file(row["model"] + "/model.safetensors")
+    assert any(not torch.equal(before[k], after[k]) for k in before if k.startswith("policy."))
+    assert all(torch.equal(before[k], after[k]) for k in before if k.startswith("tokenizer."))  # frozen
+    assert (out / "dagger.png").stat().st_size > 0 and "| dagger | 0 | 0.5 |" in (out / "dagger.md").read_text()
