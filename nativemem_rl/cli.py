@@ -127,8 +127,11 @@ def pipeline_cmd(args) -> int:
     from nativemem_rl.pipeline import run_pipeline
 
     out = args.out or f"runs/pipeline_{args.task.split('-v')[0]}_{args.preset}"
-    report = run_pipeline(args.task, args.preset, out, progress=not args.no_progress, overrides=args.overrides)
-    print(Path(out, "pipeline.md").read_text())
+    from nativemem_rl.pipeline import stage_root
+
+    report = run_pipeline(args.task, args.preset, out, progress=not args.no_progress, overrides=args.overrides,
+                          variant=args.variant)
+    print(Path(stage_root(Path(out), args.variant), "pipeline.md").read_text())
     print(json.dumps(report))
     return 0
 
@@ -185,6 +188,19 @@ def add_eval_verbs(sub) -> None:
     p.add_argument("overrides", nargs="*", metavar="key=value", help="stage 2 config overrides")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=dagger_cmd)
+    p = sub.add_parser("experiment", help=experiment_cmd.__doc__, description=experiment_cmd.__doc__)
+    p.add_argument("--suite", required=True, choices=["table1", "table4"],
+                   help="table1: memory-free VLA vs NativeMEM; table4: NativeMEM and its ablations")
+    p.add_argument("--tasks", nargs="+", required=True, help="e.g. PutBackBlock-v1 ClickButtons-v1")
+    p.add_argument("--preset", default="cpu-small", choices=["cpu-small", "tiny"])
+    p.add_argument("--out", default="runs/experiment", help="one run folder per task inside")
+    p.add_argument("--episodes", type=int, default=50, help="held-out episodes per cell")
+    p.add_argument("--num-envs", type=int, default=2)
+    p.add_argument("--scripted", action="store_true", help="add the expert and memory-free expert reference rows")
+    p.add_argument("--no-train", action="store_true", help="only evaluate the models already there")
+    p.add_argument("--results", help="also write the Markdown table here (e.g. docs/RESULTS.md)")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=experiment_cmd)
 
 
 def dagger_cmd(args) -> int:
@@ -198,6 +214,18 @@ def dagger_cmd(args) -> int:
     report = run_dagger(cfg)
     print(Path(args.out, "dagger.md").read_text())
     print(json.dumps(report))
+    return 0
+
+
+def experiment_cmd(args) -> int:
+    """Train (pipeline + ablation variants) and evaluate every row of a results table; write JSON/Markdown/PNG."""
+    from nativemem_rl.experiment import run_experiment
+
+    table = run_experiment(args.suite, args.tasks, args.preset, args.out, episodes=args.episodes,
+                           num_envs=args.num_envs, scripted=args.scripted, train=not args.no_train,
+                           results=args.results, progress=not args.no_progress)
+    print(Path(args.out, f"results_{args.suite}.md").read_text())
+    print(json.dumps({k: v for k, v in table.items() if k != "rows"}))
     return 0
 
 
@@ -218,6 +246,9 @@ def add_training_verbs(sub) -> None:
     p.add_argument("--task", required=True, help="e.g. PutBackBlock-v1")
     p.add_argument("--preset", required=True, choices=["cpu-small", "tiny"])
     p.add_argument("--out", help="run folder (default runs/pipeline_<task>_<preset>)")
+    p.add_argument("--variant", default="nativemem",
+                   help="ablation of stages 1-2: nativemem | no-stage1 | unfrozen-vla | sparse-0.5hz "
+                        "(shares the demos, cache and stage 0 of --out; stages in <out>/variants/<name>)")
     p.add_argument("overrides", nargs="*", metavar="key=value", help="applied to every stage, e.g. run.threads=2")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=pipeline_cmd)

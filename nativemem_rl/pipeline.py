@@ -54,18 +54,51 @@ PRESETS = {
 }
 
 
-def stage_config(stage: int, preset: str, out: Path, overrides=()):
+# Ablation rows (paper Table 4): each changes stages 1-2 only and shares the demos, cache and stage 0 of
+# the plain run; its stages live in out/variants/<name>/. "memory-free VLA" needs no variant: it is the
+# stage 0 model itself. Stage overrides come after the preset's.
+VARIANTS = {
+    "nativemem": {},
+    "no-stage1": {"skip_stage1": True},                          # mean-pooled encoder features as memory
+    "unfrozen-vla": {1: ["stage.train_vla=true"]},               # the VLA trains along in stage 1
+    "sparse-0.5hz": {1: ["data.memory_every=40"], 2: ["data.memory_every=40"]},  # 20 Hz control / 40
+}
+
+
+def stage_root(out: Path, variant: str) -> Path:
+    return out if variant == "nativemem" else out / "variants" / variant
+
+
+def stage_config(stage: int, preset: str, out: Path, overrides=(), variant: str = "nativemem"):
     p = PRESETS[preset]
     path = CONFIG_DIR / f"stage{stage}.yaml"
-    base = [f"data.cache={out / 'cache'}", f"run.out={out / f'stage{stage}'}"]
+    root = stage_root(out, variant) if stage else out
+    base = [f"data.cache={out / 'cache'}", f"run.out={root / f'stage{stage}'}"]
     if stage:
-        base.append(f"stage.init={out / f'stage{stage - 1}' / 'model'}")
+        base.append(f"stage.init={(out if stage == 1 else root) / f'stage{stage - 1}' / 'model'}")
     return load_train_config(path if path.is_file() else None, base + p["common"] + p["stages"][stage]
-                             + list(overrides), base={"stage": {"stage": stage}})
+                             + VARIANTS[variant].get(stage, []) + list(overrides), base={"stage": {"stage": stage}})
 
 
-def run_pipeline(task: str, preset: str, out: str | Path, *, progress: bool = True, overrides=()) -> dict:
-    """-> a report dict (also written to ``out/pipeline.json`` and ``out/pipeline.md``)."""
+def write_untrained_stage1(cfg) -> Path:
+    """The "w/o stage 1" row: stage 0's VLA + a mean-pooling tokenizer over a copy of its encoder, untrained."""
+    from .checkpoint import load_checkpoint, save_checkpoint
+    from .memory_tokenizer import MemoryTokenizer
+    from .training import MODEL_DIR
+
+    policy, _, _ = load_checkpoint(cfg.stage.init)
+    tokenizer = MemoryTokenizer.from_policy(policy, pool="mean")
+    policy.init_memory_projection()
+    folder = Path(cfg.run.out) / MODEL_DIR
+    save_checkpoint(folder, policy, tokenizer, extra={"train_config": cfg.to_dict(), "stage": 1, "step": 0,
+                                                      "total_steps": 0, "complete": True, "untrained": True})
+    (Path(cfg.run.out) / "result.json").write_text(json.dumps({"stage": 1, "steps": 0, "model": str(folder)}))
+    return folder
+
+
+def run_pipeline(task: str, preset: str, out: str | Path, *, progress: bool = True, overrides=(),
+                 variant: str = "nativemem") -> dict:
+    """-> a report dict (also written to ``<stages>/pipeline.json`` and ``.md``; see ``VARIANTS``)."""
     from .collectors.collect import CollectConfig, collect
     from .collectors.dataset import build_cache
     from .token_cache import write_token_cache
@@ -73,7 +106,10 @@ def run_pipeline(task: str, preset: str, out: str | Path, *, progress: bool = Tr
 
     if preset not in PRESETS:
         raise ValueError(f"--preset must be one of {sorted(PRESETS)}, got {preset!r}")
+    if variant not in VARIANTS:
+        raise ValueError(f"--variant must be one of {sorted(VARIANTS)}, got {variant!r}")
     out = Path(out)
+    root = stage_root(out, variant)
     out.mkdir(parents=True, exist_ok=True)
     steps, began = [], time.perf_counter()
 
@@ -94,32 +130,36 @@ def run_pipeline(task: str, preset: str, out: str | Path, *, progress: bool = Tr
     for stage in (0, 1, 2):
         if stage == 2:
             t0 = time.perf_counter()
-            cached = write_token_cache(out / "stage1" / "model", out / "cache", progress=progress)
+            cached = write_token_cache(root / "stage1" / "model", out / "cache", progress=progress)
             record("cache-tokens", not cached["computed"], t0, path=cached["path"],
                    tokenizer_hash=cached["tokenizer_hash"])
         t0 = time.perf_counter()
         extra = []
         if stage == 1 and task.split("-v")[0] == "GroceryCheckout":
             extra = ["data.exclude_tasks=[]"]  # a GroceryCheckout-only run has nothing else to learn from
-        cfg, raw = stage_config(stage, preset, out, extra + list(overrides))
+        cfg, raw = stage_config(stage, preset, out, extra + list(overrides), variant)
         cfg.run.progress = progress
         done = completed_model(cfg.run.out)
+        if stage == 1 and VARIANTS[variant].get("skip_stage1") and not done:
+            write_untrained_stage1(cfg)
+            record("stage1 (skipped: mean-pool tokenizer)", False, t0, steps=0)
+            continue
         r = train(cfg, given_model=raw.get("model")) if not done else json.loads(
             (Path(cfg.run.out) / "result.json").read_text())
         record(f"stage{stage}", bool(done), t0, steps=r.get("steps"), steps_per_s=r.get("steps_per_s"),
                loss_first=r.get("loss_first"), loss_last=r.get("loss_last"), model=r.get("model"))
 
-    report = {"task": task, "preset": preset, "out": str(out), "seconds": round(time.perf_counter() - began, 1),
-              "steps": steps, "model": str(out / "stage2" / "model")}
-    (out / "pipeline.json").write_text(json.dumps(report, indent=2))
-    lines = [f"# pipeline {task} ({preset})", "", "| step | skipped | seconds | steps/s | loss first -> last |",
+    report = {"task": task, "preset": preset, "variant": variant, "out": str(out),
+              "seconds": round(time.perf_counter() - began, 1), "steps": steps, "model": str(root / "stage2" / "model")}
+    (root / "pipeline.json").write_text(json.dumps(report, indent=2))
+    lines = [f"# pipeline {task} ({preset}, {variant})", "", "| step | skipped | seconds | steps/s | loss first -> last |",
              "|---|---|---|---|---|"]
     for s in steps:
         loss = (f"{s['loss_first']:.3f} -> {s['loss_last']:.3f}" if s.get("loss_last") is not None else "")
         lines.append(f"| {s['step']} | {s['skipped']} | {s['seconds']} | {s.get('steps_per_s') or ''} | {loss} |")
     lines.append(f"\ntotal {report['seconds']} s; final model {report['model']}")
-    (out / "pipeline.md").write_text("\n".join(lines) + "\n")
+    (root / "pipeline.md").write_text("\n".join(lines) + "\n")
     return report
 
 
-__all__ = ["PRESETS", "run_pipeline", "stage_config"]
+__all__ = ["PRESETS", "VARIANTS", "run_pipeline", "stage_config"]

@@ -89,3 +89,38 @@ def test_dagger_aggregates_labelled_rollouts_and_fine_tunes(tiny_run, tmp_path, 
     assert any(not torch.equal(before[k], after[k]) for k in before if k.startswith("policy."))
     assert all(torch.equal(before[k], after[k]) for k in before if k.startswith("tokenizer."))  # frozen
     assert (out / "dagger.png").stat().st_size > 0 and "| dagger | 0 | 0.5 |" in (out / "dagger.md").read_text()
+
+
+def test_table4_experiment_trains_each_ablation_and_writes_the_table(tiny_run, tmp_path, capfd):
+    import shutil
+
+    from nativemem_rl.checkpoint import read_meta
+
+    out = tmp_path / "experiment"
+    shutil.copytree(tiny_run, out / TASK, symlinks=True)  # the plain run is done: only the variants train
+    results = tmp_path / "RESULTS.md"
+    assert main(["experiment", "--suite", "table4", "--tasks", TASK, "--preset", "tiny", "--out", str(out),
+                 "--episodes", "1", "--num-envs", "1", "--results", str(results), "--no-progress"]) == 0
+    table = json.loads((out / "results_table4.json").read_text())
+    assert [r["key"] for r in table["rows"]] == ["nativemem", "no-stage1", "unfrozen-vla", "sparse-0.5hz",
+                                                 "memory-free-vla"]
+    assert all(TASK in r["cells"] and r["average"] is not None for r in table["rows"])
+    variants = out / TASK / "variants"
+    meta = read_meta(variants / "no-stage1" / "stage1" / "model")
+    assert meta["tokenizer_pool"] == "mean" and meta["extra"]["untrained"]
+    assert read_meta(variants / "no-stage1" / "stage2" / "model")["tokenizer_pool"] == "mean"
+    stage0 = load_file(str(out / TASK / "stage0" / "model" / "model.safetensors"))
+
+    def vla_changed(folder):
+        weights = load_file(str(folder / "model.safetensors"))
+        return any(not torch.equal(stage0[k], weights[k]) for k in stage0
+                   if not k.startswith(("policy.w_mem", "policy.b_mem")))
+
+    assert not vla_changed(out / TASK / "stage1" / "model")          # the paper's stage 1: VLA frozen
+    assert vla_changed(variants / "unfrozen-vla" / "stage1" / "model")
+    sparse = json.loads((out / TASK / "evals" / "sparse-0.5hz" / "eval.json").read_text())
+    assert sparse["memory_every"] == 40
+    assert json.loads((out / TASK / "evals" / "memory-free-vla" / "eval.json").read_text())["memory"] is False
+    text = results.read_text()
+    assert "w/o stage 1 (mean-pooled encoder features)" in text and "NativeMEM - memory-free VLA" in text
+    assert (out / "results_table4.png").stat().st_size > 0

@@ -1,0 +1,162 @@
+"""``nativemem experiment``: train and evaluate every row of a results table (paper Tables 1 and 4).
+
+For each task the plain pipeline runs once (``out/<task>``: demos, cache, stage 0/1/2); each ablation
+row is a pipeline ``VARIANTS`` entry sharing its demos, cache and stage 0. Every row is then evaluated
+on the same held-out episodes (``evaluation.evaluate``, skipped when its ``eval.json`` is already there
+for the same episodes and seed), and the table is written as JSON, Markdown and a PNG: one row per
+method, one column per task, the average last, plus the paired NativeMEM - memory-free difference.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import sys
+from pathlib import Path
+
+from .evaluation import HELDOUT_SEED, EvalConfig, compare, evaluate
+from .pipeline import run_pipeline, stage_root
+
+# row key -> (label, pipeline variant or scripted policy name, model stage)
+ROWS = {
+    "memory-free-vla": ("memory-free VLA (stage 0, no memory)", "nativemem", 0),
+    "nativemem": ("NativeMEM", "nativemem", 2),
+    "no-stage1": ("w/o stage 1 (mean-pooled encoder features)", "no-stage1", 2),
+    "unfrozen-vla": ("unfrozen VLA during stage 1", "unfrozen-vla", 2),
+    "sparse-0.5hz": ("sparse memory update (0.5 Hz)", "sparse-0.5hz", 2),
+    "expert": ("scripted expert (privileged state)", "expert", None),
+    "memory-free-expert": ("memory-free scripted expert", "memory-free", None),
+}
+SUITES = {
+    "table1": ["memory-free-vla", "nativemem"],
+    "table4": ["nativemem", "no-stage1", "unfrozen-vla", "sparse-0.5hz", "memory-free-vla"],
+}
+
+
+def row_policy(out: Path, key: str) -> str:
+    _, variant, stage = ROWS[key]
+    if stage is None:
+        return variant
+    return str((out if stage == 0 else stage_root(out, variant)) / f"stage{stage}" / "model")
+
+
+def _cached_eval(path: Path, episodes: int, seed: int) -> dict | None:
+    if not path.is_file():
+        return None
+    report = json.loads(path.read_text())
+    return report if report.get("episodes") == episodes and report.get("seed") == seed else None
+
+
+def run_experiment(suite: str, tasks: list[str], preset: str, out: str | Path, *, episodes: int = 50,
+                   num_envs: int = 2, seed: int = HELDOUT_SEED, scripted: bool = False, train: bool = True,
+                   results: str | Path | None = None, progress: bool = True) -> dict:
+    if suite not in SUITES:
+        raise ValueError(f"--suite must be one of {sorted(SUITES)}, got {suite!r}")
+    keys = SUITES[suite] + (["expert", "memory-free-expert"] if scripted else [])
+    out = Path(out)
+    cells: dict[str, dict[str, dict]] = {k: {} for k in keys}
+    for task in tasks:
+        task_out = out / task
+        for key in keys:
+            _, variant, stage = ROWS[key]
+            policy = row_policy(task_out, key)
+            if stage is not None and train:
+                run_pipeline(task, preset, task_out, progress=progress, variant=variant)
+            if stage is not None and not Path(policy).is_dir():
+                print(f"[experiment] {task} {key}: no model at {policy} (run without --no-train)")
+                continue
+            eval_dir = task_out / "evals" / key
+            report = _cached_eval(eval_dir / "eval.json", episodes, seed) or evaluate(EvalConfig(
+                task=task, policy=policy, episodes=episodes, num_envs=num_envs, seed=seed, out=str(eval_dir),
+                progress=progress))
+            report["command"] = (f"nativemem eval --policy {policy} --task {task} --episodes {episodes} "
+                                 f"--num-envs {num_envs} --seed {seed}")
+            cells[key][task] = report
+            print(f"[experiment] {task} {key}: success {report['success_rate']:.2f} "
+                  f"[{report['ci_low']:.2f}, {report['ci_high']:.2f}]")
+    table = {"suite": suite, "preset": preset, "tasks": tasks, "episodes": episodes, "seed": seed,
+             "machine": f"{platform.machine()}, {os.cpu_count()} CPU cores, {platform.platform()}",
+             "command": "nativemem " + " ".join(sys.argv[1:]) if sys.argv and "experiment" in sys.argv else None,
+             "rows": [], "paired": {}}
+    for key in keys:
+        row = {"key": key, "label": ROWS[key][0], "cells": {}}
+        for task, r in cells[key].items():
+            row["cells"][task] = {k: r[k] for k in ("success_rate", "ci_low", "ci_high", "stage_success", "failures",
+                                                    "mean_length", "latency_ms_median", "command")}
+        rates = [c["success_rate"] for c in row["cells"].values()]
+        row["average"] = sum(rates) / len(rates) if rates and len(rates) == len(tasks) else None
+        table["rows"].append(row)
+    for task in tasks:
+        if task in cells.get("nativemem", {}) and task in cells.get("memory-free-vla", {}):
+            table["paired"][task] = compare(cells["nativemem"][task], cells["memory-free-vla"][task])
+    out.mkdir(parents=True, exist_ok=True)
+    (out / f"results_{suite}.json").write_text(json.dumps(table, indent=2))
+    text = markdown(table)
+    (out / f"results_{suite}.md").write_text(text)
+    plot_table(table, out / f"results_{suite}.png")
+    if results:
+        Path(results).parent.mkdir(parents=True, exist_ok=True)
+        Path(results).write_text(text)
+    return table
+
+
+def markdown(table: dict) -> str:
+    tasks = table["tasks"]
+    lines = [f"## {table['suite']}: {table['preset']} preset, {table['episodes']} held-out episodes per cell "
+             f"(seed {table['seed']})", "", f"Machine: {table['machine']}.", ""]
+    if table.get("command"):
+        lines += [f"Command: `{table['command']}`", ""]
+    lines += ["| method | " + " | ".join(tasks) + " | average |", "|---|" + "---|" * (len(tasks) + 1)]
+    for row in table["rows"]:
+        cells = []
+        for task in tasks:
+            c = row["cells"].get(task)
+            cells.append(f"{c['success_rate']:.0%} [{c['ci_low']:.0%}, {c['ci_high']:.0%}]" if c else "not run")
+        average = f"{row['average']:.0%}" if row["average"] is not None else "-"
+        lines.append(f"| {row['label']} | " + " | ".join(cells) + f" | {average} |")
+    lines += ["", "Cells: success rate [95% Wilson interval]."]
+    for task, p in table["paired"].items():
+        lines.append(f"- {task}: NativeMEM - memory-free VLA = {p['estimate']:+.0%} (paired bootstrap 95% CI "
+                     f"{p['ci_low']:+.0%} to {p['ci_high']:+.0%}; probability of improvement "
+                     f"{p['probability_of_improvement']:.2f})")
+    lines += ["", "Stage success and failure reasons per cell:", ""]
+    for row in table["rows"]:
+        for task, c in row["cells"].items():
+            stages = " ".join(f"{k} {v:.0%}" for k, v in c["stage_success"].items())
+            lines.append(f"- {row['label']}, {task}: {stages}; failures {c['failures'] or 'none'}; "
+                         f"mean length {c['mean_length']:.0f}; `{c['command']}`")
+    return "\n".join(lines) + "\n"
+
+
+def plot_table(table: dict, path: Path) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    tasks, rows = table["tasks"], table["rows"]
+    width = 0.8 / max(1, len(rows))
+    fig, ax = plt.subplots(figsize=(2.2 * len(tasks) + 3, 3.2))
+    for i, row in enumerate(rows):
+        xs, ys, lo, hi = [], [], [], []
+        for t, task in enumerate(tasks):
+            c = row["cells"].get(task)
+            if c:
+                xs.append(t + (i - (len(rows) - 1) / 2) * width)
+                ys.append(c["success_rate"])
+                lo.append(c["success_rate"] - c["ci_low"])
+                hi.append(c["ci_high"] - c["success_rate"])
+        ax.bar(xs, ys, width, yerr=[lo, hi], capsize=2, label=row["label"])
+    ax.set_xticks(range(len(tasks)), tasks, fontsize=8)
+    ax.set_ylim(0, 1.05)
+    ax.set_ylabel("held-out success (95% CI)")
+    ax.set_title(f"{table['suite']} ({table['preset']}, {table['episodes']} episodes per cell)", fontsize=9)
+    ax.legend(fontsize=6, loc="upper left", bbox_to_anchor=(1.0, 1.0))
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+__all__ = ["ROWS", "SUITES", "run_experiment"]
