@@ -100,7 +100,15 @@ def train_cmd(args) -> int:
     cfg, raw = load_train_config(args.config, args.overrides)
     if args.no_progress:
         cfg.run.progress = False
-    result = train(cfg, given_model=raw.get("model"))
+    evaluate = None
+    if args.eval_task:
+        from nativemem_rl.evaluation import periodic_evaluator
+
+        if not cfg.run.eval_every:
+            raise ValueError("--eval-task needs run.eval_every=N (optimizer steps between evaluations)")
+        evaluate = periodic_evaluator(args.eval_task, episodes=args.eval_episodes, num_envs=args.eval_envs,
+                                      capacity=cfg.data.capacity, every=cfg.data.memory_every)
+    result = train(cfg, given_model=raw.get("model"), evaluate=evaluate)
     result.pop("losses", None)
     print(f"stage {result['stage']}: {result['steps']}/{result['total_steps']} steps, "
           f"{result['steps_per_s']} steps/s, loss {result['loss_first']} -> {result['loss_last']}; "
@@ -234,6 +242,9 @@ def add_training_verbs(sub) -> None:
     p.add_argument("--config", required=True, help="configs/train/stage{0,1,2}.yaml")
     p.add_argument("overrides", nargs="*", metavar="key=value", help="dotted overrides, e.g. optim.lr=1e-4")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--eval-task", help="evaluate on this task every run.eval_every steps (logged as eval/*)")
+    p.add_argument("--eval-episodes", type=int, default=10, help="held-out episodes per periodic evaluation")
+    p.add_argument("--eval-envs", type=int, default=2, help="env workers of the periodic evaluation")
     p.set_defaults(func=train_cmd)
     p = sub.add_parser("cache-tokens", help=cache_tokens_cmd.__doc__, description=cache_tokens_cmd.__doc__)
     p.add_argument("--tokenizer", required=True, help="checkpoint folder with a memory tokenizer (stage 1 model)")

@@ -124,3 +124,19 @@ def test_table4_experiment_trains_each_ablation_and_writes_the_table(tiny_run, t
     text = results.read_text()
     assert "w/o stage 1 (mean-pooled encoder features)" in text and "NativeMEM - memory-free VLA" in text
     assert (out / "results_table4.png").stat().st_size > 0
+
+
+def test_trainer_periodic_evaluation_uses_the_evaluator(tiny_run, tmp_path, capfd):
+    from nativemem_rl.pipeline import PRESETS
+
+    tiny = PRESETS["tiny"]
+    out = tmp_path / "stage0"
+    args = ["train", "--config", "configs/train/stage0.yaml", f"data.cache={tiny_run / 'cache'}", f"run.out={out}",
+            *tiny["common"], *tiny["stages"][0], "optim.steps=10", "run.eval_every=5", "--eval-task", TASK,
+            "--eval-episodes", "1", "--eval-envs", "1", "--no-progress"]
+    assert main(args) == 0
+    evaluations = json.loads((out / "result.json").read_text())["evaluations"]
+    assert [e["step"] for e in evaluations] == [5, 10]
+    assert all(0 <= e["success_rate"] <= 1 and e["mean_length"] > 0 for e in evaluations)
+    logged = (out / "logs" / "stage0" / "scalars" / "eval" / "success_rate.csv").read_text().strip().splitlines()
+    assert [int(line.split(",")[0]) for line in logged] == [5, 10]
