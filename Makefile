@@ -8,6 +8,8 @@ setup:
 run: setup
 	$(PY) -m nativemem_rl.cli quickstart --out runs/quickstart
 	$(PY) -m nativemem_rl.cli pipeline --task PutBackBlock-v1 --preset tiny --out runs/quickstart/pipeline
+	$(PY) -m nativemem_rl.cli eval --policy runs/quickstart/pipeline/stage2/model --task PutBackBlock-v1 \
+		--episodes 4 --num-envs 2 --out runs/quickstart/eval
 
 test: setup
 	$(PY) -m pytest -q tests

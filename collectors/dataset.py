@@ -194,17 +194,23 @@ class EpisodeDataset:
         return self.data[start:start + length]
 
 
-def history_indices(rows: TensorDictBase, starts: torch.Tensor, *, every: int, capacity: int):
+def history_indices(rows: TensorDictBase, starts: torch.Tensor, *, every: int, capacity: int,
+                    pin_first: bool = True):
     """Storage indices of the memory frames of each sampled row, as stage 2 reads them.
 
     The first frame of the episode plus every ``every``-th frame after it with
-    step <= t, keeping the most recent ``capacity`` (first frame always kept).
+    step <= t, keeping the most recent ``capacity`` (first frame always kept unless
+    ``pin_first=False``: then only the most recent ``capacity``, a short horizon).
     Returns ``[B, capacity]`` indices (``-1`` where empty) and a ``[B, capacity]`` mask.
     """
     step, episode = rows.get("step"), rows.get("episode")
     start = starts[episode]
     count = step // every + 1  # frames 0, every, 2*every, ... <= step
     slot = torch.arange(capacity)
+    if not pin_first:
+        recent = (count - capacity).clamp_min(0)[:, None] + slot[None]
+        mask = recent < count[:, None]
+        return torch.where(mask, start[:, None] + recent * every, torch.full_like(recent, -1)), mask
     # slot 0: first frame; slots 1..: the most recent (capacity - 1) update frames, oldest first
     recent = (count - (capacity - 1)).clamp_min(1)[:, None] + slot[None, :-1]
     frames = torch.cat([torch.zeros_like(step)[:, None], recent * every], 1)

@@ -281,8 +281,9 @@ def build_policy(cfg: EvalConfig):
     if tokenizer is not None and cfg.use_memory:
         capacity = cfg.memory_capacity or int(data.get("capacity", 16))
         every = cfg.memory_every or int(data.get("memory_every", 4))
-        memory = MemoryTokens(tokenizer.eval(), capacity=capacity, update_every=every)
-        how.update(memory=True, memory_capacity=capacity, memory_every=every)
+        pin_first = bool(data.get("pin_first", True))
+        memory = MemoryTokens(tokenizer.eval(), capacity=capacity, update_every=every, pin_first=pin_first)
+        how.update(memory=True, memory_capacity=capacity, memory_every=every, pin_first=pin_first)
     return ChunkPolicy(policy, query_every), memory, policy.config.image_size, how
 
 

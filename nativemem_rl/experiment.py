@@ -25,12 +25,16 @@ ROWS = {
     "no-stage1": ("w/o stage 1 (mean-pooled encoder features)", "no-stage1", 2),
     "unfrozen-vla": ("unfrozen VLA during stage 1", "unfrozen-vla", 2),
     "sparse-0.5hz": ("sparse memory update (0.5 Hz)", "sparse-0.5hz", 2),
+    "short-2s": ("short horizon: last 2 s only", "short-2s", 2),
+    "short-4s": ("short horizon: last 4 s only", "short-4s", 2),
+    "short-6s": ("short horizon: last 6 s only", "short-6s", 2),
     "expert": ("scripted expert (privileged state)", "expert", None),
     "memory-free-expert": ("memory-free scripted expert", "memory-free", None),
 }
 SUITES = {
     "table1": ["memory-free-vla", "nativemem"],
-    "table4": ["nativemem", "no-stage1", "unfrozen-vla", "sparse-0.5hz", "memory-free-vla"],
+    "table4": ["nativemem", "no-stage1", "unfrozen-vla", "sparse-0.5hz", "short-2s", "short-4s", "short-6s",
+               "memory-free-vla"],
 }
 
 

@@ -16,7 +16,9 @@ key                      shape           meaning
 
 Slot 0 pins the first frame of the episode; slots 1..L-1 are a ring buffer
 (slot ``1 + (u - 1) % (L - 1)`` for the ``u``-th update), so the memory rate is
-independent of the control and policy rates.
+independent of the control and policy rates. With ``pin_first=False`` all L
+slots are the ring (slot ``u % L``, the first frame being update 0): a memory
+of the last L updates only, the short-horizon ablation.
 """
 
 from __future__ import annotations
@@ -43,7 +45,7 @@ class MemoryTokens(Transform):
     """
 
     def __init__(self, tokenizer: nn.Module, capacity: int, update_every: int = 1,
-                 image_keys=DEFAULT_IMAGE_KEYS):
+                 image_keys=DEFAULT_IMAGE_KEYS, pin_first: bool = True):
         if capacity < 2:
             raise ValueError(f"capacity must be >= 2 (first frame + ring), got {capacity}")
         if update_every < 1:
@@ -51,7 +53,7 @@ class MemoryTokens(Transform):
         image_keys = [tuple(k) if isinstance(k, (list, tuple)) else k for k in image_keys]
         super().__init__(in_keys=image_keys, out_keys=[TOKENS, MASK, STEP, CLOCK])
         self.tokenizer = tokenizer
-        self.capacity, self.update_every = int(capacity), int(update_every)
+        self.capacity, self.update_every, self.pin_first = int(capacity), int(update_every), bool(pin_first)
         self._token_dim: int | None = None
 
     # -- tokenizer ---------------------------------------------------------------
@@ -112,7 +114,7 @@ class MemoryTokens(Transform):
         if due.any():
             new = self.encode(next_tensordict[due]) if due.shape else self.encode(next_tensordict)
             update = clock[..., 0] // self.update_every  # u-th update
-            slot = 1 + (update - 1) % (self.capacity - 1)
+            slot = 1 + (update - 1) % (self.capacity - 1) if self.pin_first else update % self.capacity
             rows = due.nonzero(as_tuple=True)
             slots = slot[rows]
             tokens[(*rows, slots)] = new.reshape(-1, *new.shape[-2:]) if rows else new

@@ -24,6 +24,7 @@ single description of a stage. Presets:
 from __future__ import annotations
 
 import json
+import math
 import time
 from pathlib import Path
 
@@ -62,7 +63,10 @@ VARIANTS = {
     "no-stage1": {"skip_stage1": True},                          # mean-pooled encoder features as memory
     "unfrozen-vla": {1: ["stage.train_vla=true"]},               # the VLA trains along in stage 1
     "sparse-0.5hz": {1: ["data.memory_every=40"], 2: ["data.memory_every=40"]},  # 20 Hz control / 40
+    # short horizons: no pinned first frame, memory = the last N seconds at the preset's memory rate
+    "short-2s": {"horizon_s": 2}, "short-4s": {"horizon_s": 4}, "short-6s": {"horizon_s": 6},
 }
+CONTROL_HZ = 20
 
 
 def stage_root(out: Path, variant: str) -> Path:
@@ -76,8 +80,15 @@ def stage_config(stage: int, preset: str, out: Path, overrides=(), variant: str 
     base = [f"data.cache={out / 'cache'}", f"run.out={root / f'stage{stage}'}"]
     if stage:
         base.append(f"stage.init={(out if stage == 1 else root) / f'stage{stage - 1}' / 'model'}")
-    return load_train_config(path if path.is_file() else None, base + p["common"] + p["stages"][stage]
-                             + VARIANTS[variant].get(stage, []) + list(overrides), base={"stage": {"stage": stage}})
+    cfg, raw = load_train_config(path if path.is_file() else None, base + p["common"] + p["stages"][stage]
+                                 + VARIANTS[variant].get(stage, []) + list(overrides), base={"stage": {"stage": stage}})
+    horizon = VARIANTS[variant].get("horizon_s")
+    if horizon and stage:
+        frames = max(2, math.ceil(horizon * CONTROL_HZ / cfg.data.memory_every))
+        cfg.data.pin_first = False
+        cfg.data.capacity = frames                                   # stage 2 (and evaluation) slots
+        cfg.data.window = min(cfg.data.window, frames - 1)           # stage 1: recent frames + current
+    return cfg, raw
 
 
 def write_untrained_stage1(cfg) -> Path:

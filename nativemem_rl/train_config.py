@@ -31,6 +31,7 @@ class DataConfig:
     memory_every: int = 4                 # memory update rate, control steps between memory frames
     window: int = 4                       # stage 1: recent frames besides the first and the current one
     capacity: int = 16                    # stage 2: memory slots (first frame + most recent frames)
+    pin_first: bool = True                # memory keeps the episode's first frame (False: short horizon only)
     target: str = "action"                # action chunks to imitate: "action" (executed) or "expert"
                                           # (the expert label of each visited state: DART / DAgger data)
 

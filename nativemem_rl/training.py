@@ -88,10 +88,12 @@ class StepSampler:
     ``"index"`` and ``("history", "index" | "mask")``), restricted to the episodes of allowed tasks and
     drawn from a generator whose state goes into the checkpoint."""
 
-    def __init__(self, dataset, *, batch_size: int, every: int, capacity: int, exclude_tasks=(), seed: int = 0):
+    def __init__(self, dataset, *, batch_size: int, every: int, capacity: int, exclude_tasks=(), seed: int = 0,
+                 pin_first: bool = True):
         from .collectors.dataset import history_indices
 
         self.dataset, self.batch_size, self.every, self.capacity = dataset, batch_size, every, capacity
+        self.pin_first = pin_first
         self._history = history_indices
         keep = [i for i, f in enumerate(dataset.manifest["files"]) if not _task_matches(f["task"], exclude_tasks)]
         if not keep:
@@ -105,7 +107,8 @@ class StepSampler:
         index = self.rows[pick]
         rows = self.dataset.data[index]
         rows.set("index", index)
-        h_index, h_mask = self._history(rows, self.dataset.starts, every=self.every, capacity=self.capacity)
+        h_index, h_mask = self._history(rows, self.dataset.starts, every=self.every, capacity=self.capacity,
+                                        pin_first=self.pin_first)
         rows.set(("history", "index"), h_index)
         rows.set(("history", "mask"), h_mask)
         return rows
@@ -410,7 +413,8 @@ def train(cfg: TrainConfig, *, evaluate: Evaluate | None = None, given_model: di
         scheduler = torch.optim.lr_scheduler.LambdaLR(
             optimizer, lambda s: lr_factor(s, warmup=o.warmup_steps, total=o.steps, min_ratio=o.min_lr_ratio))
         sampler = StepSampler(dataset, batch_size=cfg.data.batch_size, every=cfg.data.memory_every,
-                              capacity=stage.capacity, exclude_tasks=cfg.data.exclude_tasks, seed=cfg.run.seed)
+                              capacity=stage.capacity, exclude_tasks=cfg.data.exclude_tasks, seed=cfg.run.seed,
+                              pin_first=cfg.data.pin_first)
         loggers = Loggers(out / "logs", f"stage{cfg.stage.stage}", cfg.run.tensorboard)
         total = cfg.optim.steps if stop_after is None else min(cfg.optim.steps, stop_after)
         trainer = Trainer(collector=OfflineSteps(start, total), total_frames=total, frame_skip=1,

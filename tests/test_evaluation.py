@@ -103,7 +103,7 @@ def test_table4_experiment_trains_each_ablation_and_writes_the_table(tiny_run, t
                  "--episodes", "1", "--num-envs", "1", "--results", str(results), "--no-progress"]) == 0
     table = json.loads((out / "results_table4.json").read_text())
     assert [r["key"] for r in table["rows"]] == ["nativemem", "no-stage1", "unfrozen-vla", "sparse-0.5hz",
-                                                 "memory-free-vla"]
+                                                 "short-2s", "short-4s", "short-6s", "memory-free-vla"]
     assert all(TASK in r["cells"] and r["average"] is not None for r in table["rows"])
     variants = out / TASK / "variants"
     meta = read_meta(variants / "no-stage1" / "stage1" / "model")
@@ -120,6 +120,8 @@ def test_table4_experiment_trains_each_ablation_and_writes_the_table(tiny_run, t
     assert vla_changed(variants / "unfrozen-vla" / "stage1" / "model")
     sparse = json.loads((out / TASK / "evals" / "sparse-0.5hz" / "eval.json").read_text())
     assert sparse["memory_every"] == 40
+    short = json.loads((out / TASK / "evals" / "short-2s" / "eval.json").read_text())
+    assert short["pin_first"] is False and short["memory_capacity"] == 10  # 2 s x 20 Hz / every 4
     assert json.loads((out / TASK / "evals" / "memory-free-vla" / "eval.json").read_text())["memory"] is False
     text = results.read_text()
     assert "w/o stage 1 (mean-pooled encoder features)" in text and "NativeMEM - memory-free VLA" in text

@@ -261,14 +261,18 @@ def test_losses_run_on_batches_from_real_episode_files(episode_dataset):
         assert torch.isfinite(value), name
         value.backward()
     # stage-2 training memory == the memory MemoryTokens builds online along an episode
+    # (also with pin_first=False, the short-horizon memory: the last 4 updates, first frame not kept)
     episode = ds.episode(1)
-    transform = MemoryTokens(tok, capacity=4, update_every=2)
-    td = transform._reset(None, episode[:1].clone())
-    for t in range(1, episode.shape[0]):
-        td = transform._step(td, episode[t:t + 1].clone())
-        index, mask = history_indices(episode[t:t + 1], ds.starts, every=2, capacity=4)
-        online = sorted(zip(td["memory", "step"][0][td["memory", "mask"][0]].tolist(),
-                            td["memory", "tokens"][0][td["memory", "mask"][0]]), key=lambda x: x[0])
-        offline_steps = ds.data["step"][index[mask]].tolist()
-        assert [s for s, _ in online] == offline_steps
-        assert torch.allclose(torch.stack([tok_ for _, tok_ in online]), token_cache[index[mask]], atol=1e-5)
+    for pin_first in (True, False):
+        transform = MemoryTokens(tok, capacity=4, update_every=2, pin_first=pin_first)
+        td = transform._reset(None, episode[:1].clone())
+        for t in range(1, episode.shape[0]):
+            td = transform._step(td, episode[t:t + 1].clone())
+            index, mask = history_indices(episode[t:t + 1], ds.starts, every=2, capacity=4, pin_first=pin_first)
+            online = sorted(zip(td["memory", "step"][0][td["memory", "mask"][0]].tolist(),
+                                td["memory", "tokens"][0][td["memory", "mask"][0]]), key=lambda x: x[0])
+            offline_steps = ds.data["step"][index[mask]].tolist()
+            assert [s for s, _ in online] == offline_steps
+            assert torch.allclose(torch.stack([tok_ for _, tok_ in online]), token_cache[index[mask]], atol=1e-5)
+            if not pin_first and t >= 8:
+                assert offline_steps == [t - t % 2 - 6, t - t % 2 - 4, t - t % 2 - 2, t - t % 2]
