@@ -200,7 +200,7 @@ def add_eval_verbs(sub) -> None:
     p.add_argument("--suite", required=True, choices=["table1", "table4"],
                    help="table1: memory-free VLA vs NativeMEM; table4: NativeMEM and its ablations")
     p.add_argument("--tasks", nargs="+", required=True, help="e.g. PutBackBlock-v1 ClickButtons-v1")
-    p.add_argument("--preset", default="cpu-small", choices=["cpu-small", "tiny"])
+    p.add_argument("--preset", default="cpu-small", choices=["cpu-small", "tiny", "full"])
     p.add_argument("--out", default="runs/experiment", help="one run folder per task inside")
     p.add_argument("--episodes", type=int, default=50, help="held-out episodes per cell")
     p.add_argument("--num-envs", type=int, default=2)
@@ -255,7 +255,7 @@ def add_training_verbs(sub) -> None:
     p.set_defaults(func=cache_tokens_cmd)
     p = sub.add_parser("pipeline", help=pipeline_cmd.__doc__, description=pipeline_cmd.__doc__)
     p.add_argument("--task", required=True, help="e.g. PutBackBlock-v1")
-    p.add_argument("--preset", required=True, choices=["cpu-small", "tiny"])
+    p.add_argument("--preset", required=True, choices=["cpu-small", "tiny", "full"])
     p.add_argument("--out", help="run folder (default runs/pipeline_<task>_<preset>)")
     p.add_argument("--variant", default="nativemem",
                    help="ablation of stages 1-2: nativemem | no-stage1 | unfrozen-vla | sparse-0.5hz "

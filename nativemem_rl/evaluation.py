@@ -26,6 +26,7 @@ when workers reset from a schedule; its statistics (``bootstrap_estimate``,
 
 from __future__ import annotations
 
+import copy
 import json
 import time
 from dataclasses import dataclass, field
@@ -381,6 +382,9 @@ def periodic_evaluator(task: str, *, episodes: int = 10, num_envs: int = 2, seed
     """The trainer's ``evaluate(policy, tokenizer, step)`` hook, running this evaluator on the live model."""
 
     def run(policy, tokenizer, step: int) -> dict:
+        if next(policy.parameters()).device.type != "cpu":  # envs hand over CPU tensors: evaluate a CPU copy
+            policy = copy.deepcopy(policy).cpu()
+            tokenizer = copy.deepcopy(tokenizer).cpu() if tokenizer is not None else None
         memory = MemoryTokens(tokenizer, capacity=capacity, update_every=every) if tokenizer is not None else None
         chunked = ChunkPolicy(policy, query_every or max(1, policy.config.chunk_size // 2))
         records, _, _ = run_episodes(task, chunked, episodes=episodes, num_envs=num_envs, seed=seed,

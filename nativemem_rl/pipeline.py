@@ -19,6 +19,9 @@ single description of a stage. Presets:
   128) at batch 32 and 1 thread; measured here 3.6 / 2.0 / 3.6 steps/s for
   stages 0 / 1 / 2, so 4000 / 2000 / 3000 steps take about 19 / 17 / 14 minutes
   and the whole pipeline about an hour (of the 90-minute budget) on 2 cores.
+- ``full``: 200 episodes, 8x8 patches (64 tokens per view), memory every 4 steps with 48 slots,
+  30k / 15k / 20k steps at batch 128: sized for one GPU (training uses CUDA when available). Not
+  run here: this machine has no GPU and none was lent.
 """
 
 from __future__ import annotations
@@ -51,6 +54,14 @@ PRESETS = {
         "stages": {0: ["model.image_size=64", "model.patch_size=16", "optim.steps=4000"],
                    1: ["optim.steps=2000", "data.window=3"],
                    2: ["optim.steps=3000", "data.capacity=16"]},
+    },
+    "full": {  # for a GPU machine (run.device=auto picks CUDA); not run on this CPU-only machine
+        "collect": {"episodes": 200, "image_size": 64, "workers": 8, "noise_std": 0.05, "expert_labels": True},
+        "common": ["data.batch_size=128", "run.log_every=50", "run.checkpoint_every=1000", "data.memory_every=4",
+                   "run.threads=4", "data.target=expert"],
+        "stages": {0: ["model.image_size=64", "model.patch_size=8", "optim.steps=30000"],
+                   1: ["optim.steps=15000", "data.window=6"],
+                   2: ["optim.steps=20000", "data.capacity=48"]},
     },
 }
 

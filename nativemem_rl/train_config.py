@@ -67,6 +67,7 @@ class RunConfig:
     resume: bool = True                   # continue from the newest checkpoint in out/checkpoints
     progress: bool = True                 # tqdm progress bar with loss and steps/s
     tensorboard: bool = True              # also log to TensorBoard when it is installed
+    device: str = "auto"                  # "auto" (CUDA when available), "cpu", "cuda", "cuda:1", ...
 
 
 @dataclass

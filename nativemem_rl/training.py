@@ -390,6 +390,8 @@ def train(cfg: TrainConfig, *, evaluate: Evaluate | None = None, given_model: di
         state = None
         if resume_from is not None:
             saved = read_meta(resume_from)["extra"].get("train_config", {})
+            if saved:  # fields added since that checkpoint was written compare at their defaults
+                saved = TrainConfig.from_dict(saved).to_dict()
             now = cfg.to_dict()
             if cfg.stage.stage:  # stages 1 and 2 take the model from their init checkpoint
                 now["model"] = saved.get("model", {})
@@ -406,7 +408,9 @@ def train(cfg: TrainConfig, *, evaluate: Evaluate | None = None, given_model: di
             return json.loads((out / "result.json").read_text()) if (out / "result.json").is_file() else {
                 "out": str(out), "model": str(out / MODEL_DIR), "steps": start, "skipped": True}
 
-        loss = stage.loss.train()
+        device = torch.device("cuda" if cfg.run.device == "auto" and torch.cuda.is_available()
+                              else "cpu" if cfg.run.device == "auto" else cfg.run.device)
+        loss = stage.loss.to(device).train()  # batches are assembled on the CPU, then moved
         optimizer = torch.optim.AdamW(loss.trainable_parameters(), lr=cfg.optim.lr,
                                       weight_decay=cfg.optim.weight_decay)
         o = cfg.optim
@@ -441,7 +445,7 @@ def train(cfg: TrainConfig, *, evaluate: Evaluate | None = None, given_model: di
             return loss_batch(data, rows, lengths=dataset.lengths, vocabulary=stage.policy.vocabulary,
                               instructions=dataset.instructions, horizon=stage.policy.config.chunk_size,
                               max_words=stage.policy.config.max_words, memory=stage.memory,
-                              token_cache=stage.token_cache, views=views, target=cfg.data.target)
+                              token_cache=stage.token_cache, views=views, target=cfg.data.target).to(device)
 
         checkpointer = Checkpointer(trainer, cfg, stage, optimizer, scheduler, sampler, log)
         trainer.register_op("process_optim_batch", sample_loss_batch)
