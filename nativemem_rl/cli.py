@@ -145,7 +145,7 @@ def pipeline_cmd(args) -> int:
 
 
 def eval_cmd(args) -> int:
-    """Evaluate a policy on held-out episodes with vectorized envs: success (95% CI), stages, failures, latency."""
+    """Evaluate a policy on held-out episodes with vectorized envs: success with its 95 percent interval, stages, failures, latency."""
     from nativemem_rl.evaluation import EvalConfig, evaluate
 
     out = args.out or str(Path(args.policy if Path(args.policy).is_dir() else "runs") / f"eval_{args.task}")

@@ -4,6 +4,8 @@ import json
 import subprocess
 import sys
 
+import pytest
+
 from PIL import Image
 
 from nativemem_rl.collectors.mcap_episodes import read_episode
@@ -24,14 +26,19 @@ def test_quickstart_collects_mcap_demos_and_draws_a_contact_sheet(tmp_path):
     assert "| PutBackBlock-v1 | 2 | 1.00 |" in out.stdout and "success rate 1.00" in out.stdout
 
 
-def test_help_lists_subcommands():
+def test_help_lists_subcommands(capsys):
     out = subprocess.run([sys.executable, "-m", "nativemem_rl.cli", "--help"], capture_output=True, text=True)
     assert out.returncode == 0
-    for verb in ("quickstart", "collect", "dataset"):
+    verbs = ("quickstart", "collect", "dataset", "tasks", "train", "cache-tokens", "pipeline", "eval", "dagger",
+             "experiment", "sb3-baseline", "bench")
+    for verb in verbs:
         assert verb in out.stdout
-    for verb in (["collect", "--help"], ["dataset", "--help"]):
-        sub = subprocess.run([sys.executable, "-m", "nativemem_rl.cli", *verb], capture_output=True, text=True)
-        assert sub.returncode == 0 and "usage" in sub.stdout
+    from nativemem_rl.cli import main
+
+    for verb in verbs:  # every verb's --help renders (argparse chokes on a stray % in a help text)
+        with pytest.raises(SystemExit) as exit_:
+            main([verb, "--help"])
+        assert exit_.value.code == 0 and "usage" in capsys.readouterr().out, verb
 
 
 def run_cli(*args):
