@@ -17,8 +17,9 @@ single description of a stage. Presets:
   ``data.target=expert``; clean demonstrations alone gave 0/10 closed-loop successes on
   PutBackBlock although the policy matched the expert to 0.05 on the expert's own states), the default model (16x16 patches, width
   128) at batch 32 and 1 thread; measured here 3.6 / 2.0 / 3.6 steps/s for
-  stages 0 / 1 / 2, so 4000 / 2000 / 3000 steps take about 19 / 17 / 14 minutes
-  and the whole pipeline about an hour (of the 90-minute budget) on 2 cores.
+  stages 0 / 1 / 2 with the machine to itself, so 4000 / 1000 / 1500 steps take about 19 / 8 / 7
+  minutes. Two tasks trained side by side ran at ~2.9 / ~1 / ~2 steps/s (stage 1 was cut from 2000
+  to 1000 steps for that reason; its loss was flat after the first few hundred steps before).
 - ``full``: 200 episodes, 8x8 patches (64 tokens per view), memory every 4 steps with 48 slots,
   30k / 15k / 20k steps at batch 128: sized for one GPU (training uses CUDA when available). Not
   run here: this machine has no GPU and none was lent.
@@ -52,8 +53,8 @@ PRESETS = {
         "common": ["data.batch_size=32", "run.log_every=20", "run.checkpoint_every=250", "data.memory_every=8",
                    "run.threads=1", "data.target=expert"],  # 2 threads ran ~7x slower on the loaded 2-core machine
         "stages": {0: ["model.image_size=64", "model.patch_size=16", "optim.steps=4000"],
-                   1: ["optim.steps=2000", "data.window=3"],
-                   2: ["optim.steps=3000", "data.capacity=16"]},
+                   1: ["optim.steps=1000", "data.window=3"],
+                   2: ["optim.steps=1500", "data.capacity=16"]},
     },
     "full": {  # for a GPU machine (run.device=auto picks CUDA); not run on this CPU-only machine
         "collect": {"episodes": 200, "image_size": 64, "workers": 8, "noise_std": 0.05, "expert_labels": True},
