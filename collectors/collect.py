@@ -3,10 +3,17 @@
 Episode ``i`` always gets the reset seed ``episode_seed(i, seed)``, whichever
 worker plays it, so an interrupted collection resumed with ``resume=True``
 completes the set with no duplicate and no gap.
+
+An episode the env marks invalid (``("privileged", "invalid")``: a simulation
+blow-up) is never stored as a demonstration: index ``i`` gets
+``episode_NNNNNN.invalid.json`` (the reason) instead of an MCAP file. Every index is then accounted for by exactly one of the two, so
+resume neither replays it (its seed would blow up again) nor leaves a gap.
 """
 
 from __future__ import annotations
 
+import json
+import os
 import re
 import time
 from dataclasses import dataclass, field
@@ -19,18 +26,23 @@ from torchrl.envs import TransformedEnv
 
 from nativemem_rl.envs import strip_privileged
 from nativemem_rl.envs.factory import make_scheduled_env
-from nativemem_rl.envs.maniskill_env import episode_seed
+from nativemem_rl.envs.maniskill_env import check_task, episode_seed, invalid_reason
 from nativemem_rl.memory import MemoryTokens
 
 from .mcap_episodes import EpisodeFileError, read_metadata, write_episode
 from .policies import SCRIPTED, is_checkpoint, load_learned, make_policy
 
 EPISODE_FILE = re.compile(r"^episode_(\d{6})\.mcap$")
+INVALID_FILE = re.compile(r"^episode_(\d{6})\.invalid\.json$")
 CONTROL_FREQ = 20  # ManiSkill's default control frequency for these tasks
 
 
 def episode_path(out: Path, index: int) -> Path:
     return out / f"episode_{index:06d}.mcap"
+
+
+def invalid_path(out: Path, index: int) -> Path:
+    return out / f"episode_{index:06d}.invalid.json"
 
 
 @dataclass
@@ -56,7 +68,19 @@ class CollectConfig:
     memory_every: int = 5
 
     def __post_init__(self):
+        integers = ("episodes", "workers", "seed", "image_size", "jpeg_quality", "memory_capacity", "memory_every")
+        bad = [f"{name}={getattr(self, name)!r} (must be an integer)" for name in integers
+               if isinstance(getattr(self, name), bool) or not isinstance(getattr(self, name), int)]
+        if bad:
+            raise TypeError("collect config: " + "; ".join(bad))
+        if not isinstance(self.task_kwargs, dict):
+            raise TypeError(f"collect config: task_kwargs={self.task_kwargs!r} (must be a mapping of task options)")
+        try:
+            check_task(self.task)
+        except ValueError as err:
+            raise ValueError(f"collect config: task: {err}") from err
         checks = [("episodes", self.episodes >= 1, ">= 1"), ("workers", self.workers >= 1, ">= 1"),
+                  ("seed", self.seed >= 0, ">= 0"),
                   ("policy", self.policy in SCRIPTED or is_checkpoint(self.policy),
                    f"one of {list(SCRIPTED)} or a checkpoint folder"),
                   ("memory_every", self.memory_every >= 1, ">= 1"), ("memory_capacity", self.memory_capacity >= 2, ">= 2"),
@@ -81,8 +105,9 @@ class CollectConfig:
             raise ValueError(f"{path}: expected a mapping of CollectConfig fields")
         try:
             return from_dict(cls, {**values, **overrides})
-        except (KeyError, TypeError) as err:
-            raise type(err)(f"{path}: {err}") from err
+        except (KeyError, TypeError, ValueError) as err:
+            message = err.args[0] if isinstance(err, KeyError) and err.args else err
+            raise type(err)(f"{path}: {message}") from err
 
 
 @dataclass
@@ -92,6 +117,7 @@ class CollectResult:
     successes: int
     env_steps: int
     seconds: float
+    invalid: dict[int, str] = field(default_factory=dict)  # episode index -> why it was not stored
 
     @property
     def steps_per_second(self) -> float:
@@ -101,13 +127,19 @@ class CollectResult:
 def completed_indices(out: Path, cfg: CollectConfig) -> set[int]:
     """Episodes already on disk; stray temporary files of an interrupted run are removed."""
     done = set()
-    for tmp in out.glob(".episode_*.mcap.tmp"):
+    for tmp in [*out.glob(".episode_*.mcap.tmp"), *out.glob(".episode_*.invalid.json.tmp")]:
         tmp.unlink()
-    for path in sorted(out.glob("episode_*.mcap")):
-        match = EPISODE_FILE.match(path.name)
+    for path in sorted([*out.glob("episode_*.mcap"), *out.glob("episode_*.invalid.json")]):
+        match = EPISODE_FILE.match(path.name) or INVALID_FILE.match(path.name)
         if not match:
             continue
-        meta = read_metadata(path)
+        if path.suffix == ".json":
+            try:
+                meta = json.loads(path.read_text())
+            except json.JSONDecodeError as err:
+                raise EpisodeFileError(path, f"not valid JSON ({err})") from err
+        else:
+            meta = read_metadata(path)
         if meta.get("task") != cfg.task or meta.get("collection_seed") != cfg.seed:
             raise EpisodeFileError(path, f"belongs to task {meta.get('task')!r} seed {meta.get('collection_seed')}, "
                                          f"not task {cfg.task!r} seed {cfg.seed}: use another --out")
@@ -123,8 +155,9 @@ def collect(cfg: CollectConfig) -> CollectResult:
         raise FileExistsError(f"{out} already holds {len(existing)} episode(s); pass --resume to complete the set "
                               "or choose another --out")
     todo = [i for i in range(cfg.episodes) if i not in existing]
-    result = CollectResult(written=[], skipped_existing=len(existing & set(range(cfg.episodes))), successes=0,
-                           env_steps=0, seconds=0.0)
+    invalid_before = {i for i in existing if invalid_path(out, i).is_file()}
+    result = CollectResult(written=[], skipped_existing=len((existing - invalid_before) & set(range(cfg.episodes))),
+                           successes=0, env_steps=0, seconds=0.0)
     bar = tqdm(total=cfg.episodes, initial=cfg.episodes - len(todo), desc=f"collect {cfg.task}", unit="ep",
                disable=not cfg.progress)
     start = time.perf_counter()
@@ -132,7 +165,7 @@ def collect(cfg: CollectConfig) -> CollectResult:
         if not todo:
             break
         _collect_pass(cfg, out, todo, result, bar, start)
-        todo = [i for i in todo if i not in set(result.written)]
+        todo = [i for i in todo if i not in set(result.written) and i not in result.invalid]
     bar.close()
     result.seconds = time.perf_counter() - start
     if todo:
@@ -164,6 +197,13 @@ def _collect_pass(cfg: CollectConfig, out: Path, todo: list[int], result: Collec
                 if unscheduled > 2 * workers + len(todo):
                     break
                 continue
+            if bool(trajectory["next", "privileged", "invalid"].any()):
+                _record_invalid(cfg, out, index, trajectory, result)
+                wanted.discard(index)
+                bar.update(1)
+                if not wanted:
+                    break
+                continue
             episode = strip_privileged(trajectory.exclude("collector", "episode_index", "memory", "vla_action"))
             success = bool(episode["next", "success"][-1])
             write_episode(episode_path(out, index), episode, {
@@ -186,3 +226,18 @@ def _collect_pass(cfg: CollectConfig, out: Path, todo: list[int], result: Collec
         collector.shutdown()
         if not env.is_closed:
             env.close()
+
+
+def _record_invalid(cfg: CollectConfig, out: Path, index: int, trajectory, result: CollectResult) -> None:
+    """An invalid episode (simulation blow-up): no MCAP file, a marker with the reason instead."""
+    step = int(trajectory["next", "privileged", "invalid"].reshape(-1).nonzero()[0])
+    nxt = trajectory["next", "privileged"][step]
+    reason = invalid_reason(float(nxt["object_speed"]), float(nxt["object_distance"]))
+    marker = {"task": cfg.task, "episode_index": index, "seed": episode_seed(index, cfg.seed),
+              "collection_seed": cfg.seed, "policy": cfg.policy, "step": step, "reason": reason}
+    path = invalid_path(out, index)
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(json.dumps(marker, indent=2))
+    os.replace(tmp, path)
+    result.invalid[index] = reason
+    tqdm.write(f"collect {cfg.task}: episode {index} is invalid and not stored ({reason}); see {path}")

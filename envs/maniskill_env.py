@@ -27,12 +27,27 @@ VIEWS = {
 OBS_MODES = ("rgb", "state")
 ACTION_DIM = 4  # pd_ee_delta_pos: dx, dy, dz, gripper
 STANDARD_PRIVILEGED_ACTORS = ("cube", "obj", "cubeA", "cubeB", "goal_site", "goal_region")
+NONFINITE_ACTIONS = ("raise", "clamp")
+# Simulation blow-up limits. Nothing in these tasks moves faster than ~1 m/s; an object falling
+# from the table top to the floor (0.9 m) lands at ~4.2 m/s. Every object stays within ~1 m of the
+# env origin (parked cues sit 0.5 m under the table top).
+MAX_OBJECT_SPEED = 10.0  # m/s
+WORKSPACE_RADIUS = 2.0  # m
 
 
 def registered_tasks() -> list[str]:
     from mani_skill.utils.registration import REGISTERED_ENVS
 
     return sorted(REGISTERED_ENVS)
+
+
+def invalid_reason(speed: float, distance: float, *, max_object_speed: float = MAX_OBJECT_SPEED,
+                   workspace_radius: float = WORKSPACE_RADIUS) -> str:
+    """Words for an invalid step, from its ``("privileged", "object_speed" | "object_distance")``."""
+    if speed == float("inf") or distance == float("inf"):
+        return "simulation blow-up: non-finite simulation state"
+    return (f"simulation blow-up: an object {distance:.2f} m from the env origin moving at {speed:.1f} m/s "
+            f"(limits {workspace_radius} m, {max_object_speed} m/s)")
 
 
 def episode_seed(index: int, seed: int = 0) -> int:
@@ -75,16 +90,35 @@ class ManiSkillEnv(EnvBase):
         frame_every: render the cameras only every this many control steps (and
             at reset); in between the images hold the last rendered frame. Match
             it to the memory update rate when nothing else reads the frames.
+        nonfinite_action: what a step does with an action holding NaN or inf:
+            ``"raise"`` (default) a ValueError naming the env indices; ``"clamp"``
+            replaces NaN by 0 and +-inf by the action bounds, steps, and sets
+            ``"nonfinite_action"`` (bool [B,1], a key present only in this mode)
+            for the envs whose action was replaced.
+        max_object_speed, workspace_radius: simulation blow-up limits. A dynamic
+            actor faster than ``max_object_speed`` (m/s), farther than
+            ``workspace_radius`` (m) from the env origin, or with a non-finite pose
+            or velocity (or non-finite robot joints) makes the step invalid:
+            ``("privileged", "invalid")`` (bool [B,1]) and terminates the episode.
+            ``("privileged", "object_speed" | "object_distance")`` hold the largest
+            speed and distance of any dynamic actor (inf where not finite);
+            ``invalid_reason`` words them. These are sim-state diagnostics,
+            stripped with the rest of ``"privileged"``. Collection never stores an
+            invalid episode.
     """
 
     def __init__(self, task: str, *, num_envs: int = 1, obs_mode: str = "rgb", image_size: int = 64,
                  views=("base", "wrist"), sim_backend: str = "auto", render_backend: str = "auto",
                  seed: int | None = None, unbatched: bool = False, max_episode_steps: int | None = None,
-                 episode_schedule=None, frame_every: int = 1, **task_kwargs):
-        self.validate_args(task, obs_mode=obs_mode, views=views)
+                 episode_schedule=None, frame_every: int = 1, nonfinite_action: str = "raise",
+                 max_object_speed: float = MAX_OBJECT_SPEED, workspace_radius: float = WORKSPACE_RADIUS, **task_kwargs):
+        self.validate_args(task, obs_mode=obs_mode, views=views, nonfinite_action=nonfinite_action)
         if unbatched and num_envs != 1:
             raise ValueError("unbatched=True needs num_envs=1")
         self.task = task
+        self.nonfinite_action = nonfinite_action
+        self.max_object_speed, self.workspace_radius = float(max_object_speed), float(workspace_radius)
+        self._dynamic_actors = None
         self.obs_mode = obs_mode
         self.views = tuple(views) if obs_mode == "rgb" else ()
         self.unbatched = unbatched
@@ -122,9 +156,12 @@ class ManiSkillEnv(EnvBase):
         self._make_specs(image_size)
 
     @staticmethod
-    def validate_args(task: str, *, obs_mode: str = "rgb", views=("base", "wrist"), **_) -> None:
+    def validate_args(task: str, *, obs_mode: str = "rgb", views=("base", "wrist"), nonfinite_action: str = "raise",
+                      **_) -> None:
         """Fail early, naming the bad value, before any simulator is started."""
         check_task(task)
+        if nonfinite_action not in NONFINITE_ACTIONS:
+            raise ValueError(f"unknown nonfinite_action {nonfinite_action!r}; choose one of {NONFINITE_ACTIONS}")
         if obs_mode not in OBS_MODES:
             raise ValueError(f"unknown obs_mode {obs_mode!r}; choose one of {OBS_MODES}")
         unknown = [v for v in views if v not in VIEWS]
@@ -141,6 +178,10 @@ class ManiSkillEnv(EnvBase):
         obs["state"] = Unbounded(shape=(*b, self._proprio().shape[-1]), device=dev)
         priv = {k: Unbounded(shape=(*b, *v.shape[1:]), dtype=v.dtype, device=dev)
                 for k, v in self._privileged().items()}
+        # numbers, not a reason string: ParallelEnv workers cannot pass nested non-tensor keys back
+        priv["invalid"] = Binary(n=1, shape=(*b, 1), dtype=torch.bool, device=dev)
+        priv["object_speed"] = Unbounded(shape=(*b, 1), device=dev)
+        priv["object_distance"] = Unbounded(shape=(*b, 1), device=dev)
         self.observation_spec = Composite(
             observation=Composite(obs, shape=b, device=dev),
             privileged=Composite(priv, shape=b, device=dev),
@@ -150,6 +191,8 @@ class ManiSkillEnv(EnvBase):
             stage=Unbounded(shape=(*b, 1), dtype=torch.int64, device=dev),
             episode_index=Unbounded(shape=(*b, 1), dtype=torch.int64, device=dev),
             shape=b, device=dev)
+        if self.nonfinite_action == "clamp":
+            self.observation_spec["nonfinite_action"] = Binary(n=1, shape=(*b, 1), dtype=torch.bool, device=dev)
         self.action_spec = Bounded(-1.0, 1.0, shape=(*b, ACTION_DIM), device=dev)
         self.reward_spec = Unbounded(shape=(*b, 1), device=dev)
         self.done_spec = Composite(
@@ -176,6 +219,22 @@ class ManiSkillEnv(EnvBase):
                 if name in ("cube", "obj", "cubeA", "cubeB"):
                     priv[f"{name}_grasped"] = agent.is_grasping(actor)[:, None]
         return priv
+
+    def _blow_up(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """-> [N] invalid (the simulation state is not trustworthy), [N] largest object speed (m/s) and
+        distance from the env origin (m) over the dynamic actors, inf where not finite."""
+        if self._dynamic_actors is None:
+            self._dynamic_actors = [a for a in self.base.scene.actors.values() if a.px_body_type == "dynamic"]
+        n = self.base.num_envs
+        speed = torch.zeros(n, device=self.device)
+        distance = torch.zeros(n, device=self.device)
+        for actor in self._dynamic_actors:
+            speed = torch.maximum(speed, actor.get_linear_velocity().norm(dim=-1).nan_to_num(torch.inf))
+            distance = torch.maximum(distance, actor.pose.p.norm(dim=-1).nan_to_num(torch.inf))
+        joints = torch.isfinite(self.base.agent.robot.get_qpos()).all(-1)
+        speed = torch.where(joints, speed, torch.full_like(speed, torch.inf))
+        invalid = (speed > self.max_object_speed) | (distance > self.workspace_radius)
+        return invalid, speed, distance
 
     def _instructions(self) -> list[str]:
         if hasattr(self.base, "instructions"):
@@ -238,25 +297,43 @@ class ManiSkillEnv(EnvBase):
         obs, info = self._gym_env.reset(seed=seed, options=options)
         td = self._observation(obs, info)
         zeros = torch.zeros((*self.batch_size, 1), dtype=torch.bool, device=self.device)
-        td.update({"done": zeros, "terminated": zeros.clone(), "truncated": zeros.clone()})
+        td.update({"done": zeros, "terminated": zeros.clone(), "truncated": zeros.clone(),
+                   ("privileged", "invalid"): zeros.clone()})
+        invalid, speed, distance = self._blow_up()
+        td.update({("privileged", "object_speed"): self._squeeze(speed[:, None]),
+                   ("privileged", "object_distance"): self._squeeze(distance[:, None])})
+        if self.nonfinite_action == "clamp":
+            td.set("nonfinite_action", zeros.clone())
         return td
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
-        action = tensordict.get("action")
-        if not torch.isfinite(action).all():
-            raise ValueError(f"{self.task}: the action holds NaN or inf values: {action}")
-        action = action.reshape(self.base.num_envs, ACTION_DIM)
-        obs, reward, terminated, _, info = self._gym_env.step(action)
         n = self.base.num_envs
+        action = tensordict.get("action").reshape(n, ACTION_DIM)
+        nonfinite = ~torch.isfinite(action).all(-1)
+        if nonfinite.any():
+            if self.nonfinite_action == "raise":
+                raise ValueError(f"{self.task}: the action of env(s) {nonfinite.nonzero().reshape(-1).tolist()} "
+                                 f"holds NaN or inf values: {action[nonfinite].tolist()} (make_env(..., "
+                                 "nonfinite_action='clamp') replaces them and flags the step)")
+            space = self.action_spec.space
+            action = torch.where(torch.isnan(action), torch.zeros_like(action), action).clamp(
+                space.low.reshape(-1, ACTION_DIM), space.high.reshape(-1, ACTION_DIM))
+        obs, reward, terminated, _, info = self._gym_env.step(action)
         truncated = self.base.elapsed_steps.reshape(n) >= self.max_episode_steps
-        terminated = terminated.reshape(n).bool()
+        invalid, speed, distance = self._blow_up()
+        terminated = terminated.reshape(n).bool() | invalid
         td = self._observation(obs, info)
         td.update({
             "reward": self._squeeze(reward.reshape(n, 1).float()),
             "terminated": self._squeeze(terminated[:, None]),
             "truncated": self._squeeze(truncated[:, None]),
             "done": self._squeeze((terminated | truncated)[:, None]),
+            ("privileged", "invalid"): self._squeeze(invalid[:, None]),
+            ("privileged", "object_speed"): self._squeeze(speed[:, None]),
+            ("privileged", "object_distance"): self._squeeze(distance[:, None]),
         })
+        if self.nonfinite_action == "clamp":
+            td.set("nonfinite_action", self._squeeze(nonfinite[:, None]))
         return td
 
     def _set_seed(self, seed: int | None) -> None:

@@ -8,6 +8,7 @@ but this object.
 from __future__ import annotations
 
 import dataclasses
+import math
 import typing
 from dataclasses import dataclass
 
@@ -47,6 +48,15 @@ class NativeMemConfig:
         problems = []
         if not self.views or any(v not in VIEWS for v in self.views) or len(set(self.views)) != len(self.views):
             problems.append(f"views must be distinct names from {VIEWS}, got {self.views}")
+        for name in ("state_dim", "action_dim", "chunk_size", "max_words", "vision_depth", "depth", "head_depth",
+                     "flow_steps", "image_size", "patch_size", "vision_width", "vision_heads", "width", "heads"):
+            if getattr(self, name) < 1:
+                problems.append(f"{name} must be >= 1, got {getattr(self, name)}")
+        for name in ("mlp_ratio", "step_period", "flow_time_alpha", "flow_time_beta"):
+            if not getattr(self, name) > 0:
+                problems.append(f"{name} must be > 0, got {getattr(self, name)}")
+        if problems:  # the checks below divide by these
+            raise ValueError("; ".join(problems))
         if self.image_size % self.patch_size:
             problems.append(f"image_size {self.image_size} is not a multiple of patch_size {self.patch_size}")
         for w, h in (("vision_width", "vision_heads"), ("width", "heads")):
@@ -56,10 +66,6 @@ class NativeMemConfig:
             problems.append(f"width must be even (sinusoidal encodings), got {self.width}")
         if self.action_head not in ACTION_HEADS:
             problems.append(f"action_head must be one of {ACTION_HEADS}, got {self.action_head!r}")
-        for name in ("state_dim", "action_dim", "chunk_size", "max_words", "vision_depth", "depth", "head_depth",
-                     "flow_steps"):
-            if getattr(self, name) < 1:
-                problems.append(f"{name} must be >= 1, got {getattr(self, name)}")
         if problems:
             raise ValueError("; ".join(problems))
 
@@ -89,6 +95,8 @@ def _check(name: str, hint, value):
     if hint is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise TypeError(f"{name}: expected a number, got {type(value).__name__} {value!r}")
+        if not math.isfinite(value):
+            raise ValueError(f"{name}: expected a finite number, got {value!r}")
         return float(value)
     if hint is int and (isinstance(value, bool) or not isinstance(value, int)):
         raise TypeError(f"{name}: expected an integer, got {type(value).__name__} {value!r}")
