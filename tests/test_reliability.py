@@ -211,7 +211,7 @@ def test_nonfinite_action_in_a_parallel_env_clamped_for_one_env_or_a_clear_error
 
 @pytest.mark.timeout(400)
 def test_evaluation_counts_a_nan_env_as_failed_and_the_other_env_continues():
-    evaluation = pytest.importorskip("nativemem_rl.evaluation")  # the evaluator is written alongside this
+    from nativemem_rl import evaluation
     expert = make_expert(TASK)
 
     class NanForEnv1(torch.nn.Module):
