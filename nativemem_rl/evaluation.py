@@ -177,19 +177,25 @@ def training_seeds(checkpoint: str | Path) -> tuple[set[int], list[str]]:
 # -- the evaluation -------------------------------------------------------------------------------------
 def _episode_record(trajectory: TensorDictBase, seed: int) -> dict:
     nxt = trajectory.get("next")
-    success = bool(nxt.get("success")[-1])
     stage = int(nxt.get("stage")[-1])
     nonfinite = trajectory.get(NONFINITE_KEY, None)
-    if success:
-        reason = None
-    elif nonfinite is not None and bool(nonfinite.any()):
+    invalid = nxt.get(("privileged", "invalid"), None)
+    reason = None
+    if nonfinite is not None and bool(nonfinite.any()):  # a policy that emitted NaN/inf fails, whatever followed
         reason = "non-finite action"
+    elif invalid is not None and bool(invalid.any()):
+        from .envs.maniskill_env import invalid_reason
+
+        reason = invalid_reason(float(nxt.get(("privileged", "object_speed"))[-1]),
+                                float(nxt.get(("privileged", "object_distance"))[-1]))
+    elif bool(nxt.get("success")[-1]):
+        pass
     elif bool(nxt.get("fail")[-1]):
         reason = f"task failure at S{stage}"
     else:
         reason = f"time limit at S{stage}"
     index = int(trajectory.get("episode_index")[0])
-    return {"episode_index": index, "seed": episode_seed(index, seed), "success": success, "stage": stage,
+    return {"episode_index": index, "seed": episode_seed(index, seed), "success": reason is None, "stage": stage,
             "length": int(nxt.get("step_count")[-1]), "failure": reason}
 
 
