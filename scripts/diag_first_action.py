@@ -2,7 +2,9 @@
 
 Usage: python scripts/diag_first_action.py CHECKPOINT   (PutBackBlock-v1, collection seed 0, episodes 0-2)
 """
-import torch, sys
+import sys
+
+import torch
 from tensordict.nn import set_interaction_type, InteractionType
 from nativemem_rl.envs.factory import make_scheduled_env
 from nativemem_rl.envs import make_expert
