@@ -108,10 +108,11 @@ class MemoryTokens(Transform):
         return tensordict_reset
 
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
-        tokens, mask = tensordict.get(TOKENS).clone(), tensordict.get(MASK).clone()
-        step, clock = tensordict.get(STEP).clone(), tensordict.get(CLOCK) + 1
+        tokens, mask, step = tensordict.get(TOKENS), tensordict.get(MASK), tensordict.get(STEP)
+        clock = tensordict.get(CLOCK) + 1
         due = (clock[..., 0] % self.update_every) == 0  # [*B]
-        if due.any():
+        if due.any():  # copy the queue only when it changes; between updates the step shares it
+            tokens, mask, step = tokens.clone(), mask.clone(), step.clone()
             new = self.encode(next_tensordict[due]) if due.shape else self.encode(next_tensordict)
             update = clock[..., 0] // self.update_every  # u-th update
             slot = 1 + (update - 1) % (self.capacity - 1) if self.pin_first else update % self.capacity
