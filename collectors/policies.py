@@ -14,14 +14,27 @@ from nativemem_rl.envs import make_expert
 SCRIPTED = ("expert", "memory-free", "random")
 
 
+LABEL_KEY = ("expert", "action")
+
+
+def expert_action(expert, tensordict: TensorDictBase) -> torch.Tensor:
+    """The expert's action at this state: the label already written by ``ExpertLabeller``, else computed."""
+    label = tensordict.get(LABEL_KEY, None)
+    if label is not None:
+        return label
+    return expert(tensordict.select(*expert.in_keys).clone(False)).get("action")
+
+
 class ExpertLabeller(TensorDictModuleBase):
     """Runs ``policy`` and also writes the scripted expert's action at the same state.
 
     The expert is closed loop, so its label is valid at any state the policy
-    visits: this is the relabelling DAgger needs.
+    visits: this is the relabelling DAgger needs. The label is written before
+    ``policy`` runs, so a behaviour policy built on the expert (``NoisyExpert``,
+    ``BetaMixture``) reads it instead of running the expert a second time.
     """
 
-    def __init__(self, policy, expert, label_key=("expert", "action")):
+    def __init__(self, policy, expert, label_key=LABEL_KEY):
         super().__init__()
         self.policy, self.expert, self.label_key = policy, expert, label_key
         self.in_keys = list(dict.fromkeys([*getattr(policy, "in_keys", []), *expert.in_keys]))
@@ -29,9 +42,8 @@ class ExpertLabeller(TensorDictModuleBase):
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         label = self.expert(tensordict.select(*self.expert.in_keys).clone(False)).get("action")
-        tensordict = self.policy(tensordict)
         tensordict.set(self.label_key, label)
-        return tensordict
+        return self.policy(tensordict)
 
 
 class NoisyExpert(TensorDictModuleBase):
@@ -49,7 +61,7 @@ class NoisyExpert(TensorDictModuleBase):
         self._generator = torch.Generator().manual_seed(seed)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        action = self.expert(tensordict).get("action")
+        action = expert_action(self.expert, tensordict)
         noise = torch.randn(action.shape, generator=self._generator) * self.std
         noise[..., 3:] = 0
         return tensordict.set("action", (action + noise.to(action.device)).clamp(-1.0, 1.0))
@@ -66,7 +78,7 @@ class BetaMixture(TensorDictModuleBase):
         self._generator = torch.Generator().manual_seed(seed)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        expert = self.expert(tensordict.select(*self.expert.in_keys).clone(False)).get("action")
+        expert = expert_action(self.expert, tensordict)
         tensordict = self.policy(tensordict)
         action = tensordict.get("action")
         pick = torch.rand(action.shape[:-1], generator=self._generator).to(action.device) < self.beta
