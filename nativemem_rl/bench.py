@@ -58,6 +58,15 @@ def describe(m: dict) -> str:
     return f"{where}; torch {m['torch']}, {m['threads']} thread(s); load average {m['load_average_1min']}"
 
 
+def report(result: dict, script: str, argv, print_table, json_path: str | None) -> int:
+    """A bench script's ending: record its command line, print its table, write its JSON if asked."""
+    result["command"] = f"python scripts/{script} " + " ".join(sys.argv[1:] if argv is None else argv)
+    print_table(result)
+    if json_path:
+        Path(json_path).write_text(json.dumps(result, indent=2))
+    return 0
+
+
 # -- timing -----------------------------------------------------------------------------------------------
 def sync(device: str) -> None:
     if device.startswith("cuda"):

@@ -264,12 +264,7 @@ def main(argv=None) -> int:
         lengths = [int(x) for x in args.lengths.split(",") if x]
         print(json.dumps(memory_worker(args.memory_worker, lengths, args.device, args.threads)))
         return 0
-    result = run(args)
-    result["command"] = "python scripts/bench_latency.py " + " ".join(sys.argv[1:] if argv is None else argv)
-    print_table(result)
-    if args.json:
-        Path(args.json).write_text(json.dumps(result, indent=2))
-    return 0
+    return bench.report(run(args), "bench_latency.py", argv, print_table, args.json)
 
 
 if __name__ == "__main__":

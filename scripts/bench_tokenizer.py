@@ -189,12 +189,7 @@ def main(argv=None) -> int:
     if args.side_worker:
         print(json.dumps(side_worker(args.side_worker, args.seconds or 2.0, args.device, args.threads)))
         return 0
-    result = run(args)
-    result["command"] = "python scripts/bench_tokenizer.py " + " ".join(sys.argv[1:] if argv is None else argv)
-    print_table(result)
-    if args.json:
-        Path(args.json).write_text(json.dumps(result, indent=2))
-    return 0
+    return bench.report(run(args), "bench_tokenizer.py", argv, print_table, args.json)
 
 
 if __name__ == "__main__":

@@ -19,9 +19,7 @@ Cached and re-encoded steps alternate, so load hits both alike; steps/s = steps 
 from __future__ import annotations
 
 import argparse
-import json
 import sys
-from pathlib import Path
 
 import torch
 from tensordict import TensorDict
@@ -177,12 +175,7 @@ def parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> int:
     args = parser().parse_args(argv)
-    result = run(args)
-    result["command"] = "python scripts/bench_train.py " + " ".join(sys.argv[1:] if argv is None else argv)
-    print_table(result)
-    if args.json:
-        Path(args.json).write_text(json.dumps(result, indent=2))
-    return 0
+    return bench.report(run(args), "bench_train.py", argv, print_table, args.json)
 
 
 if __name__ == "__main__":
