@@ -20,6 +20,9 @@ def place_buttons(env: MemoryTaskEnv, env_idx: torch.Tensor) -> None:
 
     Shared by ClickButtons and ClickButtonsHard; writes ``env.button_xy`` and ``env.order``.
     """
+    if not hasattr(env, "button_xy"):  # per-env buffers, allocated on the first reset
+        env.button_xy = torch.zeros(env.num_envs, 3, 2)
+        env.order = torch.zeros(env.num_envs, 3, dtype=torch.long)
     b = len(env_idx)
     cells = torch.rand(b, 9).argsort(-1)[:, :3]
     grid = torch.tensor([[x, y] for x in GRID_X for y in GRID_Y])
@@ -65,11 +68,7 @@ class ClickButtonsEnv(MemoryTaskEnv):
 
     def _initialize_episode(self, env_idx: torch.Tensor, options: dict):
         with torch.device(self.device):
-            b = len(env_idx)
             self.table_scene.initialize(env_idx)
-            if not hasattr(self, "button_xy"):
-                self.button_xy = torch.zeros(self.num_envs, 3, 2)
-                self.order = torch.zeros(self.num_envs, 3, dtype=torch.long)
             self._init_progress(env_idx)
             place_buttons(self, env_idx)
             for i in env_idx.tolist():

@@ -60,9 +60,6 @@ class ClickButtonsHardEnv(MemoryTaskEnv):
         with torch.device(self.device):
             b = len(env_idx)
             self.table_scene.initialize(env_idx)
-            if not hasattr(self, "button_xy"):
-                self.button_xy = torch.zeros(self.num_envs, 3, 2)
-                self.order = torch.zeros(self.num_envs, 3, dtype=torch.long)
             self._init_progress(env_idx)
             # The end of the light show is the first event (see steps_since_event).
             self.last_event_step[env_idx] = CUE_STEPS
