@@ -133,7 +133,7 @@ def _chain(cfg: DaggerConfig, name: str, label: str, seed_offset: int, demos: Pa
         _link_episodes(it / "rollouts", data, i + 1)
         built = build_cache(data, cache)
         write_token_cache(current, cache, progress=cfg.progress)
-        train_cfg, raw = _stage2_config(current, cache, it / "train", cfg.steps_per_iter, cfg.overrides)
+        train_cfg, _ = _stage2_config(current, cache, it / "train", cfg.steps_per_iter, cfg.overrides)
         if not completed_model(train_cfg.run.out):
             train(train_cfg)
         current = str(it / "train" / "model")
@@ -141,7 +141,7 @@ def _chain(cfg: DaggerConfig, name: str, label: str, seed_offset: int, demos: Pa
                                      seed=cfg.eval_seed, out=str(it / "eval"), progress=cfg.progress))
         manifest = json.loads((cache / "manifest.json").read_text())
         history.append({"chain": label, "iteration": i, "beta": beta, "model": current,
-                        "rollout_successes": collected.successes + 0, "episodes": built.episodes,
+                        "rollout_successes": collected.successes, "episodes": built.episodes,
                         "expert_labels": manifest["total_steps"], "success_rate": report["success_rate"],
                         "ci_low": report["ci_low"], "ci_high": report["ci_high"]})
         print(f"[dagger] {label} iteration {i}: beta {beta}, {manifest['total_steps']} labels, "
