@@ -92,6 +92,10 @@ class CollectConfig:
         bad = [f"{name}={getattr(self, name)!r} (must be {rule})" for name, ok, rule in checks if not ok]
         if bad:
             raise ValueError("collect config: " + "; ".join(bad))
+        try:
+            episode_seed(self.episodes - 1, self.seed)  # every reset seed must fit ManiSkill's seeding
+        except ValueError as err:
+            raise ValueError(f"collect config: {err}") from err
 
     @classmethod
     def from_yaml(cls, path: str | Path, **overrides) -> "CollectConfig":

@@ -50,9 +50,17 @@ def invalid_reason(speed: float, distance: float, *, max_object_speed: float = M
             f"(limits {workspace_radius} m, {max_object_speed} m/s)")
 
 
+SEED_STRIDE = 1_000_003
+MAX_RESET_SEED = 2**32 - 1  # numpy's RandomState, which ManiSkill seeds with it, takes no more
+
+
 def episode_seed(index: int, seed: int = 0) -> int:
     """The reset seed of episode ``index`` of a collection started with ``seed``."""
-    return seed * 1_000_003 + index
+    value = seed * SEED_STRIDE + index
+    if not 0 <= value <= MAX_RESET_SEED:
+        raise ValueError(f"seed {seed}, episode {index}: reset seed {value} is outside 0..2**32-1; "
+                         f"use a collection seed <= {(MAX_RESET_SEED - index) // SEED_STRIDE}")
+    return value
 
 
 def registered_max_steps(task: str) -> int:

@@ -139,13 +139,12 @@ class EvalConfig:
                   ("query_every", self.query_every >= 0, ">= 0"), ("seed", self.seed >= 0, ">= 0"),
                   ("memory_capacity", self.memory_capacity == 0 or self.memory_capacity >= 2, "0 or >= 2"),
                   ("memory_every", self.memory_every >= 0, ">= 0"),
-                  ("seed", episode_seed(self.episodes - 1, self.seed) < 2**32,
-                   f"small enough that reset seeds stay below 2**32, i.e. <= {2**32 // 1_000_003 - 1}"),
                   ("policy", self.policy in SCRIPTED or is_checkpoint(self.policy),
                    f"one of {list(SCRIPTED)} or a checkpoint folder")]
         bad = [f"{name}={getattr(self, name)!r} (must be {rule})" for name, ok, rule in checks if not ok]
         if bad:
             raise ValueError("eval config: " + "; ".join(bad))
+        episode_seed(self.episodes - 1, self.seed)  # every reset seed must fit ManiSkill's seeding
         num_stages(self.task)
 
 

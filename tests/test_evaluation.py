@@ -62,6 +62,16 @@ def test_chunks_run_query_every_steps_per_policy_query(tiny_run):
     assert kept[0]["action_chunk"].shape[-2:] == (3, 4)
 
 
+def test_reset_seeds_must_fit_maniskill_seeding(tmp_path):
+    from nativemem_rl.collectors.collect import CollectConfig
+
+    with pytest.raises(ValueError, match=r"outside 0..2\*\*32-1; use a collection seed <= 4294"):
+        EvalConfig(task=TASK, policy="expert", episodes=50, seed=5000)
+    with pytest.raises(ValueError, match=r"collect config: seed 5000, episode 9"):
+        CollectConfig(task=TASK, episodes=10, out=str(tmp_path), seed=5000)
+    assert episode_seed(49, 4294) == 4294 * 1_000_003 + 49  # the largest collection seed still fits
+
+
 def test_wilson_interval_is_informative_at_the_extremes():
     low, high = wilson_interval(0, 50)
     assert low == 0.0 and 0.05 < high < 0.1
