@@ -123,8 +123,10 @@ def main(argv=None) -> int:
     rank, world, device = init_from_env(args.backend)
     try:
         summary = ddp_train(cfg, given_model=raw.get("model"))
-        # one line per rank: the weights hash shows the ranks ended identical
-        print(f"ddp rank {rank}/{world}: " + json.dumps(summary), flush=True)
+        # one line per rank: the weights hash shows the ranks ended identical. The ranks share stdout, and
+        # print() writes text and newline separately, so another rank's line could land between them: one write.
+        sys.stdout.flush()
+        os.write(sys.stdout.fileno(), f"ddp rank {rank}/{world}: {json.dumps(summary)}\n".encode())
     finally:
         dist.destroy_process_group()
     return 0
