@@ -10,6 +10,45 @@ from .maniskill_env import ManiSkillEnv
 from .rendering import resolve_sim_backend
 
 
+class WorkerEnvs(ParallelEnv):
+    """``ParallelEnv`` whose lost worker is always a ``RuntimeError`` naming it.
+
+    TorchRL reports a dead worker as "worker N dead" when it notices the exit first, but as a bare
+    ``EOFError`` / ``BrokenPipeError`` when the pipe breaks first (a race on the kill's timing).
+    """
+
+    _PIPE_ERRORS = (EOFError, BrokenPipeError, ConnectionResetError)
+
+    def _lost_worker(self, err: Exception) -> RuntimeError:
+        dead = [i for i, w in enumerate(getattr(self, "_workers", [])) if not w.is_alive()]
+        return RuntimeError(f"Cannot proceed, worker {', '.join(map(str, dead)) or '?'} dead "
+                            f"({type(err).__name__} on its pipe)")
+
+    def _step(self, *args, **kwargs):
+        try:
+            return super()._step(*args, **kwargs)
+        except self._PIPE_ERRORS as err:
+            raise self._lost_worker(err) from err
+
+    def _reset(self, *args, **kwargs):
+        try:
+            return super()._reset(*args, **kwargs)
+        except self._PIPE_ERRORS as err:
+            raise self._lost_worker(err) from err
+
+    def step_and_maybe_reset(self, *args, **kwargs):
+        try:
+            return super().step_and_maybe_reset(*args, **kwargs)
+        except self._PIPE_ERRORS as err:
+            raise self._lost_worker(err) from err
+
+    def _shutdown_workers(self, *args, **kwargs):
+        try:
+            return super()._shutdown_workers(*args, **kwargs)
+        except self._PIPE_ERRORS as err:
+            raise self._lost_worker(err) from err
+
+
 def _worker(task: str, kwargs: dict) -> ManiSkillEnv:
     return ManiSkillEnv(task, num_envs=1, unbatched=True, **kwargs)
 
@@ -31,7 +70,7 @@ def make_env(task: str, *, num_envs: int = 1, obs_mode: str = "rgb", image_size:
         env = ManiSkillEnv(task, num_envs=num_envs, **kwargs)
     else:
         ManiSkillEnv.validate_args(task, **kwargs)
-        env = ParallelEnv(num_envs, functools.partial(_worker, task, kwargs), mp_start_method="spawn")
+        env = WorkerEnvs(num_envs, functools.partial(_worker, task, kwargs), mp_start_method="spawn")
     if seed is not None:
         env.set_seed(seed)
     return env
@@ -46,5 +85,5 @@ def make_scheduled_env(task: str, schedules: list[list[int]], *, seed: int = 0, 
     if len(schedules) == 1:
         return ManiSkillEnv(task, num_envs=1, seed=seed, episode_schedule=schedules[0], **kwargs)
     worker_kwargs = [dict(kwargs, seed=seed, episode_schedule=list(s)) for s in schedules]
-    return ParallelEnv(len(schedules), [functools.partial(_worker, task, kw) for kw in worker_kwargs],
+    return WorkerEnvs(len(schedules), [functools.partial(_worker, task, kw) for kw in worker_kwargs],
                        mp_start_method="spawn")
