@@ -33,6 +33,31 @@ def action_chunks(data: TensorDictBase, index: torch.Tensor, lengths: torch.Tens
     return actions[rows.reshape(-1)].reshape(*rows.shape, -1).float(), is_pad
 
 
+def random_shift(images: torch.Tensor, pad: int, generator: torch.Generator | None = None) -> torch.Tensor:
+    """DrQ's augmentation: each [..., 3, H, W] image moved by up to ``pad`` pixels in x and y (edges replicated)."""
+    if pad <= 0:
+        return images
+    flat = images.reshape(-1, *images.shape[-3:])
+    h, w = flat.shape[-2:]
+    padded = torch.nn.functional.pad(flat.float(), (pad, pad, pad, pad), mode="replicate").to(flat.dtype)
+    dy, dx = torch.randint(0, 2 * pad + 1, (2, flat.shape[0]), generator=generator)
+    shifted = torch.stack([padded[i, :, y:y + h, x:x + w] for i, (y, x) in enumerate(zip(dy.tolist(), dx.tolist()))])
+    return shifted.reshape(images.shape)
+
+
+def augment(batch: TensorDictBase, views, *, shift: int = 0, state_dropout: float = 0.0,
+            generator: torch.Generator | None = None) -> TensorDictBase:
+    """Training-time augmentation of a loss batch, in place: ``random_shift`` of every current view and
+    the proprioceptive state zeroed in a ``state_dropout`` fraction of the samples."""
+    for view in views if shift else ():
+        batch.set(view, random_shift(batch.get(view), shift, generator))
+    if state_dropout:
+        state = batch.get(("observation", "state"))
+        keep = torch.rand(state.shape[0], generator=generator) >= state_dropout
+        batch.set(("observation", "state"), state * keep[:, None])
+    return batch
+
+
 def with_current_frame(history_index: torch.Tensor, history_mask: torch.Tensor, index: torch.Tensor):
     """Stage 1 memory = first frame + recent window + the current frame: append the current row
     as one more slot unless it is the most recent history frame already."""

@@ -14,6 +14,7 @@ from dataclasses import dataclass
 
 VIEWS = ("image", "wrist_image")  # the camera keys ("observation", name) a VLA wrapper knows
 ACTION_HEADS = ("flow", "l1")
+STEMS = ("patch", "conv")
 
 
 @dataclass
@@ -27,7 +28,11 @@ class NativeMemConfig:
     max_words: int = 24                  # instruction words kept (longer ones are cut; PutBackBlock has 20)
     # -- vision encoder (ViT, one view at a time; its width is the memory-token dim D) --
     patch_size: int = 16                 # patch side; (image_size / patch_size)^2 tokens per view
+    stem: str = "patch"                  # "patch": one linear patch embedding (ViT); "conv": stride-2 3x3
+                                         # convolutions down to the same patch grid (ViT with early convolutions)
     vision_width: int = 128
+    layout_token: bool = False           # one more token per view: all patch tokens, each cut to 16 features,
+                                         # flattened through one linear layer (where things are, at once)
     vision_depth: int = 4
     vision_heads: int = 4
     # -- VLA backbone over [obs, prompt, memory] ------------------------------
@@ -64,6 +69,10 @@ class NativeMemConfig:
                 problems.append(f"{w} {getattr(self, w)} is not divisible by {h} {getattr(self, h)}")
         if self.width % 2:
             problems.append(f"width must be even (sinusoidal encodings), got {self.width}")
+        if self.stem not in STEMS:
+            problems.append(f"stem must be one of {STEMS}, got {self.stem!r}")
+        if self.stem == "conv" and self.patch_size & (self.patch_size - 1):
+            problems.append(f"stem 'conv' halves the image per layer: patch_size must be a power of 2, got {self.patch_size}")
         if self.action_head not in ACTION_HEADS:
             problems.append(f"action_head must be one of {ACTION_HEADS}, got {self.action_head!r}")
         if problems:

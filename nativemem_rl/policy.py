@@ -45,6 +45,9 @@ from .transformer import Block, key_padding, reuse_context_kv, sinusoidal
 from .vision import VisionEncoder
 
 
+LAYOUT_FEATURES = 16
+
+
 class Memory(NamedTuple):
     tokens: torch.Tensor  # [B, L, V, D] q̂ of each stored frame-view
     mask: torch.Tensor    # [B, L] which slots hold a frame
@@ -66,9 +69,13 @@ class NativeMemPolicy(VLAWrapperBase):
         self.vocabulary = vocabulary
         views, width = len(cfg.views), cfg.width
         # x_obs: the vision encoder the memory tokenizer is copied from
-        self.vision = VisionEncoder(image_size=cfg.image_size, patch_size=cfg.patch_size, width=cfg.vision_width,
-                                    depth=cfg.vision_depth, heads=cfg.vision_heads, mlp_ratio=cfg.mlp_ratio)
+        self.vision = VisionEncoder(image_size=cfg.image_size, patch_size=cfg.patch_size, stem=cfg.stem,
+                                    width=cfg.vision_width, depth=cfg.vision_depth, heads=cfg.vision_heads,
+                                    mlp_ratio=cfg.mlp_ratio)
         self.obs_proj = nn.Linear(cfg.vision_width, width)
+        if cfg.layout_token:
+            self.layout = nn.Sequential(nn.Linear(cfg.vision_width, LAYOUT_FEATURES), nn.Flatten(-2),
+                                        nn.Linear(LAYOUT_FEATURES * cfg.tokens_per_view, width))
         self.view_embed = nn.Parameter(torch.randn(views, width) * 0.02)
         # x_prompt(ℓ, s)
         self.word_embed = nn.Embedding(len(vocabulary), width, padding_idx=0)
@@ -157,7 +164,10 @@ class NativeMemPolicy(VLAWrapperBase):
         """x_obs: [B, V, 3, H, W] -> [B, V * P, width]."""
         b, v = images.shape[:2]
         patches = self.vision(images.flatten(0, 1))  # [B*V, P, Dv]
-        x = self.obs_proj(patches).unflatten(0, (b, v)) + self.view_embed[None, :, None]
+        x = self.obs_proj(patches)
+        if self.config.layout_token:
+            x = torch.cat([x, self.layout(patches)[:, None]], 1)
+        x = x.unflatten(0, (b, v)) + self.view_embed[None, :, None]
         return x.flatten(1, 2)
 
     def prompt_tokens(self, words: torch.Tensor, state: torch.Tensor):

@@ -34,6 +34,10 @@ class DataConfig:
     pin_first: bool = True                # memory keeps the episode's first frame (False: short horizon only)
     target: str = "action"                # action chunks to imitate: "action" (executed) or "expert"
                                           # (the expert label of each visited state: DART / DAgger data)
+    shift: int = 0                        # stages 0 and 2: random-shift augmentation of the current views,
+                                          # up to this many pixels (DrQ); 0 = none
+    state_dropout: float = 0.0            # stages 0 and 2: fraction of samples whose proprioceptive state is
+                                          # zeroed, so the action cannot be read off the arm's pose alone
 
 
 @dataclass
@@ -93,6 +97,10 @@ class TrainConfig:
                 problems.append(f"{key} must be >= 1, got {value}")
         if self.data.window < 0 or self.optim.warmup_steps < 0 or self.run.eval_every < 0:
             problems.append("data.window, optim.warmup_steps and run.eval_every must be >= 0")
+        if not 0.0 <= self.data.state_dropout <= 1.0:
+            problems.append(f"data.state_dropout must be in [0, 1], got {self.data.state_dropout}")
+        if self.data.shift < 0:
+            problems.append(f"data.shift must be >= 0 pixels, got {self.data.shift}")
         if self.data.target not in ("action", "expert"):
             problems.append(f"data.target must be 'action' or 'expert', got {self.data.target!r}")
         if self.data.capacity < 2 and self.stage.stage == 2:

@@ -42,7 +42,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.trainers import Trainer
 from torchrl.trainers.trainers import DefaultOptimizationStepper
 
-from .batches import loss_batch
+from .batches import augment, loss_batch
 from .checkpoint import CheckpointError, load_checkpoint, read_meta, save_checkpoint, weights_hash
 from .config import NativeMemConfig
 from .language import Vocabulary
@@ -440,12 +440,18 @@ def train(cfg: TrainConfig, *, evaluate: Evaluate | None = None, given_model: di
 
         data, views = dataset.data, [("observation", v) for v in stage.policy.config.views]
 
+        vla_trains = stage.memory != "frames"  # stage 1 keeps the VLA frozen: no augmentation
+        shift = cfg.data.shift if vla_trains else 0
+        state_dropout = cfg.data.state_dropout if vla_trains else 0.0
+
         def sample_loss_batch(_batch: TensorDictBase) -> TensorDictBase:
             rows = sampler.sample()
-            return loss_batch(data, rows, lengths=dataset.lengths, vocabulary=stage.policy.vocabulary,
-                              instructions=dataset.instructions, horizon=stage.policy.config.chunk_size,
-                              max_words=stage.policy.config.max_words, memory=stage.memory,
-                              token_cache=stage.token_cache, views=views, target=cfg.data.target).to(device)
+            batch = loss_batch(data, rows, lengths=dataset.lengths, vocabulary=stage.policy.vocabulary,
+                               instructions=dataset.instructions, horizon=stage.policy.config.chunk_size,
+                               max_words=stage.policy.config.max_words, memory=stage.memory,
+                               token_cache=stage.token_cache, views=views, target=cfg.data.target)
+            return augment(batch, views, shift=shift, state_dropout=state_dropout,
+                           generator=sampler.generator).to(device)
 
         checkpointer = Checkpointer(trainer, cfg, stage, optimizer, scheduler, sampler, log)
         trainer.register_op("process_optim_batch", sample_loss_batch)

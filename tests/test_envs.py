@@ -156,3 +156,17 @@ def test_no_vulkan_device_is_a_clear_error():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=300)
     lines = [line for line in out.stdout.splitlines() if line.startswith("ERR")]
     assert len(lines) == 2 and all("mesa-vulkan-drivers" in line for line in lines), out.stdout + out.stderr
+
+
+def test_table_finish_is_wood_or_plain_and_only_the_table_changes():
+    frames = {}
+    for table in ("plain", "wood"):
+        env = make_env("PutBackBlock-v1", obs_mode="rgb", image_size=64, seed=0, table=table)
+        frames[table] = env.reset()["observation", "image"][0].float()
+        env.close()
+    # the same scene (same seed), a different table top: the plain one is far more uniform
+    assert not torch.equal(frames["plain"], frames["wood"])
+    bottom = (slice(None), slice(56, 64), slice(0, 16))  # a corner of bare table in the base view
+    assert frames["plain"][bottom].std() < 0.5 * frames["wood"][bottom].std()
+    with pytest.raises(ValueError, match="table must be one of.*'marble'"):
+        make_env("PutBackBlock-v1", table="marble")

@@ -5,7 +5,7 @@ import pickle
 
 import pytest
 import torch
-from tensordict import NonTensorStack
+from tensordict import NonTensorStack, TensorDict
 from tensordict.nn import InteractionType, set_interaction_type
 from torchrl.modules.vla import VLAWrapperBase
 
@@ -66,6 +66,66 @@ def test_word_order_changes_the_prompt_tokens():
     tokens, valid = policy.prompt_tokens(words, torch.zeros(2, policy.config.state_dim))
     assert valid[:, :4].all() and not valid[:, 4:-1].any() and valid[:, -1].all()
     assert not torch.allclose(tokens[0, :4], tokens[1, :4])
+
+
+def test_conv_stem_keeps_the_patch_grid_and_sees_where_inside_a_patch_a_dot_is():
+    enc = VisionEncoder(image_size=32, patch_size=8, width=16, depth=1, heads=2, stem="conv")
+    images = torch.zeros(2, 3, 32, 32, dtype=torch.uint8)
+    images[0, :, 1, 1] = 255   # a one-pixel dot in the top-left corner of patch 0 ...
+    images[1, :, 6, 6] = 255   # ... and in its bottom-right corner
+    assert enc(images).shape == (2, 16, 16)
+    stem = enc.patchify(images.float() / 127.5 - 1)
+    assert stem.shape == (2, 16, 4, 4)
+    assert not torch.allclose(stem[0, :, 0, 0], stem[1, :, 0, 0])  # the two dots embed differently
+    # a tokenizer made from a conv-stem policy copies the stem along with the encoder
+    policy = tiny_policy(stem="conv")
+    tok = MemoryTokenizer.from_policy(policy)
+    assert weights_hash(tok.encoder) == weights_hash(policy.vision)
+    with pytest.raises(ValueError, match="stem"):
+        NativeMemConfig.from_dict({"stem": "resnet"})
+    with pytest.raises(ValueError, match="power of 2"):
+        NativeMemConfig.from_dict({"stem": "conv", "image_size": 48, "patch_size": 12})
+
+
+def test_layout_token_adds_one_token_per_view_that_reads_every_patch():
+    policy = tiny_policy(layout_token=True)
+    images = torch.randint(0, 256, (2, 2, 3, 32, 32), dtype=torch.uint8)
+    tokens = policy.observation_tokens(images)
+    assert tokens.shape == (2, 2 * (policy.config.tokens_per_view + 1), policy.config.width)
+    moved = images.clone()
+    moved[1, 0, :, :16, :16] = 0  # change one patch of view 0 of sample 1
+    after = policy.observation_tokens(moved)
+    layout = policy.config.tokens_per_view  # index of view 0's layout token
+    assert not torch.allclose(after[1, layout], tokens[1, layout])
+    assert torch.allclose(after[0], tokens[0])
+    td = random_batch(policy, 3)
+    assert policy(td)["vla_action", "chunk"].shape == (3, policy.config.chunk_size, policy.config.action_dim)
+
+
+def test_random_shift_moves_each_image_by_at_most_pad_pixels():
+    from nativemem_rl.batches import random_shift
+
+    images = torch.zeros(16, 2, 3, 16, 16, dtype=torch.uint8)
+    images[..., 7, 7] = 255  # one dot per image
+    shifted = random_shift(images, 2, torch.Generator().manual_seed(0))
+    assert shifted.shape == images.shape and shifted.dtype == torch.uint8
+    assert torch.equal(random_shift(images, 0), images)
+    where = shifted[:, :, 0].flatten(-2).argmax(-1)
+    rows, cols = where // 16, where % 16
+    assert int((rows - 7).abs().max()) <= 2 and int((cols - 7).abs().max()) <= 2
+    assert len(set(zip(rows.flatten().tolist(), cols.flatten().tolist()))) > 1  # they do move
+    assert torch.equal(shifted.sum((-1, -2)), images.sum((-1, -2)))  # the dot stays inside the frame
+
+
+def test_state_dropout_zeroes_the_state_of_about_that_fraction_of_samples():
+    from nativemem_rl.batches import augment
+
+    batch = TensorDict({("observation", "state"): torch.ones(2000, 5)}, batch_size=[2000])
+    out = augment(batch.clone(), [], state_dropout=0.3, generator=torch.Generator().manual_seed(0))
+    zeroed = (out["observation", "state"] == 0).all(-1)
+    assert (out["observation", "state"][~zeroed] == 1).all()
+    assert 0.25 < zeroed.float().mean() < 0.35
+    assert torch.equal(augment(batch.clone(), [])["observation", "state"], batch["observation", "state"])
 
 
 # -- config -------------------------------------------------------------------------------------

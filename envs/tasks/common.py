@@ -48,6 +48,11 @@ HIDDEN_Z = -0.5
 IDENTITY_Q = (1.0, 0.0, 0.0, 0.0)
 
 
+# The table top: ManiSkill's wood texture, or one flat colour. At 64x64 the wood's stripes are as
+# strong in a 16x16 patch as a 4-pixel block, which a from-scratch encoder learns to see only slowly.
+TABLE_FINISHES = {"wood": None, "plain": (0.16, 0.13, 0.1, 1.0)}
+
+
 class MemoryTaskEnv(BaseEnv):
     """Base class: robot, table, cameras, episode bookkeeping, press detection."""
 
@@ -59,9 +64,12 @@ class MemoryTaskEnv(BaseEnv):
     NUM_STAGES = 3  # the last stage is success
 
     def __init__(self, *args, robot_uids="panda_wristcam", robot_init_qpos_noise=0.02,
-                 delay_steps: int = 0, **kwargs):
+                 delay_steps: int = 0, table: str = "plain", **kwargs):
         if delay_steps < 0:
             raise ValueError(f"delay_steps must be >= 0, got {delay_steps}")
+        if table not in TABLE_FINISHES:
+            raise ValueError(f"table must be one of {sorted(TABLE_FINISHES)}, got {table!r}")
+        self.table = table
         self.robot_init_qpos_noise = robot_init_qpos_noise
         self.delay_steps = int(delay_steps)
         super().__init__(*args, robot_uids=robot_uids, **kwargs)
@@ -90,6 +98,16 @@ class MemoryTaskEnv(BaseEnv):
     def _load_table(self):
         self.table_scene = TableSceneBuilder(self, robot_init_qpos_noise=self.robot_init_qpos_noise)
         self.table_scene.build()
+        colour = TABLE_FINISHES[self.table]
+        if colour is not None:  # untextured, as ManiSkill's PushT does it
+            for part in self.table_scene.table._objs:
+                body = part.find_component_by_type(sapien.render.RenderBodyComponent)
+                for shape in body.render_shapes:
+                    for mesh in shape.parts:
+                        mesh.material.set_base_color(list(colour))
+                        for texture in ("base_color", "normal", "emission", "transmission", "metallic",
+                                        "roughness"):
+                            getattr(mesh.material, f"set_{texture}_texture")(None)
 
     def _build_pad(self, name: str, color=(0.55, 0.55, 0.55, 1.0)):
         return actors.build_box(self.scene, half_sizes=[PAD_HALF, PAD_HALF, PAD_HALF_HEIGHT],
