@@ -34,6 +34,9 @@ from .memory_tokenizer import MemoryTokenizer
 from .policy import Memory, NativeMemPolicy
 
 
+PER_SAMPLE_KEY = ("loss", "per_sample")  # written into the input batch: each sample's detached loss
+
+
 class _NativeActionLoss(LossModule):
     @dataclass
     class _AcceptedKeys:
@@ -102,6 +105,7 @@ class _NativeActionLoss(LossModule):
         images, state, words, _ = self.policy.read_observation(td)
         target, is_pad = self._target(td, images.shape[0])
         per_sample = self.policy.objective(images, state, words, target, is_pad, memory)
+        td.set(PER_SAMPLE_KEY, per_sample.detach().reshape(td.batch_size))  # read by prioritized sampling
         loss = {"mean": per_sample.mean, "sum": per_sample.sum, "none": lambda: per_sample}[self.reduction]()
         return TensorDict({"loss_action": loss}, batch_size=[])
 

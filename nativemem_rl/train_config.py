@@ -36,6 +36,8 @@ class DataConfig:
                                           # (the expert label of each visited state: DART / DAgger data)
     shift: int = 0                        # stages 0 and 2: random-shift augmentation of the current views,
                                           # up to this many pixels (DrQ); 0 = none
+    prioritized: float = 0.0              # fraction of each batch drawn by each row's last loss (prioritized
+                                          # replay; see training.StepSampler), the rest uniformly
     state_dropout: float = 0.0            # stages 0 and 2: fraction of samples whose proprioceptive state is
                                           # zeroed, so the action cannot be read off the arm's pose alone
 
@@ -97,6 +99,8 @@ class TrainConfig:
                 problems.append(f"{key} must be >= 1, got {value}")
         if self.data.window < 0 or self.optim.warmup_steps < 0 or self.run.eval_every < 0:
             problems.append("data.window, optim.warmup_steps and run.eval_every must be >= 0")
+        if not 0.0 <= self.data.prioritized <= 1.0:
+            problems.append(f"data.prioritized must be in [0, 1], got {self.data.prioritized}")
         if not 0.0 <= self.data.state_dropout <= 1.0:
             problems.append(f"data.state_dropout must be in [0, 1], got {self.data.state_dropout}")
         if self.data.shift < 0:

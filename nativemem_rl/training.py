@@ -46,7 +46,7 @@ from .batches import augment, loss_batch
 from .checkpoint import CheckpointError, load_checkpoint, read_meta, save_checkpoint, weights_hash
 from .config import NativeMemConfig
 from .language import Vocabulary
-from .losses import ActionLoss, Stage1MemoryLoss, Stage2FinetuneLoss
+from .losses import PER_SAMPLE_KEY, ActionLoss, Stage1MemoryLoss, Stage2FinetuneLoss
 from .memory_tokenizer import MemoryTokenizer
 from .policy import NativeMemPolicy
 from .token_cache import cache_path, read_token_cache
@@ -84,12 +84,17 @@ def _task_matches(task: str, names) -> bool:
 
 
 class StepSampler:
-    """Uniform single-step samples of an ``EpisodeDataset``, as ``step_buffer`` gives them (rows with
+    """Single-step samples of an ``EpisodeDataset``, as ``step_buffer`` gives them (rows with
     ``"index"`` and ``("history", "index" | "mask")``), restricted to the episodes of allowed tasks and
-    drawn from a generator whose state goes into the checkpoint."""
+    drawn from a generator whose state goes into the checkpoint.
+
+    ``prioritized`` is the fraction of each batch drawn in proportion to each row's most recent loss
+    (prioritized replay, without importance weights: the point is to see more of the rows the policy
+    gets wrong, e.g. the few steps where only the image tells the action); the rest is uniform.
+    Rows never sampled are drawn first (priority 1e3 until their first loss), so every row is visited."""
 
     def __init__(self, dataset, *, batch_size: int, every: int, capacity: int, exclude_tasks=(), seed: int = 0,
-                 pin_first: bool = True):
+                 pin_first: bool = True, prioritized: float = 0.0):
         from .collectors.dataset import history_indices
 
         self.dataset, self.batch_size, self.every, self.capacity = dataset, batch_size, every, capacity
@@ -101,10 +106,15 @@ class StepSampler:
         self.rows = torch.cat([torch.arange(int(dataset.starts[i]), int(dataset.starts[i] + dataset.lengths[i]))
                                for i in keep])
         self.generator = torch.Generator().manual_seed(seed)
+        self.prioritized = round(prioritized * batch_size)
+        self.priority = torch.full((len(self.rows),), 1e3)  # per entry of self.rows: unseen rows come first
+        self.position = torch.full((len(dataset),), -1, dtype=torch.long)
+        self.position[self.rows] = torch.arange(len(self.rows))
 
     def sample(self) -> TensorDictBase:
-        pick = torch.randint(len(self.rows), (self.batch_size,), generator=self.generator)
-        index = self.rows[pick]
+        uniform = torch.randint(len(self.rows), (self.batch_size - self.prioritized,), generator=self.generator)
+        by_loss = torch.multinomial(self.priority, self.prioritized, replacement=True, generator=self.generator)
+        index = self.rows[torch.cat([by_loss, uniform])]
         rows = self.dataset.data[index]
         rows.set("index", index)
         h_index, h_mask = self._history(rows, self.dataset.starts, every=self.every, capacity=self.capacity,
@@ -112,6 +122,10 @@ class StepSampler:
         rows.set(("history", "index"), h_index)
         rows.set(("history", "mask"), h_mask)
         return rows
+
+    def update_priority(self, index: torch.Tensor, loss: torch.Tensor) -> None:
+        """Rows at storage ``index`` had per-sample ``loss`` (rows never sampled keep priority 1e3)."""
+        self.priority[self.position[index]] = loss.detach().float().clamp(1e-3, 1e2)
 
 
 def check_data_fits_model(dataset, model: NativeMemConfig, target: str = "action") -> None:
@@ -325,7 +339,8 @@ class Checkpointer:
         save_checkpoint(folder, self.stage.policy, self.stage.tokenizer, extra=self.extra(step))
         state = {"version": STATE_VERSION, "step": step, "optimizer": self.optimizer.state_dict(),
                  "scheduler": self.scheduler.state_dict(), "torch_rng": torch.get_rng_state(),
-                 "sampler_rng": self.sampler.generator.get_state(), "last_log": dict(self.trainer._last_log),
+                 "sampler_rng": self.sampler.generator.get_state(), "sampler_priority": self.sampler.priority,
+                 "last_log": dict(self.trainer._last_log),
                  "losses": torch.tensor(self.log.losses, dtype=torch.float64).reshape(-1, 2)}
         tmp = folder / f".{STATE_FILE}.tmp"
         torch.save(state, tmp)
@@ -418,7 +433,7 @@ def train(cfg: TrainConfig, *, evaluate: Evaluate | None = None, given_model: di
             optimizer, lambda s: lr_factor(s, warmup=o.warmup_steps, total=o.steps, min_ratio=o.min_lr_ratio))
         sampler = StepSampler(dataset, batch_size=cfg.data.batch_size, every=cfg.data.memory_every,
                               capacity=stage.capacity, exclude_tasks=cfg.data.exclude_tasks, seed=cfg.run.seed,
-                              pin_first=cfg.data.pin_first)
+                              pin_first=cfg.data.pin_first, prioritized=cfg.data.prioritized)
         loggers = Loggers(out / "logs", f"stage{cfg.stage.stage}", cfg.run.tensorboard)
         total = cfg.optim.steps if stop_after is None else min(cfg.optim.steps, stop_after)
         trainer = Trainer(collector=OfflineSteps(start, total), total_frames=total, frame_skip=1,
@@ -433,6 +448,8 @@ def train(cfg: TrainConfig, *, evaluate: Evaluate | None = None, given_model: di
             scheduler.load_state_dict(state["scheduler"])
             torch.set_rng_state(state["torch_rng"])
             sampler.generator.set_state(state["sampler_rng"])
+            if "sampler_priority" in state:
+                sampler.priority = state["sampler_priority"]
             trainer.collected_frames = trainer._optim_count = start
             trainer._last_log = dict(state["last_log"])
             log.losses = [(int(s), float(v)) for s, v in state["losses"].tolist()]
@@ -444,18 +461,27 @@ def train(cfg: TrainConfig, *, evaluate: Evaluate | None = None, given_model: di
         shift = cfg.data.shift if vla_trains else 0
         state_dropout = cfg.data.state_dropout if vla_trains else 0.0
 
+        last = {}
+
         def sample_loss_batch(_batch: TensorDictBase) -> TensorDictBase:
             rows = sampler.sample()
+            last["index"] = rows.get("index")
             batch = loss_batch(data, rows, lengths=dataset.lengths, vocabulary=stage.policy.vocabulary,
                                instructions=dataset.instructions, horizon=stage.policy.config.chunk_size,
                                max_words=stage.policy.config.max_words, memory=stage.memory,
                                token_cache=stage.token_cache, views=views, target=cfg.data.target)
-            return augment(batch, views, shift=shift, state_dropout=state_dropout,
-                           generator=sampler.generator).to(device)
+            last["batch"] = augment(batch, views, shift=shift, state_dropout=state_dropout,
+                                    generator=sampler.generator).to(device)
+            return last["batch"]
+
+        def update_priority() -> None:  # the loss wrote each sample's loss into the batch it was given
+            sampler.update_priority(last["index"], last["batch"].get(PER_SAMPLE_KEY).cpu())
 
         checkpointer = Checkpointer(trainer, cfg, stage, optimizer, scheduler, sampler, log)
         trainer.register_op("process_optim_batch", sample_loss_batch)
         trainer.register_op("post_optim", scheduler.step)
+        if sampler.prioritized:
+            trainer.register_op("post_optim", update_priority)
         trainer.register_op("post_optim_complete_log", log)
         trainer.register_op("post_steps", checkpointer)
         evaluation = None

@@ -191,3 +191,27 @@ def test_tiny_pipeline_end_to_end_then_skips_everything(tmp_path, capfd):
     assert main(["pipeline", "--task", "PutBackBlock-v1", "--preset", "tiny", "--out", str(out), "--no-progress"]) == 0
     again = json.loads(capfd.readouterr().out.strip().splitlines()[-1])
     assert all(s["skipped"] for s in again["steps"])
+
+
+def test_prioritized_sampling_prefers_high_loss_rows_and_resumes_exactly(cache, tmp_path):
+    from nativemem_rl.training import StepSampler
+
+    sampler = StepSampler(EpisodeDataset(cache), batch_size=40, every=4, capacity=4, prioritized=0.5)
+    assert sampler.prioritized == 20
+    every_row = sampler.rows
+    sampler.update_priority(every_row, torch.full((len(every_row),), 0.01))
+    hard = every_row[:5]
+    sampler.update_priority(hard, torch.full((5,), 10.0))
+    drawn = torch.cat([sampler.sample()["index"][:20] for _ in range(10)])
+    assert torch.isin(drawn, hard).float().mean() > 0.9      # the prioritized half is the high-loss rows
+    # a real run with prioritized rows, random shifts and state dropout resumes bit-identically
+    def config(out):
+        cfg, _ = load_train_config(CONFIGS / "stage0.yaml", [*TINY_MODEL, f"data.cache={cache}", *FAST,
+                                                              f"run.out={out}", "optim.steps=8", "run.checkpoint_every=4",
+                                                              "run.log_every=2", "data.prioritized=0.5",
+                                                              "data.shift=2", "data.state_dropout=0.3"])
+        return cfg
+
+    whole = train(config(tmp_path / "whole"))["losses"]
+    train(config(tmp_path / "killed"), stop_after=6)
+    assert train(config(tmp_path / "killed"))["losses"] == whole
