@@ -16,7 +16,8 @@ single description of a stage. Presets:
   clean expert action of every visited state is stored and is what every stage imitates:
   ``data.target=expert``; clean demonstrations alone gave 0/10 closed-loop successes on
   PutBackBlock although the policy matched the expert to 0.05 on the expert's own states), the default model (16x16 patches, width
-  128) at batch 32 and 1 thread; measured here 3.6 / 2.0 / 3.6 steps/s for
+  128) plus one layout token per view (``model.layout_token``: a from-scratch ViT took ~1000 steps before its
+  first action depended on where the block lies at all) at batch 32 and 1 thread; measured here 3.6 / 2.0 / 3.6 steps/s for
   stages 0 / 1 / 2 with the machine to itself, so 4000 / 1000 / 1500 steps take about 19 / 8 / 7
   minutes. Two tasks trained side by side ran at ~2.9 / ~1 / ~2 steps/s (stage 1 was cut from 2000
   to 1000 steps for that reason; its loss was flat after the first few hundred steps before).
@@ -52,7 +53,7 @@ PRESETS = {
         "collect": {"episodes": 64, "image_size": 64, "workers": 2, "noise_std": 0.05, "expert_labels": True},
         "common": ["data.batch_size=32", "run.log_every=20", "run.checkpoint_every=250", "data.memory_every=8",
                    "run.threads=1", "data.target=expert"],  # 2 threads ran ~7x slower on the loaded 2-core machine
-        "stages": {0: ["model.image_size=64", "model.patch_size=16", "optim.steps=4000"],
+        "stages": {0: ["model.image_size=64", "model.patch_size=16", "model.layout_token=true", "optim.steps=4000"],
                    1: ["optim.steps=1000", "data.window=3"],
                    2: ["optim.steps=1500", "data.capacity=16"]},
     },
