@@ -112,9 +112,11 @@ class StepSampler:
         self.position[self.rows] = torch.arange(len(self.rows))
 
     def sample(self) -> TensorDictBase:
-        uniform = torch.randint(len(self.rows), (self.batch_size - self.prioritized,), generator=self.generator)
-        by_loss = torch.multinomial(self.priority, self.prioritized, replacement=True, generator=self.generator)
-        index = self.rows[torch.cat([by_loss, uniform])]
+        pick = torch.randint(len(self.rows), (self.batch_size - self.prioritized,), generator=self.generator)
+        if self.prioritized:
+            by_loss = torch.multinomial(self.priority, self.prioritized, replacement=True, generator=self.generator)
+            pick = torch.cat([by_loss, pick])
+        index = self.rows[pick]
         rows = self.dataset.data[index]
         rows.set("index", index)
         h_index, h_mask = self._history(rows, self.dataset.starts, every=self.every, capacity=self.capacity,
