@@ -102,7 +102,7 @@ class MemoryTaskEnv(BaseEnv):
         if colour is not None:  # untextured, as ManiSkill's PushT does it
             for part in self.table_scene.table._objs:
                 body = part.find_component_by_type(sapien.render.RenderBodyComponent)
-                for shape in body.render_shapes:
+                for shape in body.render_shapes if body is not None else ():  # None: nothing rendered
                     for mesh in shape.parts:
                         mesh.material.set_base_color(list(colour))
                         for texture in ("base_color", "normal", "emission", "transmission", "metallic",
