@@ -49,8 +49,8 @@ def stages(cache, tmp_path_factory):
                 "optim.steps=60", "run.checkpoint_every=30"],
             1: ["--config", str(CONFIGS / "stage1.yaml"), *common, f"run.out={root / 's1'}", "optim.steps=60",
                 f"stage.init={root / 's0' / 'model'}", "data.window=2", "run.checkpoint_every=30"],
-            2: ["--config", str(CONFIGS / "stage2.yaml"), *common, f"run.out={root / 's2'}", "optim.steps=40",
-                f"stage.init={root / 's1' / 'model'}", "data.capacity=6", "run.checkpoint_every=20"]}
+            2: ["--config", str(CONFIGS / "stage2.yaml"), *common, f"run.out={root / 's2'}", "optim.steps=100",
+                f"stage.init={root / 's1' / 'model'}", "data.capacity=6", "run.checkpoint_every=50"]}
     for stage in (0, 1, 2):
         if stage == 2:
             out = io.StringIO()
@@ -79,7 +79,7 @@ def test_stages_write_checkpoints_and_logs_and_losses_fall(stages, cache):
         steps = [int(s) for s, _ in rows]
         assert steps == list(range(5, r["total_steps"] + 1, 5))
         losses = [float(v) for _, v in rows]
-        assert mean(losses[-3:]) < mean(losses[:3]), (stage, losses)
+        assert mean(losses[-5:]) < mean(losses[:5]), (stage, losses)  # 5 logged windows of 5 batches each
     # the stages hand over the right parts
     _, tok1, meta1 = load_checkpoint(stages[1]["model"])
     _, tok2, meta2 = load_checkpoint(stages[2]["model"])
