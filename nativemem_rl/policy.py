@@ -5,7 +5,10 @@ The backbone is a transformer over
     x_t = [x_obs, x_prompt(ℓ, s_t), M_t]                              (eq. 7)
 
 - x_obs: the ViT patch tokens of every current view, projected to the VLA
-  width, plus a learned view embedding;
+  width, plus a learned view embedding (with ``layout_token``, one more token
+  per view: every patch token cut to 16 features and flattened through one
+  linear layer, so where things lie reaches the backbone without attention
+  having to find the patch first);
 - x_prompt: one token per instruction word (word + position embedding) and one
   token for the proprioceptive state;
 - M_t = [b_mem, {m_τ^v}] with m_τ^v = W_mem q̂_τ^v (eqs. 5, 6), plus the same view
@@ -161,7 +164,7 @@ class NativeMemPolicy(VLAWrapperBase):
 
     # -- the model ----------------------------------------------------------------------
     def observation_tokens(self, images: torch.Tensor) -> torch.Tensor:
-        """x_obs: [B, V, 3, H, W] -> [B, V * P, width]."""
+        """x_obs: [B, V, 3, H, W] -> [B, V * P, width] ([B, V * (P + 1), width] with the layout token)."""
         b, v = images.shape[:2]
         patches = self.vision(images.flatten(0, 1))  # [B*V, P, Dv]
         x = self.obs_proj(patches)

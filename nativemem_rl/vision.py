@@ -2,9 +2,10 @@
 
 The stem maps pixels to the patch grid: ``"patch"`` is the ViT's single linear
 patch embedding; ``"conv"`` a stack of stride-2 3x3 convolutions down to the
-same grid (the "early convolutions" ViT of Xiao et al. 2021), which localizes
-small objects within a patch far better when the encoder is trained from
-scratch on a few thousand frames.
+same grid (the "early convolutions" ViT of Xiao et al. 2021). On the cpu-small
+data the conv stem fitted more slowly than the patch stem (docs/RESULTS.md), so
+the presets keep "patch". The position embedding is learned and starts as fixed
+2-D sin/cos features of each patch's row and column.
 
 ``embed`` turns uint8 images into the patch-token sequence P (patchify + learned
 position embedding); ``encode`` runs the transformer over any token sequence.
