@@ -107,16 +107,14 @@ class StepSampler:
                                for i in keep])
         self.generator = torch.Generator().manual_seed(seed)
         self.prioritized = round(prioritized * batch_size)
-        self.priority = torch.full((len(self.rows),), 1e3)  # per entry of self.rows: unseen rows come first
-        self.position = torch.full((len(dataset),), -1, dtype=torch.long)
-        self.position[self.rows] = torch.arange(len(self.rows))
+        self.priority = torch.zeros(len(dataset))  # per storage row: 0 = never drawn (excluded task)
+        self.priority[self.rows] = 1e3             # unseen rows come first
 
     def sample(self) -> TensorDictBase:
         pick = torch.randint(len(self.rows), (self.batch_size - self.prioritized,), generator=self.generator)
         if self.prioritized:
             by_loss = torch.multinomial(self.priority, self.prioritized, replacement=True, generator=self.generator)
-            pick = torch.cat([by_loss, pick])
-        index = self.rows[pick]
+        index = self.rows[pick] if not self.prioritized else torch.cat([by_loss, self.rows[pick]])
         rows = self.dataset.data[index]
         rows.set("index", index)
         h_index, h_mask = self._history(rows, self.dataset.starts, every=self.every, capacity=self.capacity,
@@ -127,7 +125,7 @@ class StepSampler:
 
     def update_priority(self, index: torch.Tensor, loss: torch.Tensor) -> None:
         """Rows at storage ``index`` had per-sample ``loss`` (rows never sampled keep priority 1e3)."""
-        self.priority[self.position[index]] = loss.detach().float().clamp(1e-3, 1e2)
+        self.priority[index] = loss.detach().float().clamp(1e-3, 1e2)
 
 
 def check_data_fits_model(dataset, model: NativeMemConfig, target: str = "action") -> None:
@@ -459,7 +457,8 @@ def train(cfg: TrainConfig, *, evaluate: Evaluate | None = None, given_model: di
 
         data, views = dataset.data, [("observation", v) for v in stage.policy.config.views]
 
-        vla_trains = stage.memory != "frames"  # stage 1 keeps the VLA frozen: no augmentation
+        # stage 1 tokenizes the current frame again among its history frames (unshifted): no augmentation
+        vla_trains = stage.memory != "frames"
         shift = cfg.data.shift if vla_trains else 0
         state_dropout = cfg.data.state_dropout if vla_trains else 0.0
 

@@ -69,7 +69,7 @@ class MemoryTaskEnv(BaseEnv):
             raise ValueError(f"delay_steps must be >= 0, got {delay_steps}")
         if table not in TABLE_FINISHES:
             raise ValueError(f"table must be one of {sorted(TABLE_FINISHES)}, got {table!r}")
-        self.table = table
+        self.table_finish = table
         self.robot_init_qpos_noise = robot_init_qpos_noise
         self.delay_steps = int(delay_steps)
         super().__init__(*args, robot_uids=robot_uids, **kwargs)
@@ -98,7 +98,7 @@ class MemoryTaskEnv(BaseEnv):
     def _load_table(self):
         self.table_scene = TableSceneBuilder(self, robot_init_qpos_noise=self.robot_init_qpos_noise)
         self.table_scene.build()
-        colour = TABLE_FINISHES[self.table]
+        colour = TABLE_FINISHES[self.table_finish]
         if colour is not None:  # untextured, as ManiSkill's PushT does it
             for part in self.table_scene.table._objs:
                 body = part.find_component_by_type(sapien.render.RenderBodyComponent)
