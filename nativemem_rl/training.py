@@ -448,8 +448,9 @@ def train(cfg: TrainConfig, *, evaluate: Evaluate | None = None, given_model: di
             scheduler.load_state_dict(state["scheduler"])
             torch.set_rng_state(state["torch_rng"])
             sampler.generator.set_state(state["sampler_rng"])
-            if "sampler_priority" in state:
-                sampler.priority = state["sampler_priority"]
+            saved = state.get("sampler_priority")
+            if saved is not None and saved.shape == sampler.priority.shape:  # else: an older per-row layout
+                sampler.priority = saved
             trainer.collected_frames = trainer._optim_count = start
             trainer._last_log = dict(state["last_log"])
             log.losses = [(int(s), float(v)) for s, v in state["losses"].tolist()]
