@@ -14,7 +14,8 @@ Iteration i:
 With ``bc_baseline=True`` a second chain continues stage 2 from the same start on the same
 number of new expert labels collected by the noisy expert instead of the policy (behaviour
 cloning with as many labels), so the plot compares the two at equal label counts.
-Finished iterations are skipped when the command is run again.
+Finished iterations are skipped when the command is run again: collections resume, trained models and
+evaluation reports of the same policy, seed and episode count are reused.
 """
 
 from __future__ import annotations
@@ -105,6 +106,19 @@ def _stage2_config(start: str, cache: Path, out: Path, steps: int, overrides) ->
     return load_train_config(None, list(overrides), base=base)
 
 
+def _evaluate_once(cfg: DaggerConfig, policy: str, out: Path) -> dict:
+    """``out/eval.json`` when it scored the same policy on the same held-out episodes, else a new evaluation."""
+    report_path = out / "eval.json"
+    if report_path.exists():
+        report = json.loads(report_path.read_text())
+        if (report.get("task"), report.get("policy"), report.get("seed"), report.get("episodes")) == \
+                (cfg.task, policy, cfg.eval_seed, cfg.eval_episodes):
+            print(f"[dagger] reusing {report_path}")
+            return report
+    return evaluate(EvalConfig(task=cfg.task, policy=policy, episodes=cfg.eval_episodes, num_envs=cfg.workers,
+                               seed=cfg.eval_seed, out=str(out), progress=cfg.progress))
+
+
 def _chain(cfg: DaggerConfig, name: str, label: str, seed_offset: int, demos: Path) -> list[dict]:
     from .training import completed_model, train
 
@@ -137,8 +151,7 @@ def _chain(cfg: DaggerConfig, name: str, label: str, seed_offset: int, demos: Pa
         if not completed_model(train_cfg.run.out):
             train(train_cfg)
         current = str(it / "train" / "model")
-        report = evaluate(EvalConfig(task=cfg.task, policy=current, episodes=cfg.eval_episodes, num_envs=cfg.workers,
-                                     seed=cfg.eval_seed, out=str(it / "eval"), progress=cfg.progress))
+        report = _evaluate_once(cfg, current, it / "eval")
         manifest = json.loads((cache / "manifest.json").read_text())
         history.append({"chain": label, "iteration": i, "beta": beta, "model": current,
                         "rollout_successes": collected.successes, "episodes": built.episodes,
@@ -154,8 +167,7 @@ def run_dagger(cfg: DaggerConfig) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     saved = read_meta(cfg.policy)["extra"]["train_config"]
     demos = Path(json.loads((Path(saved["data"]["cache"]) / "manifest.json").read_text())["source"])
-    start = evaluate(EvalConfig(task=cfg.task, policy=cfg.policy, episodes=cfg.eval_episodes, num_envs=cfg.workers,
-                                seed=cfg.eval_seed, out=str(out / "eval_start"), progress=cfg.progress))
+    start = _evaluate_once(cfg, cfg.policy, out / "eval_start")
     start_labels = json.loads((Path(saved["data"]["cache"]) / "manifest.json").read_text())["total_steps"]
     first = {"iteration": -1, "beta": None, "model": cfg.policy, "expert_labels": start_labels,
              "success_rate": start["success_rate"], "ci_low": start["ci_low"], "ci_high": start["ci_high"]}
