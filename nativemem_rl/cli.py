@@ -151,7 +151,7 @@ def eval_cmd(args) -> int:
     out = args.out or str(Path(args.policy if Path(args.policy).is_dir() else "runs") / f"eval_{args.task}")
     cfg = EvalConfig(task=args.task, policy=args.policy, episodes=args.episodes, num_envs=args.num_envs,
                      seed=args.seed, query_every=args.query_every, memory_capacity=args.memory_capacity,
-                     memory_every=args.memory_every, use_memory=not args.no_memory, out=out,
+                     memory_every=args.memory_every, use_memory=not args.no_memory, sampling=args.sampling, out=out,
                      check_heldout=not args.no_heldout_check, progress=not args.no_progress)
     report = evaluate(cfg)
     print(Path(out, "eval.md").read_text().split("\n| episode")[0])
@@ -176,6 +176,8 @@ def add_eval_verbs(sub) -> None:
     p.add_argument("--memory-capacity", type=int, default=0, help="memory slots (default: as trained)")
     p.add_argument("--memory-every", type=int, default=0, help="memory update period in steps (default: as trained)")
     p.add_argument("--no-memory", action="store_true", help="run a memory checkpoint without its memory")
+    p.add_argument("--sampling", choices=["deterministic", "random"], default="deterministic",
+                   help="chunk sampling: deterministic (flow from zero noise, default) or random (from Gaussian noise)")
     p.add_argument("--no-heldout-check", action="store_true", help="skip the training-seed overlap check")
     p.add_argument("--out", help="report folder (default <policy>/eval_<task>)")
     p.add_argument("--no-progress", action="store_true")
@@ -190,6 +192,8 @@ def add_eval_verbs(sub) -> None:
                    help="expert-mixing probability per iteration: comma list (last repeats) or exp:BASE")
     p.add_argument("--steps-per-iter", type=int, default=500, help="stage 2 optimizer steps per iteration")
     p.add_argument("--eval-episodes", type=int, default=50)
+    p.add_argument("--eval-sampling", choices=["deterministic", "random"], default="deterministic",
+                   help="chunk sampling of the evaluations (see nativemem eval --sampling)")
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--bc-baseline", action="store_true",
                    help="also run behaviour cloning with as many new (noisy-expert) labels, for the comparison plot")
@@ -217,7 +221,8 @@ def dagger_cmd(args) -> int:
 
     cfg = DaggerConfig(policy=args.policy, task=args.task, out=args.out, iters=args.iters,
                        episodes_per_iter=args.episodes_per_iter, beta=args.beta, steps_per_iter=args.steps_per_iter,
-                       eval_episodes=args.eval_episodes, workers=args.workers, bc_baseline=args.bc_baseline,
+                       eval_episodes=args.eval_episodes, eval_sampling=args.eval_sampling, workers=args.workers,
+                       bc_baseline=args.bc_baseline,
                        progress=not args.no_progress, overrides=args.overrides)
     report = run_dagger(cfg)
     print(Path(args.out, "dagger.md").read_text())

@@ -15,7 +15,7 @@ With ``bc_baseline=True`` a second chain continues stage 2 from the same start o
 number of new expert labels collected by the noisy expert instead of the policy (behaviour
 cloning with as many labels), so the plot compares the two at equal label counts.
 Finished iterations are skipped when the command is run again: collections resume, trained models and
-evaluation reports of the same policy, seed and episode count are reused.
+evaluation reports of the same policy, seed, episode count and sampling are reused.
 """
 
 from __future__ import annotations
@@ -63,6 +63,7 @@ class DaggerConfig:
     steps_per_iter: int = 500    # stage 2 optimizer steps per iteration
     eval_episodes: int = 50
     eval_seed: int = HELDOUT_SEED
+    eval_sampling: str = "deterministic"  # chunk sampling of the evaluations (EvalConfig.sampling)
     workers: int = 2
     bc_baseline: bool = False
     noise_std: float = 0.3       # BC baseline's noisy expert
@@ -94,6 +95,11 @@ def _link_episodes(src: Path, data: Path, prefix: int) -> None:
                 shutil.copy2(path, target)
 
 
+def _link_prefix(name: str) -> int:
+    """episode_<prefix><index>.mcap (``_link_episodes``) -> prefix: 0 for the demonstrations, i + 1 for iteration i."""
+    return int(Path(name).stem.split("_")[1]) // 100_000
+
+
 def _stage2_config(start: str, cache: Path, out: Path, steps: int, overrides) -> TrainConfig:
     from .train_config import load_train_config
 
@@ -108,15 +114,16 @@ def _stage2_config(start: str, cache: Path, out: Path, steps: int, overrides) ->
 
 def _evaluate_once(cfg: DaggerConfig, policy: str, out: Path) -> dict:
     """``out/eval.json`` when it scored the same policy on the same held-out episodes, else a new evaluation."""
+    eval_cfg = EvalConfig(task=cfg.task, policy=policy, episodes=cfg.eval_episodes, num_envs=cfg.workers,
+                          seed=cfg.eval_seed, sampling=cfg.eval_sampling, out=str(out), progress=cfg.progress)
     report_path = out / "eval.json"
     if report_path.exists():
         report = json.loads(report_path.read_text())
-        if (report.get("task"), report.get("policy"), report.get("seed"), report.get("episodes")) == \
-                (cfg.task, policy, cfg.eval_seed, cfg.eval_episodes):
+        report.setdefault("sampling", "random")  # reports written before the option sampled from noise
+        if all(report.get(k) == getattr(eval_cfg, k) for k in ("task", "policy", "seed", "episodes", "sampling")):
             print(f"[dagger] reusing {report_path}")
             return report
-    return evaluate(EvalConfig(task=cfg.task, policy=policy, episodes=cfg.eval_episodes, num_envs=cfg.workers,
-                               seed=cfg.eval_seed, out=str(out), progress=cfg.progress))
+    return evaluate(eval_cfg)
 
 
 def _chain(cfg: DaggerConfig, name: str, label: str, seed_offset: int, demos: Path) -> list[dict]:
@@ -143,7 +150,7 @@ def _chain(cfg: DaggerConfig, name: str, label: str, seed_offset: int, demos: Pa
                                         workers=cfg.workers, policy="expert", noise_std=cfg.noise_std,
                                         expert_labels=True, seed=seed, image_size=image_size, resume=True,
                                         progress=cfg.progress)
-        collected = collect(collect_cfg)
+        collect(collect_cfg)
         _link_episodes(it / "rollouts", data, i + 1)
         built = build_cache(data, cache)
         write_token_cache(current, cache, progress=cfg.progress)
@@ -153,8 +160,10 @@ def _chain(cfg: DaggerConfig, name: str, label: str, seed_offset: int, demos: Pa
         current = str(it / "train" / "model")
         report = _evaluate_once(cfg, current, it / "eval")
         manifest = json.loads((cache / "manifest.json").read_text())
+        rollouts = [f for f in manifest["files"] if _link_prefix(f["name"]) == i + 1]  # this iteration's
         history.append({"chain": label, "iteration": i, "beta": beta, "model": current,
-                        "rollout_successes": collected.successes, "episodes": built.episodes,
+                        "rollouts": len(rollouts),
+                        "rollout_successes": sum(bool(f.get("success")) for f in rollouts), "episodes": built.episodes,
                         "expert_labels": manifest["total_steps"], "success_rate": report["success_rate"],
                         "ci_low": report["ci_low"], "ci_high": report["ci_high"]})
         print(f"[dagger] {label} iteration {i}: beta {beta}, {manifest['total_steps']} labels, "
@@ -174,10 +183,13 @@ def run_dagger(cfg: DaggerConfig) -> dict:
     rows = [{"chain": "dagger", **first}] + _chain(cfg, "dagger", "dagger", 0, demos)
     if cfg.bc_baseline:
         rows += [{"chain": "bc", **first}] + _chain(cfg, "bc", "bc", 500, demos)
-    report = {"task": cfg.task, "start": cfg.policy, "betas": cfg.betas, "rows": rows}
+    report = {"task": cfg.task, "start": cfg.policy, "betas": cfg.betas, "eval_sampling": cfg.eval_sampling,
+              "rows": rows}
     (out / "dagger.json").write_text(json.dumps(report, indent=2))
     plot_dagger(rows, out / "dagger.png", cfg.task)
-    lines = [f"# DAgger {cfg.task} from {cfg.policy}", "", "| chain | iteration | beta | expert labels | success (95% CI) |",
+    lines = [f"# DAgger {cfg.task} from {cfg.policy}", "",
+             f"{cfg.eval_episodes} held-out episodes per evaluation (seed {cfg.eval_seed}, {cfg.eval_sampling} chunks)",
+             "", "| chain | iteration | beta | expert labels | success (95% CI) |",
              "|---|---|---|---|---|"]
     lines += [f"| {r['chain']} | {r['iteration']} | {r['beta']} | {r['expert_labels']} | {r['success_rate']:.0%} "
               f"({r['ci_low']:.0%}-{r['ci_high']:.0%}) |" for r in rows]

@@ -14,7 +14,9 @@ control step it is due), the policy is queried every ``query_every`` control
 steps for a chunk, and TorchRL's ``MultiAction`` executes that many actions of
 the chunk step by step. Scripted and other per-step policies are queried every
 step. The latency of every policy query (one batched forward for all envs) is
-recorded.
+recorded. Chunks are sampled deterministically by default (flow matching integrates from
+zero noise), as TorchRL evaluates with ``ExplorationType.DETERMINISTIC``; ``sampling="random"``
+starts from Gaussian noise, as a collector's default ``ExplorationType.RANDOM`` does.
 
 Rollouts come from a TorchRL ``Collector`` with ``trajs_per_batch=1`` over a
 ``ParallelEnv`` (one batched ManiSkill env on a GPU), as collection does. We do
@@ -36,7 +38,7 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torchrl.collectors import Collector, bootstrap_estimate, paired_comparison
-from torchrl.envs import Compose, MultiAction, StepCounter, TransformedEnv
+from torchrl.envs import Compose, ExplorationType, MultiAction, StepCounter, TransformedEnv
 from tqdm import tqdm
 
 from .collectors.dataset import MANIFEST
@@ -48,6 +50,7 @@ from .memory import MemoryTokens
 HELDOUT_SEED = 1000  # collection seed of evaluation episodes; training collections use small seeds
 CHUNK_KEY = "action_chunk"  # the actions MultiAction executes, [*B, query_every, A]
 NONFINITE_KEY = ("eval", "nonfinite_action")
+SAMPLING = {"deterministic": ExplorationType.DETERMINISTIC, "random": ExplorationType.RANDOM}
 
 
 def num_stages(task: str) -> int:
@@ -128,6 +131,7 @@ class EvalConfig:
     memory_capacity: int = 0            # 0: the capacity the checkpoint was trained with
     memory_every: int = 0               # 0: the memory rate the checkpoint was trained with
     use_memory: bool = True             # False: run a memory checkpoint without its memory (ablation)
+    sampling: str = "deterministic"     # how chunks are sampled: deterministic | random (see SAMPLING)
     out: str = ""
     sheet_episodes: int = 2             # episodes drawn in the contact sheet
     check_heldout: bool = True
@@ -139,6 +143,7 @@ class EvalConfig:
                   ("query_every", self.query_every >= 0, ">= 0"), ("seed", self.seed >= 0, ">= 0"),
                   ("memory_capacity", self.memory_capacity == 0 or self.memory_capacity >= 2, "0 or >= 2"),
                   ("memory_every", self.memory_every >= 0, ">= 0"),
+                  ("sampling", self.sampling in SAMPLING, f"one of {list(SAMPLING)}"),
                   ("policy", self.policy in SCRIPTED or is_checkpoint(self.policy),
                    f"one of {list(SCRIPTED)} or a checkpoint folder")]
         bad = [f"{name}={getattr(self, name)!r} (must be {rule})" for name, ok, rule in checks if not ok]
@@ -200,7 +205,8 @@ def _episode_record(trajectory: TensorDictBase, seed: int) -> dict:
 
 def run_episodes(task: str, policy, *, episodes: int, num_envs: int = 2, seed: int = HELDOUT_SEED,
                  image_size: int = 64, obs_mode: str = "rgb", memory: MemoryTokens | None = None,
-                 query_every: int = 1, progress: bool = True, keep: int = 0, task_kwargs=None):
+                 query_every: int = 1, progress: bool = True, keep: int = 0, task_kwargs=None,
+                 sampling: str = "deterministic"):
     """Roll ``policy`` (a ``StepPolicy`` or ``ChunkPolicy``) over episodes ``0..episodes-1`` of ``seed``.
 
     -> (records sorted by episode index, the first ``keep`` trajectories, env steps/s)."""
@@ -213,7 +219,8 @@ def run_episodes(task: str, policy, *, episodes: int, num_envs: int = 2, seed: i
         transforms.append(MultiAction(action_key="action", chunk_key=CHUNK_KEY, stack_rewards=False))
     env = TransformedEnv(env, Compose(*transforms))
     collector = Collector(env, policy, frames_per_batch=16 * workers, total_frames=-1, trajs_per_batch=1,
-                          traj_format="cat", auto_register_policy_transforms=False)
+                          traj_format="cat", auto_register_policy_transforms=False,
+                          exploration_type=SAMPLING[sampling])
     records, kept, wanted, steps = {}, {}, set(range(episodes)), 0
     bar = tqdm(total=episodes, desc=f"eval {task}", unit="ep", disable=not progress)
     began = time.perf_counter()
@@ -308,8 +315,9 @@ def evaluate(cfg: EvalConfig) -> dict:
     records, kept, steps_per_s = run_episodes(
         cfg.task, policy, episodes=cfg.episodes, num_envs=cfg.num_envs, seed=cfg.seed, image_size=image_size,
         memory=memory, query_every=how["query_every"], progress=cfg.progress, keep=cfg.sheet_episodes,
-        task_kwargs=cfg.task_kwargs)
+        task_kwargs=cfg.task_kwargs, sampling=cfg.sampling)
     report = {"task": cfg.task, "policy": cfg.policy, "seed": cfg.seed, "num_envs": cfg.num_envs, **how,
+              "sampling": cfg.sampling,
               "heldout": heldout, "env_steps_per_s": round(steps_per_s, 2),
               **summarize(records, num_stages(cfg.task), policy.latencies), "episode_records": records}
     if cfg.out:
@@ -328,7 +336,8 @@ def markdown(report: dict) -> str:
              f"- failures: {r['failures'] or 'none'}",
              f"- policy query latency (all {r['num_envs']} envs in one forward): median "
              f"{r['latency_ms_median']:.1f} ms, p95 {r['latency_ms_p95']:.1f} ms over {r['queries']} queries; "
-             f"query every {r['query_every']} control steps; env steps/s {r['env_steps_per_s']}",
+             f"query every {r['query_every']} control steps ({r.get('sampling', 'random')} chunks); "
+             f"env steps/s {r['env_steps_per_s']}",
              f"- memory: {'capacity %s, update every %s steps' % (r['memory_capacity'], r['memory_every']) if r.get('memory') else 'none'}",
              f"- held out: {'checked against %d training episodes' % r['heldout']['training_episodes'] if r['heldout']['checked'] else 'not checked'}",
              "", "| episode | seed | success | stage | length | failure |", "|---|---|---|---|---|---|"]

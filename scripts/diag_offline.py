@@ -9,7 +9,10 @@ action at step 0 has the expert's sign. A checkpoint with a memory tokenizer rea
 in stage 2 (q̂ of the first frame and the most recent frames, at the checkpoint's rate and
 capacity; the validation cache gets a token cache file).
 
-Usage: python scripts/diag_offline.py CHECKPOINT VALIDATION_CACHE [--early 24]
+With --random the chunk is sampled as a collector samples it (TorchRL's default exploration type,
+RANDOM: flow matching starts from Gaussian noise) instead of deterministically (from zero noise).
+
+Usage: python scripts/diag_offline.py CHECKPOINT VALIDATION_CACHE [--early 24] [--random]
 """
 import argparse
 
@@ -22,7 +25,8 @@ from nativemem_rl.collectors.dataset import EpisodeDataset, history_indices
 from nativemem_rl.token_cache import read_token_cache, write_token_cache
 
 
-def first_action_errors(policy, dataset, early: int, batch: int = 64, token_cache=None, memory_cfg=None):
+def first_action_errors(policy, dataset, early: int, batch: int = 64, token_cache=None, memory_cfg=None,
+                        mode=InteractionType.DETERMINISTIC):
     data, views = dataset.data, [("observation", v) for v in policy.config.views]
     index = torch.arange(len(dataset))
     errors, labels, predicted = [], [], []
@@ -37,17 +41,19 @@ def first_action_errors(policy, dataset, early: int, batch: int = 64, token_cach
                         instructions=dataset.instructions, horizon=policy.config.chunk_size,
                         max_words=policy.config.max_words, views=views, target="expert",
                         memory="none" if token_cache is None else "cached", token_cache=token_cache)
-        with torch.no_grad(), set_interaction_type(InteractionType.DETERMINISTIC):
+        with torch.no_grad(), set_interaction_type(mode):
             action = policy(td).get(("vla_action", "chunk"))[:, 0]
         label = data.get(("expert", "action"))[chunk].float()
-        errors.append((action - label).abs().mean(-1))
+        errors.append((action - label).abs())
         labels.append(label)
         predicted.append(action)
-    errors, labels, predicted = torch.cat(errors), torch.cat(labels), torch.cat(predicted)
+    per_dim, labels, predicted = torch.cat(errors), torch.cat(labels), torch.cat(predicted)
+    errors = per_dim.mean(-1)
     step, stage = data.get("step"), data.get(("next", "stage")).reshape(-1)
     first = step == 0
     per_stage = {f"mae_stage{int(s)}": errors[stage == s].mean().item() for s in stage.unique()}
-    return {"mae_all": errors.mean().item(), f"mae_first_{early}": errors[step < early].mean().item(), **per_stage,
+    return {"mae_all": errors.mean().item(), "mae_per_action_dim": [round(v, 4) for v in per_dim.mean(0).tolist()],
+            f"mae_first_{early}": errors[step < early].mean().item(), **per_stage,
             "y_sign_at_step0": (predicted[first, 1].sign() == labels[first, 1].sign()).float().mean().item(),
             "episodes": int(first.sum())}
 
@@ -57,6 +63,7 @@ if __name__ == "__main__":
     parser.add_argument("checkpoint")
     parser.add_argument("cache")
     parser.add_argument("--early", type=int, default=24)
+    parser.add_argument("--random", action="store_true", help="sample as a collector does (from Gaussian noise)")
     args = parser.parse_args()
     torch.set_num_threads(1)
     policy, tokenizer, meta = load_checkpoint(args.checkpoint)
@@ -69,5 +76,6 @@ if __name__ == "__main__":
         memory_cfg = {"every": int(data_cfg["memory_every"]), "capacity": int(data_cfg["capacity"]),
                       "pin_first": bool(data_cfg.get("pin_first", True))}
     result = first_action_errors(policy, EpisodeDataset(args.cache), args.early, token_cache=tokens,
-                                 memory_cfg=memory_cfg)
+                                 memory_cfg=memory_cfg,
+                                 mode=InteractionType.RANDOM if args.random else InteractionType.DETERMINISTIC)
     print({k: round(v, 4) if isinstance(v, float) else v for k, v in result.items()})

@@ -62,6 +62,24 @@ def test_chunks_run_query_every_steps_per_policy_query(tiny_run):
     assert kept[0]["action_chunk"].shape[-2:] == (3, 4)
 
 
+def test_deterministic_sampling_repeats_an_episode_and_random_sampling_does_not(tiny_run):
+    from nativemem_rl.checkpoint import load_checkpoint
+
+    policy, _, _ = load_checkpoint(tiny_run / "stage0" / "model")
+    chunked = ChunkPolicy(policy.eval(), query_every=4)
+
+    def first_chunks(sampling):
+        _, kept, _ = run_episodes(TASK, chunked, episodes=1, num_envs=1, image_size=32, progress=False, keep=1,
+                                  sampling=sampling)
+        return kept[0]["action_chunk"][:5]
+
+    deterministic = first_chunks("deterministic")
+    assert torch.equal(deterministic, first_chunks("deterministic"))  # same scene, zero noise: same actions
+    assert not torch.allclose(deterministic, first_chunks("random"))  # flow from Gaussian noise
+    with pytest.raises(ValueError, match=r"sampling='greedy' \(must be one of \['deterministic', 'random'\]\)"):
+        EvalConfig(task=TASK, policy="expert", sampling="greedy")
+
+
 def test_reset_seeds_must_fit_maniskill_seeding(tmp_path):
     from nativemem_rl.collectors.collect import CollectConfig
 
@@ -94,6 +112,7 @@ def test_dagger_aggregates_labelled_rollouts_and_fine_tunes(tiny_run, tmp_path, 
     manifest = json.loads((out / "dagger" / "cache" / "manifest.json").read_text())
     rollouts = [f for f in manifest["files"] if f["name"].startswith("episode_1")]
     assert len(rollouts) == 2 and row["expert_labels"] == start_row["expert_labels"] + sum(f["length"] for f in rollouts)
+    assert row["rollouts"] == 2 and row["rollout_successes"] == sum(f["success"] for f in rollouts)
     before = load_file(str(start / "model.safetensors"))
     after = load_file(row["model"] + "/model.safetensors")
     assert any(not torch.equal(before[k], after[k]) for k in before if k.startswith("policy."))
