@@ -152,7 +152,7 @@ def _chain(cfg: DaggerConfig, name: str, label: str, seed_offset: int, demos: Pa
                                         progress=cfg.progress)
         collect(collect_cfg)
         _link_episodes(it / "rollouts", data, i + 1)
-        built = build_cache(data, cache)
+        build_cache(data, cache)
         write_token_cache(current, cache, progress=cfg.progress)
         train_cfg, _ = _stage2_config(current, cache, it / "train", cfg.steps_per_iter, cfg.overrides)
         if not completed_model(train_cfg.run.out):
@@ -160,13 +160,15 @@ def _chain(cfg: DaggerConfig, name: str, label: str, seed_offset: int, demos: Pa
         current = str(it / "train" / "model")
         report = _evaluate_once(cfg, current, it / "eval")
         manifest = json.loads((cache / "manifest.json").read_text())
-        rollouts = [f for f in manifest["files"] if _link_prefix(f["name"]) == i + 1]  # this iteration's
+        # counted per iteration: on a rerun the cache already holds the later iterations' episodes too
+        so_far = [f for f in manifest["files"] if _link_prefix(f["name"]) <= i + 1]
+        rollouts = [f for f in so_far if _link_prefix(f["name"]) == i + 1]
         history.append({"chain": label, "iteration": i, "beta": beta, "model": current,
                         "rollouts": len(rollouts),
-                        "rollout_successes": sum(bool(f.get("success")) for f in rollouts), "episodes": built.episodes,
-                        "expert_labels": manifest["total_steps"], "success_rate": report["success_rate"],
+                        "rollout_successes": sum(bool(f.get("success")) for f in rollouts), "episodes": len(so_far),
+                        "expert_labels": sum(f["length"] for f in so_far), "success_rate": report["success_rate"],
                         "ci_low": report["ci_low"], "ci_high": report["ci_high"]})
-        print(f"[dagger] {label} iteration {i}: beta {beta}, {manifest['total_steps']} labels, "
+        print(f"[dagger] {label} iteration {i}: beta {beta}, {history[-1]['expert_labels']} labels, "
               f"success {report['success_rate']:.2f} [{report['ci_low']:.2f}, {report['ci_high']:.2f}]")
     return history
 

@@ -119,14 +119,17 @@ def test_dagger_aggregates_labelled_rollouts_and_fine_tunes(tiny_run, tmp_path, 
     assert all(torch.equal(before[k], after[k]) for k in before if k.startswith("tokenizer."))  # frozen
     assert (out / "dagger.png").stat().st_size > 0 and "| dagger | 0 | 0.5 |" in (out / "dagger.md").read_text()
     capfd.readouterr()
-    # run again: nothing is collected, trained or evaluated twice, and the report is the same
+    # go on for one more iteration: iteration 0 is not collected, trained or evaluated again and its row
+    # (counted before iteration 1's episodes joined the cache) stays the same
     eval_report = (out / "dagger" / "iter_00" / "eval" / "eval.json").stat().st_mtime_ns
-    assert main(["dagger", "--policy", str(start), "--task", TASK, "--out", str(out), "--iters", "1",
+    assert main(["dagger", "--policy", str(start), "--task", TASK, "--out", str(out), "--iters", "2",
                  "--episodes-per-iter", "2", "--steps-per-iter", "4", "--eval-episodes", "2", "--beta", "0.5",
                  "--no-progress"]) == 0
-    assert capfd.readouterr().out.count("[dagger] reusing") == 2
+    assert capfd.readouterr().out.count("[dagger] reusing") == 2  # the start and iteration 0
     assert (out / "dagger" / "iter_00" / "eval" / "eval.json").stat().st_mtime_ns == eval_report
-    assert json.loads((out / "dagger.json").read_text())["rows"] == report["rows"]
+    rows = json.loads((out / "dagger.json").read_text())["rows"]
+    assert rows[:2] == report["rows"] and rows[2]["iteration"] == 1 and rows[2]["episodes"] == 7
+    assert rows[2]["expert_labels"] > row["expert_labels"]
 
 
 def test_table4_experiment_trains_each_ablation_and_writes_the_table(tiny_run, tmp_path, capfd):
