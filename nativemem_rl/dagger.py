@@ -166,11 +166,14 @@ def _chain(cfg: DaggerConfig, name: str, label: str, seed_offset: int, demos: Pa
         history.append({"chain": label, "iteration": i, "beta": beta, "model": current,
                         "rollouts": len(rollouts),
                         "rollout_successes": sum(bool(f.get("success")) for f in rollouts), "episodes": len(so_far),
-                        "expert_labels": sum(f["length"] for f in so_far), "success_rate": report["success_rate"],
-                        "ci_low": report["ci_low"], "ci_high": report["ci_high"]})
+                        "expert_labels": sum(f["length"] for f in so_far), **_scores(report)})
         print(f"[dagger] {label} iteration {i}: beta {beta}, {history[-1]['expert_labels']} labels, "
               f"success {report['success_rate']:.2f} [{report['ci_low']:.2f}, {report['ci_high']:.2f}]")
     return history
+
+
+def _scores(report: dict) -> dict:
+    return {k: report[k] for k in ("success_rate", "ci_low", "ci_high", "stage_success")}
 
 
 def run_dagger(cfg: DaggerConfig) -> dict:
@@ -180,8 +183,7 @@ def run_dagger(cfg: DaggerConfig) -> dict:
     demos = Path(json.loads((Path(saved["data"]["cache"]) / "manifest.json").read_text())["source"])
     start = _evaluate_once(cfg, cfg.policy, out / "eval_start")
     start_labels = json.loads((Path(saved["data"]["cache"]) / "manifest.json").read_text())["total_steps"]
-    first = {"iteration": -1, "beta": None, "model": cfg.policy, "expert_labels": start_labels,
-             "success_rate": start["success_rate"], "ci_low": start["ci_low"], "ci_high": start["ci_high"]}
+    first = {"iteration": -1, "beta": None, "model": cfg.policy, "expert_labels": start_labels, **_scores(start)}
     rows = [{"chain": "dagger", **first}] + _chain(cfg, "dagger", "dagger", 0, demos)
     if cfg.bc_baseline:
         rows += [{"chain": "bc", **first}] + _chain(cfg, "bc", "bc", 500, demos)
@@ -191,10 +193,11 @@ def run_dagger(cfg: DaggerConfig) -> dict:
     plot_dagger(rows, out / "dagger.png", cfg.task)
     lines = [f"# DAgger {cfg.task} from {cfg.policy}", "",
              f"{cfg.eval_episodes} held-out episodes per evaluation (seed {cfg.eval_seed}, {cfg.eval_sampling} chunks)",
-             "", "| chain | iteration | beta | expert labels | success (95% CI) |",
-             "|---|---|---|---|---|"]
+             "", "| chain | iteration | beta | expert labels | success (95% CI) | cumulative stage success |",
+             "|---|---|---|---|---|---|"]
     lines += [f"| {r['chain']} | {r['iteration']} | {r['beta']} | {r['expert_labels']} | {r['success_rate']:.0%} "
-              f"({r['ci_low']:.0%}-{r['ci_high']:.0%}) |" for r in rows]
+              f"({r['ci_low']:.0%}-{r['ci_high']:.0%}) | "
+              + " / ".join(f"{k} {v:.0%}" for k, v in r["stage_success"].items()) + " |" for r in rows]
     (out / "dagger.md").write_text("\n".join(lines) + "\n")
     return report
 

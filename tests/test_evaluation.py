@@ -118,6 +118,7 @@ def test_dagger_aggregates_labelled_rollouts_and_fine_tunes(tiny_run, tmp_path, 
     assert any(not torch.equal(before[k], after[k]) for k in before if k.startswith("policy."))
     assert all(torch.equal(before[k], after[k]) for k in before if k.startswith("tokenizer."))  # frozen
     assert (out / "dagger.png").stat().st_size > 0 and "| dagger | 0 | 0.5 |" in (out / "dagger.md").read_text()
+    assert list(row["stage_success"]) == ["S1", "S2", "S3"]
     capfd.readouterr()
     # go on for one more iteration: iteration 0 is not collected, trained or evaluated again and its row
     # (counted before iteration 1's episodes joined the cache) stays the same
