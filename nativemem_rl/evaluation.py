@@ -179,8 +179,53 @@ def training_seeds(checkpoint: str | Path) -> tuple[set[int], list[str]]:
 
 
 # -- the evaluation -------------------------------------------------------------------------------------
-def _episode_record(trajectory: TensorDictBase, seed: int) -> dict:
+STILL_MM_PER_STEP = 1.0  # tool-centre motion counted as still; the experts move it ~5-25 mm per control step
+STUCK_STEPS = 20         # control steps (1 s at 20 Hz) of commanded motion without moving that make "stuck"
+MOVING_COMMAND = 0.1     # |a_xyz| above this commands motion (the experts command 0.5 when far from a goal)
+
+
+def stuck_runs(tcp: torch.Tensor, command: torch.Tensor, steps_per_frame: int = 1) -> list[tuple[int, int]]:
+    """(first control step, control steps) of every stretch in which the arm was stuck.
+
+    tcp [T+1, 3]: tool-centre positions (m) before and after each of T frames; command [T, 3]: the xyz
+    command of each frame (a frame = ``steps_per_frame`` control steps). Stuck: the tool centre moves
+    less than ``STILL_MM_PER_STEP`` per step while commanded to move, for at least ``STUCK_STEPS`` steps
+    (the arm pushes against its reach, the table or an object instead of going anywhere)."""
+    moved_mm = (tcp[1:] - tcp[:-1]).norm(dim=-1) * 1000 / steps_per_frame
+    still = ((moved_mm < STILL_MM_PER_STEP) & (command.norm(dim=-1) > MOVING_COMMAND)).tolist() + [False]
+    runs, start = [], None
+    for frame, is_still in enumerate(still):
+        if is_still and start is None:
+            start = frame
+        elif not is_still and start is not None:
+            if (frame - start) * steps_per_frame >= STUCK_STEPS:
+                runs.append((start * steps_per_frame, (frame - start) * steps_per_frame))
+            start = None
+    return runs
+
+
+def stuck_since(tcp: torch.Tensor, command: torch.Tensor, steps_per_frame: int = 1) -> int | None:
+    """The control step since which the arm has been stuck up to the end of an episode, or None (see ``stuck_runs``)."""
+    runs = stuck_runs(tcp, command, steps_per_frame)
+    ends_stuck = runs and sum(runs[-1]) == len(command) * steps_per_frame
+    return runs[-1][0] if ends_stuck else None
+
+
+def _stuck(trajectory: TensorDictBase, steps_per_frame: int) -> tuple[int | None, int | None]:
+    """-> (``stuck_since``, control steps stuck in all) of one episode; (None, None) without a TCP position."""
+    tcp = trajectory.get(("privileged", "tcp_pos"), None)
+    if tcp is None:
+        return None, None
+    tcp = torch.cat([tcp, trajectory.get(("next", "privileged", "tcp_pos"))[-1:]]).double()
+    chunk = trajectory.get(CHUNK_KEY, None)  # [T, k, A] executed per frame; per-step policies: "action" [T, A]
+    command = (chunk[..., :3].mean(-2) if chunk is not None else trajectory.get("action")[..., :3]).double()
+    runs = stuck_runs(tcp, command, steps_per_frame)
+    return stuck_since(tcp, command, steps_per_frame), sum(n for _, n in runs)
+
+
+def _episode_record(trajectory: TensorDictBase, seed: int, steps_per_frame: int = 1) -> dict:
     nxt = trajectory.get("next")
+    stuck, stuck_steps = _stuck(trajectory, steps_per_frame)
     stage = int(nxt.get("stage")[-1])
     nonfinite = trajectory.get(NONFINITE_KEY, None)
     invalid = nxt.get(("privileged", "invalid"), None)
@@ -197,10 +242,11 @@ def _episode_record(trajectory: TensorDictBase, seed: int) -> dict:
     elif bool(nxt.get("fail")[-1]):
         reason = f"task failure at S{stage}"
     else:
-        reason = f"time limit at S{stage}"
+        reason = f"time limit at S{stage}" + (", arm stuck" if stuck is not None else "")
     index = int(trajectory.get("episode_index")[0])
     return {"episode_index": index, "seed": episode_seed(index, seed), "success": reason is None, "stage": stage,
-            "length": int(nxt.get("step_count")[-1]), "failure": reason}
+            "length": int(nxt.get("step_count")[-1]), "failure": reason, "stuck_since": stuck,
+            "stuck_steps": stuck_steps}
 
 
 def run_episodes(task: str, policy, *, episodes: int, num_envs: int = 2, seed: int = HELDOUT_SEED,
@@ -230,7 +276,7 @@ def run_episodes(task: str, policy, *, episodes: int, num_envs: int = 2, seed: i
                 index = int(trajectory.get("episode_index")[0])
                 if index not in wanted:
                     continue
-                record = _episode_record(trajectory, seed)
+                record = _episode_record(trajectory, seed, query_every if isinstance(policy, ChunkPolicy) else 1)
                 records[index] = record
                 steps += record["length"]
                 if index < keep:
@@ -270,11 +316,14 @@ def summarize(records: list[dict], stages: int, latencies: list[float], *, gener
         if r["failure"]:
             failures[r["failure"]] = failures.get(r["failure"], 0) + 1
     lat = torch.tensor(latencies or [float("nan")]) * 1000
+    measured = [r for r in records if r.get("stuck_steps") is not None]
+    stuck_share = (sum(r["stuck_steps"] for r in measured) / max(1, sum(r["length"] for r in measured))
+                   if measured else None)
     return {"episodes": len(records), "success_rate": float(boot["estimate"]), "ci_low": low, "ci_high": high,
             "bootstrap_ci": [float(boot["ci_low"]), float(boot["ci_high"])],
             "stage_success": {f"S{i}": float((stage >= i).float().mean()) for i in range(1, stages + 1)},
             "mean_length": float(torch.tensor([float(r["length"]) for r in records]).mean()),
-            "failures": dict(sorted(failures.items())), "queries": len(latencies),
+            "failures": dict(sorted(failures.items())), "stuck_share_of_steps": stuck_share, "queries": len(latencies),
             "latency_ms_median": float(lat.median()), "latency_ms_p95": float(lat.quantile(0.95))}
 
 
@@ -334,6 +383,9 @@ def markdown(report: dict) -> str:
              f"{r['episodes']} held-out episodes (seed {r['seed']}, episodes 0-{r['episodes'] - 1})",
              f"- cumulative stage success: {stages}", f"- mean episode length {r['mean_length']:.1f} control steps",
              f"- failures: {r['failures'] or 'none'}",
+             f"- arm stuck (still >= {STUCK_STEPS} steps while commanded to move): "
+             + (f"{r['stuck_share_of_steps']:.0%} of all steps" if r.get("stuck_share_of_steps") is not None
+                else "not measured"),
              f"- policy query latency (all {r['num_envs']} envs in one forward): median "
              f"{r['latency_ms_median']:.1f} ms, p95 {r['latency_ms_p95']:.1f} ms over {r['queries']} queries; "
              f"query every {r['query_every']} control steps ({r.get('sampling', 'random')} chunks); "

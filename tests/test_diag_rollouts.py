@@ -33,16 +33,21 @@ def frozen_arm_episode(length=60, freeze_at=10):
 
 def test_a_frozen_arm_pushing_away_from_the_expert_is_reported_from_the_step_it_froze():
     report = diag.episode_report(frozen_arm_episode(freeze_at=10))
-    assert report["stuck_from"] == 10
+    assert report["stuck_since"] == 10 and report["stuck_runs"] == [(10, 49)]
     assert report["stuck_cosine"] == -1.0
     assert report["stuck_tcp_mm"] == [50, 0, 0]
     assert report["mae_per_action_dim"] == [0.8, 0.0, 0.0, 0.0]
     # fewer still steps than required: no stall
-    assert diag.episode_report(frozen_arm_episode(length=25, freeze_at=10))["stuck_from"] is None
+    assert diag.episode_report(frozen_arm_episode(length=25, freeze_at=10))["stuck_since"] is None
+    # an arm that moves again before the end got free: not stuck
+    freed = frozen_arm_episode(freeze_at=10)
+    freed["observation", "state"][-1, -7] += 0.01
+    report = diag.episode_report(freed)
+    assert report["stuck_since"] is None and report["stuck_runs"] == [(10, 48)] and report["stuck_steps"] == 48
     # a still arm that is not commanded to move is waiting, not stuck
     resting = frozen_arm_episode(freeze_at=10)
     resting["action"][:, :3] = 0.0
-    assert diag.episode_report(resting)["stuck_from"] is None
+    assert diag.episode_report(resting)["stuck_since"] is None
 
 
 def test_rollouts_without_expert_labels_are_refused_by_name():

@@ -11,7 +11,8 @@ from safetensors.torch import load_file
 
 from nativemem_rl.cli import main
 from nativemem_rl.envs.maniskill_env import episode_seed
-from nativemem_rl.evaluation import (ChunkPolicy, EvalConfig, compare, evaluate, run_episodes, wilson_interval)
+from nativemem_rl.evaluation import (ChunkPolicy, EvalConfig, StepPolicy, compare, evaluate, run_episodes, stuck_since,
+                                     wilson_interval)
 
 TASK = "PutBackBlock-v1"
 
@@ -29,6 +30,7 @@ def test_eval_cli_reports_heldout_episodes_stages_latency_and_files(tiny_run, tm
     stages = list(report["stage_success"].values())
     assert len(stages) == 3 and stages == sorted(stages, reverse=True)
     assert report["queries"] > 0 and report["latency_ms_median"] > 0
+    assert 0.0 <= report["stuck_share_of_steps"] <= 1.0
     for e in report["episode_records"]:
         assert (e["failure"] is None) == e["success"]
     for name in ("eval.md", "eval.png", "episodes.png"):
@@ -49,6 +51,37 @@ def test_expert_succeeds_random_fails_and_paired_comparison_says_so(tmp_path):
     assert random["success_rate"] == 0.0 and sum(random["failures"].values()) == 2
     assert all(e["length"] == 280 for e in random["episode_records"])  # the task's time limit
     assert compare(expert, random)["estimate"] == 1.0
+
+
+class PushAwayFromTheBase(torch.nn.Module):
+    """Commands full speed in +x with the gripper open: the arm runs into its reach and stays there."""
+
+    in_keys, out_keys = [], ["action"]
+
+    def forward(self, tensordict):
+        return tensordict.set("action", torch.tensor([1.0, 0.0, 0.0, 1.0]).expand(*tensordict.batch_size, 4))
+
+
+def test_an_arm_pushing_against_its_reach_fails_as_stuck():
+    records, _, _ = run_episodes(TASK, StepPolicy(PushAwayFromTheBase()), episodes=1, num_envs=1, obs_mode="state",
+                                 progress=False)
+    record = records[0]
+    assert record["failure"] == "time limit at S0, arm stuck"
+    assert 0 < record["stuck_since"] <= record["length"] - 20
+    assert record["stuck_steps"] >= record["length"] - record["stuck_since"]
+
+
+def test_stuck_since_counts_control_steps_of_chunked_frames():
+    tcp = torch.zeros(11, 3)
+    tcp[:4, 0] = torch.arange(4) * 0.02  # moves 20 mm per frame (5 mm per step at 4 steps per frame), then still
+    tcp[4:, 0] = 0.06
+    push = torch.tensor([0.5, 0.0, 0.0]).expand(10, 3)
+    assert stuck_since(tcp, push, steps_per_frame=4) == 12  # still from frame 3 to the end: 7 frames, 28 steps
+    assert stuck_since(tcp, push, steps_per_frame=2) is None  # 7 frames of 2 steps: too short to count
+    assert stuck_since(tcp[-7:], push[-6:], steps_per_frame=1) is None
+    assert stuck_since(tcp, push * 0.1, steps_per_frame=4) is None  # holding still on purpose is not stuck
+    moving_again = torch.cat([tcp, tcp[-1:] + 0.01])
+    assert stuck_since(moving_again, torch.cat([push, push[:1]]), steps_per_frame=4) is None
 
 
 def test_chunks_run_query_every_steps_per_policy_query(tiny_run):
