@@ -13,7 +13,10 @@ cache (``nativemem dataset build``), then run this on it. Per episode it prints:
 
 The tool centre point is read from the proprioceptive state's last 7 numbers (the TCP pose, position first).
 
-Usage: python scripts/diag_rollouts.py CACHE [--json OUT]
+With --plot the tool-centre paths are drawn (top view x-y and side view x-z), stuck stretches as red crosses,
+over the box of every position in --demos (the training cache) when given.
+
+Usage: python scripts/diag_rollouts.py CACHE [--json OUT] [--plot OUT.png [--demos TRAINING_CACHE]]
 """
 import argparse
 import json
@@ -55,10 +58,47 @@ def rollout_report(cache: str) -> dict:
                                           / max(1, sum(r["length"] for r in episodes)), 3)}
 
 
+def plot_paths(cache: str, out: str, demos: str | None = None) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    data = EpisodeDataset(cache).data
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.5))
+    views = ((0, 1, "y"), (0, 2, "z"))
+    if demos:
+        seen = EpisodeDataset(demos).data["observation", "state"][:, -7:-4] * 1000
+        low, high = seen.min(0).values, seen.max(0).values
+        for ax, (i, j, _) in zip(axes, views):
+            ax.add_patch(plt.Rectangle((low[i], low[j]), high[i] - low[i], high[j] - low[j], color="0.85",
+                                       label=f"every demonstrated position ({demos})"))
+    for e in data["episode"].unique():
+        episode = data[data["episode"] == e]
+        tcp = episode["observation", "state"][:, -7:-4].double() * 1000
+        runs = stuck_runs(tcp / 1000, episode["action"][:-1, :3].double())
+        for ax, (i, j, _) in zip(axes, views):
+            ax.plot(tcp[:, i], tcp[:, j], lw=1, alpha=0.8)
+            ax.plot(tcp[0, i], tcp[0, j], "k.", ms=4)
+            for start, steps in runs:
+                ax.plot(tcp[start, i], tcp[start, j], "rx", ms=10, mew=2)
+    for ax, (i, j, name) in zip(axes, views):
+        ax.set_xlabel("tool centre x (mm)")
+        ax.set_ylabel(f"tool centre {name} (mm)")
+        ax.set_aspect("equal", adjustable="datalim")
+    axes[0].plot([], [], "rx", ms=10, mew=2, label="stuck (still >= 20 steps while commanded to move)")
+    axes[0].legend(fontsize=7, loc="lower left")
+    fig.suptitle(f"tool-centre paths of the rollouts in {cache} (dot: start)", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(out, dpi=110)
+
+
 if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("cache")
     parser.add_argument("--json", help="also write the report here")
+    parser.add_argument("--plot", help="draw the tool-centre paths into this PNG")
+    parser.add_argument("--demos", help="training cache whose positions are drawn as a box under --plot")
     args = parser.parse_args()
     result = rollout_report(args.cache)
     for i, r in enumerate(result["episodes"]):
@@ -68,3 +108,6 @@ if __name__ == "__main__":
     if args.json:
         with open(args.json, "w") as f:
             json.dump(result, f, indent=1)
+    if args.plot:
+        plot_paths(args.cache, args.plot, args.demos)
+        print("written:", args.plot)
