@@ -216,10 +216,9 @@ def plot_dagger(rows: list[dict], path: Path, task: str) -> Path:
                          capsize=3, label=chain)
         axes[1].errorbar([r["expert_labels"] for r in rs], [r["success_rate"] for r in rs], yerr=err, marker="o",
                          capsize=3, label=chain)
-        first_stage = [r.get("stage_success", {}).get("S1") for r in rs]
-        if None not in first_stage:  # the first stage reached: a signal while full success is still 0
-            axes[0].plot([r["iteration"] + 1 for r in rs], first_stage, ls="--", marker=".", label=f"{chain} S1")
-            axes[1].plot([r["expert_labels"] for r in rs], first_stage, ls="--", marker=".", label=f"{chain} S1")
+        first_stage = [r["stage_success"]["S1"] for r in rs]  # a signal while full success is still 0
+        axes[0].plot([r["iteration"] + 1 for r in rs], first_stage, ls="--", marker=".", label=f"{chain} S1")
+        axes[1].plot([r["expert_labels"] for r in rs], first_stage, ls="--", marker=".", label=f"{chain} S1")
     axes[0].set_xlabel("iteration (0 = start)")
     axes[1].set_xlabel("expert labels in the dataset")
     for ax in axes:

@@ -65,6 +65,8 @@ def num_stages(task: str) -> int:
 class _TimedPolicy(TensorDictModuleBase):
     """Times every query; a non-finite action is replaced by 0 (hold still) and flagged for that env only."""
 
+    query_every = 1  # control steps per query (one collector frame)
+
     def __init__(self, policy, out_key):
         super().__init__()
         self.policy, self.out_key = policy, out_key
@@ -192,38 +194,29 @@ def stuck_runs(tcp: torch.Tensor, command: torch.Tensor, steps_per_frame: int = 
     less than ``STILL_MM_PER_STEP`` per step while commanded to move, for at least ``STUCK_STEPS`` steps
     (the arm pushes against its reach, the table or an object instead of going anywhere)."""
     moved_mm = (tcp[1:] - tcp[:-1]).norm(dim=-1) * 1000 / steps_per_frame
-    still = ((moved_mm < STILL_MM_PER_STEP) & (command.norm(dim=-1) > MOVING_COMMAND)).tolist() + [False]
-    runs, start = [], None
-    for frame, is_still in enumerate(still):
-        if is_still and start is None:
-            start = frame
-        elif not is_still and start is not None:
-            if (frame - start) * steps_per_frame >= STUCK_STEPS:
-                runs.append((start * steps_per_frame, (frame - start) * steps_per_frame))
-            start = None
-    return runs
+    still = (moved_mm < STILL_MM_PER_STEP) & (command.norm(dim=-1) > MOVING_COMMAND)
+    values, counts = torch.unique_consecutive(still, return_counts=True)
+    starts = counts.cumsum(0) - counts
+    return [(int(s) * steps_per_frame, int(n) * steps_per_frame) for v, s, n in zip(values, starts, counts)
+            if v and n * steps_per_frame >= STUCK_STEPS]
 
 
-def stuck_since(tcp: torch.Tensor, command: torch.Tensor, steps_per_frame: int = 1) -> int | None:
-    """The control step since which the arm has been stuck up to the end of an episode, or None (see ``stuck_runs``)."""
-    runs = stuck_runs(tcp, command, steps_per_frame)
-    ends_stuck = runs and sum(runs[-1]) == len(command) * steps_per_frame
-    return runs[-1][0] if ends_stuck else None
+def stuck_since(runs: list[tuple[int, int]], steps: int) -> int | None:
+    """The first step of the stuck run (``stuck_runs``) that lasts to the end of a ``steps``-step episode, or None."""
+    return runs[-1][0] if runs and sum(runs[-1]) == steps else None
 
 
-def _stuck(trajectory: TensorDictBase, steps_per_frame: int) -> tuple[int | None, int | None]:
-    """-> (``stuck_since``, control steps stuck in all) of one episode; (None, None) without a TCP position."""
-    tcp = trajectory.get(("privileged", "tcp_pos"), None)
-    if tcp is None:
-        return None, None
+def _stuck(trajectory: TensorDictBase, steps_per_frame: int) -> tuple[int | None, int]:
+    """-> (``stuck_since``, control steps stuck in all) of one episode."""
+    tcp = trajectory.get(("privileged", "tcp_pos"))
     tcp = torch.cat([tcp, trajectory.get(("next", "privileged", "tcp_pos"))[-1:]]).double()
     chunk = trajectory.get(CHUNK_KEY, None)  # [T, k, A] executed per frame; per-step policies: "action" [T, A]
     command = (chunk[..., :3].mean(-2) if chunk is not None else trajectory.get("action")[..., :3]).double()
     runs = stuck_runs(tcp, command, steps_per_frame)
-    return stuck_since(tcp, command, steps_per_frame), sum(n for _, n in runs)
+    return stuck_since(runs, len(command) * steps_per_frame), sum(n for _, n in runs)
 
 
-def _episode_record(trajectory: TensorDictBase, seed: int, steps_per_frame: int = 1) -> dict:
+def _episode_record(trajectory: TensorDictBase, seed: int, steps_per_frame: int) -> dict:
     nxt = trajectory.get("next")
     stuck, stuck_steps = _stuck(trajectory, steps_per_frame)
     stage = int(nxt.get("stage")[-1])
@@ -251,7 +244,7 @@ def _episode_record(trajectory: TensorDictBase, seed: int, steps_per_frame: int 
 
 def run_episodes(task: str, policy, *, episodes: int, num_envs: int = 2, seed: int = HELDOUT_SEED,
                  image_size: int = 64, obs_mode: str = "rgb", memory: MemoryTokens | None = None,
-                 query_every: int = 1, progress: bool = True, keep: int = 0, task_kwargs=None,
+                 progress: bool = True, keep: int = 0, task_kwargs=None,
                  sampling: str = "deterministic"):
     """Roll ``policy`` (a ``StepPolicy`` or ``ChunkPolicy``) over episodes ``0..episodes-1`` of ``seed``.
 
@@ -276,7 +269,7 @@ def run_episodes(task: str, policy, *, episodes: int, num_envs: int = 2, seed: i
                 index = int(trajectory.get("episode_index")[0])
                 if index not in wanted:
                     continue
-                record = _episode_record(trajectory, seed, query_every if isinstance(policy, ChunkPolicy) else 1)
+                record = _episode_record(trajectory, seed, policy.query_every)
                 records[index] = record
                 steps += record["length"]
                 if index < keep:
@@ -316,9 +309,7 @@ def summarize(records: list[dict], stages: int, latencies: list[float], *, gener
         if r["failure"]:
             failures[r["failure"]] = failures.get(r["failure"], 0) + 1
     lat = torch.tensor(latencies or [float("nan")]) * 1000
-    measured = [r for r in records if r.get("stuck_steps") is not None]
-    stuck_share = (sum(r["stuck_steps"] for r in measured) / max(1, sum(r["length"] for r in measured))
-                   if measured else None)
+    stuck_share = sum(r["stuck_steps"] for r in records) / max(1, sum(r["length"] for r in records))
     return {"episodes": len(records), "success_rate": float(boot["estimate"]), "ci_low": low, "ci_high": high,
             "bootstrap_ci": [float(boot["ci_low"]), float(boot["ci_high"])],
             "stage_success": {f"S{i}": float((stage >= i).float().mean()) for i in range(1, stages + 1)},
@@ -363,7 +354,7 @@ def evaluate(cfg: EvalConfig) -> dict:
     policy, memory, image_size, how = build_policy(cfg)
     records, kept, steps_per_s = run_episodes(
         cfg.task, policy, episodes=cfg.episodes, num_envs=cfg.num_envs, seed=cfg.seed, image_size=image_size,
-        memory=memory, query_every=how["query_every"], progress=cfg.progress, keep=cfg.sheet_episodes,
+        memory=memory, progress=cfg.progress, keep=cfg.sheet_episodes,
         task_kwargs=cfg.task_kwargs, sampling=cfg.sampling)
     report = {"task": cfg.task, "policy": cfg.policy, "seed": cfg.seed, "num_envs": cfg.num_envs, **how,
               "sampling": cfg.sampling,
@@ -384,8 +375,7 @@ def markdown(report: dict) -> str:
              f"- cumulative stage success: {stages}", f"- mean episode length {r['mean_length']:.1f} control steps",
              f"- failures: {r['failures'] or 'none'}",
              f"- arm stuck (still >= {STUCK_STEPS} steps while commanded to move): "
-             + (f"{r['stuck_share_of_steps']:.0%} of all steps" if r.get("stuck_share_of_steps") is not None
-                else "not measured"),
+             f"{r['stuck_share_of_steps']:.0%} of all steps",
              f"- policy query latency (all {r['num_envs']} envs in one forward): median "
              f"{r['latency_ms_median']:.1f} ms, p95 {r['latency_ms_p95']:.1f} ms over {r['queries']} queries; "
              f"query every {r['query_every']} control steps ({r.get('sampling', 'random')} chunks); "

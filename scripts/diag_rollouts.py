@@ -27,15 +27,25 @@ from nativemem_rl.collectors.dataset import EpisodeDataset
 from nativemem_rl.evaluation import stuck_runs, stuck_since
 
 
+def tcp_path(episode) -> torch.Tensor:
+    """[T, 3] tool-centre positions (m): the position part of the TCP pose that ends the proprioceptive state."""
+    return episode["observation", "state"][:, -7:-4].double()
+
+
+def episodes(cache: str) -> list:
+    data = EpisodeDataset(cache).data
+    return [data[data["episode"] == e] for e in data["episode"].unique()]
+
+
 def episode_report(episode) -> dict:
     """episode: TensorDict [T] with "action", ("expert", "action"), ("observation", "state"), ("next", "stage")."""
     if ("expert", "action") not in episode.keys(include_nested=True):
         raise KeyError('the cache has no ("expert", "action") labels: collect the rollouts with --expert-labels')
-    tcp = episode["observation", "state"][:, -7:-4].double()
+    tcp = tcp_path(episode)
     policy, expert = episode["action"].double(), episode["expert", "action"].double()
     runs = stuck_runs(tcp, policy[:-1, :3])  # the last state has no next position
-    start = stuck_since(tcp, policy[:-1, :3])
-    report = {"length": len(episode), "stage_reached": int(episode["next", "stage"].max()), "stuck_since": start,
+    report = {"length": len(episode), "stage_reached": int(episode["next", "stage"].max()),
+              "stuck_since": stuck_since(runs, len(episode) - 1),
               "stuck_steps": sum(n for _, n in runs), "stuck_runs": runs,
               "mae_per_action_dim": [round(v, 3) for v in (policy - expert).abs().mean(0).tolist()]}
     if runs:
@@ -49,38 +59,35 @@ def episode_report(episode) -> dict:
 
 
 def rollout_report(cache: str) -> dict:
-    data = EpisodeDataset(cache).data
-    episodes = [episode_report(data[data["episode"] == e]) for e in data["episode"].unique()]
-    stuck = [r for r in episodes if r["stuck_since"] is not None]
-    return {"cache": cache, "episodes": episodes, "ended_stuck": len(stuck),
-            "ever_stuck": sum(bool(r["stuck_runs"]) for r in episodes),
-            "stuck_share_of_steps": round(sum(r["stuck_steps"] for r in episodes)
-                                          / max(1, sum(r["length"] for r in episodes)), 3)}
+    reports = [episode_report(episode) for episode in episodes(cache)]
+    return {"cache": cache, "episodes": reports,
+            "ended_stuck": sum(r["stuck_since"] is not None for r in reports),
+            "ever_stuck": sum(bool(r["stuck_runs"]) for r in reports),
+            "stuck_share_of_steps": round(sum(r["stuck_steps"] for r in reports)
+                                          / max(1, sum(r["length"] for r in reports)), 3)}
 
 
-def plot_paths(cache: str, out: str, demos: str | None = None) -> None:
+def plot_paths(report: dict, out: str, demos: str | None = None) -> None:
+    """Tool-centre paths of ``rollout_report``'s episodes, their stuck runs marked."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    data = EpisodeDataset(cache).data
     fig, axes = plt.subplots(1, 2, figsize=(11, 4.5))
     views = ((0, 1, "y"), (0, 2, "z"))
     if demos:
-        seen = EpisodeDataset(demos).data["observation", "state"][:, -7:-4] * 1000
+        seen = tcp_path(EpisodeDataset(demos).data) * 1000
         low, high = seen.min(0).values, seen.max(0).values
         for ax, (i, j, _) in zip(axes, views):
             ax.add_patch(plt.Rectangle((low[i], low[j]), high[i] - low[i], high[j] - low[j], color="0.85",
                                        label=f"every demonstrated position ({demos})"))
-    for e in data["episode"].unique():
-        episode = data[data["episode"] == e]
-        tcp = episode["observation", "state"][:, -7:-4].double() * 1000
-        runs = stuck_runs(tcp / 1000, episode["action"][:-1, :3].double())
+    for episode, episode_result in zip(episodes(report["cache"]), report["episodes"]):
+        tcp = tcp_path(episode) * 1000
         for ax, (i, j, _) in zip(axes, views):
             ax.plot(tcp[:, i], tcp[:, j], lw=1, alpha=0.8)
             ax.plot(tcp[0, i], tcp[0, j], "k.", ms=4)
-            for start, steps in runs:
+            for start, _ in episode_result["stuck_runs"]:
                 ax.plot(tcp[start, i], tcp[start, j], "rx", ms=10, mew=2)
     for ax, (i, j, name) in zip(axes, views):
         ax.set_xlabel("tool centre x (mm)")
@@ -88,7 +95,7 @@ def plot_paths(cache: str, out: str, demos: str | None = None) -> None:
         ax.set_aspect("equal", adjustable="datalim")
     axes[0].plot([], [], "rx", ms=10, mew=2, label="stuck (still >= 20 steps while commanded to move)")
     axes[0].legend(fontsize=7, loc="lower left")
-    fig.suptitle(f"tool-centre paths of the rollouts in {cache} (dot: start)", fontsize=9)
+    fig.suptitle(f"tool-centre paths of the rollouts in {report['cache']} (dot: start)", fontsize=9)
     fig.tight_layout()
     fig.savefig(out, dpi=110)
 
@@ -109,5 +116,5 @@ if __name__ == "__main__":
         with open(args.json, "w") as f:
             json.dump(result, f, indent=1)
     if args.plot:
-        plot_paths(args.cache, args.plot, args.demos)
+        plot_paths(result, args.plot, args.demos)
         print("written:", args.plot)

@@ -4,6 +4,7 @@ tiny pipeline's checkpoints, with real ManiSkill envs in ParallelEnv workers and
 import json
 import math
 import os
+from types import SimpleNamespace
 
 import pytest
 import torch
@@ -11,8 +12,8 @@ from safetensors.torch import load_file
 
 from nativemem_rl.cli import main
 from nativemem_rl.envs.maniskill_env import episode_seed
-from nativemem_rl.evaluation import (ChunkPolicy, EvalConfig, StepPolicy, compare, evaluate, run_episodes, stuck_since,
-                                     wilson_interval)
+from nativemem_rl.evaluation import (ChunkPolicy, EvalConfig, StepPolicy, compare, evaluate, run_episodes, stuck_runs,
+                                     stuck_since, wilson_interval)
 
 TASK = "PutBackBlock-v1"
 
@@ -54,17 +55,28 @@ def test_expert_succeeds_random_fails_and_paired_comparison_says_so(tmp_path):
 
 
 class PushAwayFromTheBase(torch.nn.Module):
-    """Commands full speed in +x with the gripper open: the arm runs into its reach and stays there."""
+    """Commands full speed in +x with the gripper open: the arm runs into its reach and stays there.
+
+    As a chunk VLA (``chunk_size`` set) it writes the same action for every step of a chunk."""
 
     in_keys, out_keys = [], ["action"]
+    push = torch.tensor([1.0, 0.0, 0.0, 1.0])
+
+    def __init__(self, chunk_size: int | None = None):
+        super().__init__()
+        self.config = SimpleNamespace(chunk_size=chunk_size)
 
     def forward(self, tensordict):
-        return tensordict.set("action", torch.tensor([1.0, 0.0, 0.0, 1.0]).expand(*tensordict.batch_size, 4))
+        if self.config.chunk_size is None:
+            return tensordict.set("action", self.push.expand(*tensordict.batch_size, 4))
+        return tensordict.set(("vla_action", "chunk"), self.push.expand(*tensordict.batch_size, self.config.chunk_size, 4))
 
 
-def test_an_arm_pushing_against_its_reach_fails_as_stuck():
-    records, _, _ = run_episodes(TASK, StepPolicy(PushAwayFromTheBase()), episodes=1, num_envs=1, obs_mode="state",
-                                 progress=False)
+@pytest.mark.parametrize("chunked", [False, True], ids=["per-step", "chunks of 4"])
+def test_an_arm_pushing_against_its_reach_fails_as_stuck(chunked):
+    # a chunked policy is stepped 4 control steps per collector frame: stuck steps count control steps
+    policy = ChunkPolicy(PushAwayFromTheBase(chunk_size=4), query_every=4) if chunked else StepPolicy(PushAwayFromTheBase())
+    records, _, _ = run_episodes(TASK, policy, episodes=1, num_envs=1, obs_mode="state", progress=False)
     record = records[0]
     assert record["failure"] == "time limit at S0, arm stuck"
     assert 0 < record["stuck_since"] <= record["length"] - 20
@@ -72,16 +84,19 @@ def test_an_arm_pushing_against_its_reach_fails_as_stuck():
 
 
 def test_stuck_since_counts_control_steps_of_chunked_frames():
+    def since(tcp, command, steps_per_frame):
+        return stuck_since(stuck_runs(tcp, command, steps_per_frame), len(command) * steps_per_frame)
+
     tcp = torch.zeros(11, 3)
     tcp[:4, 0] = torch.arange(4) * 0.02  # moves 20 mm per frame (5 mm per step at 4 steps per frame), then still
     tcp[4:, 0] = 0.06
     push = torch.tensor([0.5, 0.0, 0.0]).expand(10, 3)
-    assert stuck_since(tcp, push, steps_per_frame=4) == 12  # still from frame 3 to the end: 7 frames, 28 steps
-    assert stuck_since(tcp, push, steps_per_frame=2) is None  # 7 frames of 2 steps: too short to count
-    assert stuck_since(tcp[-7:], push[-6:], steps_per_frame=1) is None
-    assert stuck_since(tcp, push * 0.1, steps_per_frame=4) is None  # holding still on purpose is not stuck
+    assert since(tcp, push, steps_per_frame=4) == 12  # still from frame 3 to the end: 7 frames, 28 steps
+    assert since(tcp, push, steps_per_frame=2) is None  # 7 frames of 2 steps: too short to count
+    assert since(tcp[-7:], push[-6:], steps_per_frame=1) is None
+    assert since(tcp, push * 0.1, steps_per_frame=4) is None  # holding still on purpose is not stuck
     moving_again = torch.cat([tcp, tcp[-1:] + 0.01])
-    assert stuck_since(moving_again, torch.cat([push, push[:1]]), steps_per_frame=4) is None
+    assert since(moving_again, torch.cat([push, push[:1]]), steps_per_frame=4) is None
 
 
 def test_chunks_run_query_every_steps_per_policy_query(tiny_run):
