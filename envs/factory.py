@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import functools
+import time
 
 from torchrl.envs import EnvBase, ParallelEnv
 
@@ -15,12 +16,24 @@ class WorkerEnvs(ParallelEnv):
 
     TorchRL reports a dead worker as "worker N dead" when it notices the exit first, but as a bare
     ``EOFError`` / ``BrokenPipeError`` when the pipe breaks first (a race on the kill's timing).
+    The kernel closes a killed worker's pipe a moment before its exit can be reaped, so the dead
+    worker is looked for for up to ``_REAP_WAIT_S`` seconds.
     """
 
     _PIPE_ERRORS = (EOFError, BrokenPipeError, ConnectionResetError)
+    _REAP_WAIT_S = 5.0
+
+    def _dead_workers(self) -> list[int]:
+        workers = getattr(self, "_workers", [])
+        deadline = time.monotonic() + self._REAP_WAIT_S
+        while True:
+            dead = [i for i, w in enumerate(workers) if not w.is_alive()]
+            if dead or time.monotonic() > deadline:
+                return dead
+            time.sleep(0.05)
 
     def _lost_worker(self, err: Exception) -> RuntimeError:
-        dead = [i for i, w in enumerate(getattr(self, "_workers", [])) if not w.is_alive()]
+        dead = self._dead_workers()
         return RuntimeError(f"Cannot proceed, worker {', '.join(map(str, dead)) or '?'} dead "
                             f"({type(err).__name__} on its pipe)")
 

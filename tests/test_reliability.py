@@ -24,6 +24,7 @@ from nativemem_rl.collectors.dataset import build_cache
 from nativemem_rl.collectors.mcap_episodes import read_episode, write_episode
 from nativemem_rl.config import NativeMemConfig, from_dict
 from nativemem_rl.envs import make_env, make_expert
+from nativemem_rl.envs.factory import WorkerEnvs
 from nativemem_rl.envs.maniskill_env import ManiSkillEnv
 from nativemem_rl.train_config import load_train_config
 from nativemem_rl.training import latest_checkpoint
@@ -269,6 +270,26 @@ def test_blow_up_is_detected_marked_invalid_and_never_stored(tmp_path, monkeypat
 def test_a_worker_killed_mid_rollout_is_a_clear_error_not_a_hang():
     with closing(make_env(TASK, num_envs=2, obs_mode="state", seed=0)) as env:
         _kill_a_worker_mid_rollout(env)
+
+
+def test_a_pipe_that_breaks_before_the_exit_is_reaped_still_names_the_worker():
+    """The kernel closes a killed worker's pipe a moment before its exit can be reaped; on a busy
+    machine TorchRL's EOFError can come inside that window. The workers are stand-ins here, because a
+    real kill cannot be timed into that window on purpose: worker 1 reads as alive for 0.3 s more."""
+    reaped_at = time.monotonic() + 0.3
+
+    class Worker:
+        def __init__(self, dies: bool):
+            self.dies = dies
+
+        def is_alive(self):
+            return not (self.dies and time.monotonic() >= reaped_at)
+
+    envs = WorkerEnvs.__new__(WorkerEnvs)
+    envs.__dict__["_workers"] = [Worker(False), Worker(True)]
+    err = envs._lost_worker(EOFError())
+    assert str(err) == "Cannot proceed, worker 1 dead (EOFError on its pipe)"
+    assert time.monotonic() >= reaped_at
 
 
 def _kill_a_worker_mid_rollout(env):
