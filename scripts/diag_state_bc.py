@@ -1,0 +1,155 @@
+"""Diagnostic: behaviour cloning from privileged state, what the demonstrations teach without vision.
+
+Collects noisy-expert episodes as the cpu-small preset does (DART noise std 0.05, clean expert labels,
+training collection seed 0) in state mode, so nothing is rendered; fits an MLP from the privileged
+fields the scripted expert itself reads to the clean expert action; and runs the MLP closed loop,
+queried every control step, on held-out episodes of the evaluation seed, with the evaluator's own
+episode loop (`run_episodes`: stage success, failures, the stuck detector).
+
+Two feature sets are fitted from the same episodes:
+- ``memory``: every field the expert reads, including the task's recorded progress (stage reached,
+  original pad, steps since the last event), which a camera policy has to keep in memory;
+- ``memory-free``: those progress fields removed: only what the current scene shows.
+
+If ``memory`` reaches the expert's success, 64 demonstrations and a per-step policy suffice and a
+camera policy's failures are perception; if it does not, behaviour cloning of this expert is itself
+the bottleneck.
+
+Usage: python scripts/diag_state_bc.py --task PutBackBlock-v1 [--episodes 64] [--steps 3000]
+       [--eval-episodes 50] [--json OUT]
+"""
+import argparse
+import json
+import time
+
+import torch
+import torch.nn.functional as F
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torchrl.modules import MLP
+
+from nativemem_rl.collectors.policies import LABEL_KEY, make_policy
+from nativemem_rl.envs import make_expert
+from nativemem_rl.evaluation import HELDOUT_SEED, StepPolicy, num_stages, run_episodes, summarize
+
+#: privileged fields that hold the task's recorded progress: invisible in the current scene
+MEMORY_FIELDS = ("stage", "original_pad", "steps_since_event", "delay_steps")
+#: integer fields read as categories (one-hot, this many classes)
+CATEGORIES = {"stage": 4, "original_pad": 5, "order": 3}
+TRAIN_SEED = 0
+
+
+def feature_fields(task: str, features: str) -> list[str]:
+    fields = list(make_expert(task).fields)
+    if features == "memory":
+        return fields
+    if features == "memory-free":
+        return [f for f in fields if f not in MEMORY_FIELDS]
+    raise ValueError(f"unknown feature set {features!r}; choose memory or memory-free")
+
+
+def encode(privileged: TensorDictBase, fields: list[str]) -> torch.Tensor:
+    """[*batch, F] float features from the privileged fields (categories one-hot)."""
+    batch = privileged.batch_dims
+    parts = []
+    for name in fields:
+        value = privileged.get(name)
+        if name in CATEGORIES:
+            value = F.one_hot(value.long(), CATEGORIES[name])
+        parts.append(value.float().flatten(batch))
+    return torch.cat(parts, -1)
+
+
+class StateBCPolicy(TensorDictModuleBase):
+    """MLP on normalised privileged features -> action in [-1, 1]."""
+
+    def __init__(self, fields: list[str], mean: torch.Tensor, std: torch.Tensor, hidden: int = 256):
+        super().__init__()
+        self.fields = fields
+        self.in_keys, self.out_keys = [("privileged", f) for f in fields], ["action"]
+        self.register_buffer("mean", mean)
+        self.register_buffer("std", std)
+        self.net = MLP(in_features=mean.numel(), out_features=4, num_cells=[hidden, hidden, hidden],
+                       activation_class=torch.nn.GELU)
+
+    def predict(self, features: torch.Tensor) -> torch.Tensor:
+        return self.net((features - self.mean) / self.std)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        features = encode(tensordict.get("privileged"), self.fields)
+        return tensordict.set("action", self.predict(features).clamp(-1.0, 1.0))
+
+
+def collect_demonstrations(task: str, episodes: int, noise_std: float, progress: bool):
+    """-> (trajectories of the noisy expert with expert labels, their success rate)."""
+    behaviour = StepPolicy(make_policy("expert", task, None, seed=TRAIN_SEED, expert_labels=True,
+                                       noise_std=noise_std))
+    records, trajectories, _ = run_episodes(task, behaviour, episodes=episodes, num_envs=1, seed=TRAIN_SEED,
+                                            obs_mode="state", keep=episodes, progress=progress)
+    return trajectories, sum(r["success"] for r in records) / len(records)
+
+
+def fit(trajectories, fields: list[str], steps: int, batch: int = 256, lr: float = 1e-3, seed: int = 0):
+    """-> (policy, first and last training loss): MSE on the clean expert action."""
+    torch.manual_seed(seed)
+    x = torch.cat([encode(t.get("privileged"), fields) for t in trajectories])
+    y = torch.cat([t.get(LABEL_KEY) for t in trajectories])
+    policy = StateBCPolicy(fields, x.mean(0), x.std(0).clamp_min(1e-3))
+    optimiser = torch.optim.Adam(policy.parameters(), lr=lr)
+    schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimiser, steps)
+    losses = []
+    for _ in range(steps):
+        rows = torch.randint(0, len(x), (batch,))
+        loss = F.mse_loss(policy.predict(x[rows]), y[rows])
+        optimiser.zero_grad()
+        loss.backward()
+        optimiser.step()
+        schedule.step()
+        losses.append(loss.item())
+    return policy.eval(), losses[0], sum(losses[-50:]) / len(losses[-50:]), len(x)
+
+
+def main(argv=None) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--task", default="PutBackBlock-v1")
+    parser.add_argument("--episodes", type=int, default=64, help="training demonstrations (seed 0)")
+    parser.add_argument("--noise-std", type=float, default=0.05, help="DART noise of the demonstrations")
+    parser.add_argument("--steps", type=int, default=3000, help="Adam steps per feature set")
+    parser.add_argument("--eval-episodes", type=int, default=50, help="held-out episodes (seed 1000)")
+    parser.add_argument("--features", nargs="+", default=["memory", "memory-free"],
+                        choices=["memory", "memory-free"])
+    parser.add_argument("--json", help="write the report here")
+    parser.add_argument("--no-progress", action="store_true")
+    args = parser.parse_args(argv)
+    torch.set_num_threads(1)
+
+    began = time.perf_counter()
+    trajectories, demo_success = collect_demonstrations(args.task, args.episodes, args.noise_std,
+                                                        not args.no_progress)
+    report = {"task": args.task, "episodes": args.episodes, "noise_std": args.noise_std,
+              "demonstration_success": demo_success, "collect_s": round(time.perf_counter() - began, 1),
+              "steps": args.steps, "eval_episodes": args.eval_episodes, "eval_seed": HELDOUT_SEED, "rows": {}}
+    print(f"{args.episodes} demonstrations, {demo_success:.0%} successful, {report['collect_s']} s")
+    for features in args.features:
+        fields = feature_fields(args.task, features)
+        began = time.perf_counter()
+        policy, first, last, rows = fit(trajectories, fields, args.steps)
+        fit_s = time.perf_counter() - began
+        records, _, _ = run_episodes(args.task, StepPolicy(policy), episodes=args.eval_episodes, num_envs=1,
+                                     obs_mode="state", progress=not args.no_progress)
+        summary = summarize(records, num_stages(args.task), [])
+        row = {"fields": fields, "rows": rows, "loss_first": first, "loss_last": last, "fit_s": round(fit_s, 1),
+               **{k: summary[k] for k in ("success_rate", "ci_low", "ci_high", "stage_success", "failures",
+                                          "stuck_share_of_steps")}}
+        report["rows"][features] = row
+        stages = " ".join(f"{k} {v:.0%}" for k, v in row["stage_success"].items())
+        print(f"{features}: success {row['success_rate']:.0%} [{row['ci_low']:.0%}, {row['ci_high']:.0%}], "
+              f"{stages}; loss {first:.3f} -> {last:.4f} on {rows} rows; failures {row['failures']}")
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(report, f, indent=1)
+    return report
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,57 @@
+"""``scripts/diag_state_bc.py``: behaviour cloning from privileged state, on real state-mode episodes."""
+
+import importlib.util
+import json
+from pathlib import Path
+
+import pytest
+import torch
+
+from nativemem_rl.collectors.policies import LABEL_KEY
+
+SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "diag_state_bc.py"
+spec = importlib.util.spec_from_file_location("diag_state_bc", SCRIPT)
+diag = importlib.util.module_from_spec(spec)
+spec.loader.exec_module(diag)
+TASK = "PutBackBlock-v1"
+
+
+def test_memory_free_features_are_the_expert_inputs_without_the_recorded_progress():
+    memory, free = diag.feature_fields(TASK, "memory"), diag.feature_fields(TASK, "memory-free")
+    assert {"stage", "original_pad", "steps_since_event"} <= set(memory)
+    assert set(free) == set(memory) - set(diag.MEMORY_FIELDS) and "block_pos" in free
+    with pytest.raises(ValueError, match="'pixels'"):
+        diag.feature_fields(TASK, "pixels")
+
+
+@pytest.fixture(scope="module")
+def demonstrations():
+    return diag.collect_demonstrations(TASK, episodes=2, noise_std=0.05, progress=False)
+
+
+def test_the_state_policy_fits_the_expert_labels_of_real_episodes(demonstrations):
+    trajectories, success = demonstrations
+    assert success == 1.0 and all(LABEL_KEY in t.keys(True) for t in trajectories)
+    fields = diag.feature_fields(TASK, "memory")
+    policy, first, last, rows = diag.fit(trajectories, fields, steps=400)
+    assert rows == sum(t.shape[0] for t in trajectories)
+    x = torch.cat([diag.encode(t.get("privileged"), fields) for t in trajectories])
+    y = torch.cat([t.get(LABEL_KEY) for t in trajectories])
+    with torch.no_grad():
+        fitted = (policy.predict(x) - y).pow(2).mean()
+    mean_only = (y - y.mean(0)).pow(2).mean()
+    assert last < first / 3 and fitted < mean_only / 3, (first, last, fitted, mean_only)
+    # one-hot categories: stage 0..3 and the pad index take 4 + 5 columns
+    assert x.shape[-1] == sum(diag.encode(trajectories[0][:1].get("privileged"), [f]).shape[-1] for f in fields)
+    assert diag.encode(trajectories[0][:1].get("privileged"), ["stage"]).shape[-1] == 4
+
+
+def test_the_report_runs_both_feature_sets_closed_loop(tmp_path):
+    out = tmp_path / "report.json"
+    report = diag.main(["--task", TASK, "--episodes", "2", "--steps", "20", "--eval-episodes", "1",
+                        "--json", str(out), "--no-progress"])
+    assert json.loads(out.read_text()) == report
+    assert report["demonstration_success"] == 1.0 and set(report["rows"]) == {"memory", "memory-free"}
+    for row in report["rows"].values():
+        assert set(row["stage_success"]) == {"S1", "S2", "S3"} and sum(row["failures"].values()) + \
+            round(row["success_rate"]) == 1
