@@ -6,10 +6,12 @@ fields the scripted expert itself reads to the clean expert action; and runs the
 queried every control step, on held-out episodes of the evaluation seed, with the evaluator's own
 episode loop (`run_episodes`: stage success, failures, the stuck detector).
 
-Two feature sets are fitted from the same episodes:
+Three feature sets can be fitted from the same episodes:
 - ``memory``: every field the expert reads, including the task's recorded progress (stage reached,
-  original pad, steps since the last event), which a camera policy has to keep in memory;
-- ``memory-free``: those progress fields removed: only what the current scene shows.
+  original pad) and the steps since the last event (the expert waits at the neutral pose after each
+  event), which a camera policy has to keep in memory;
+- ``timer``: the scene and the steps since the last event, without the recorded progress;
+- ``memory-free``: only what the current scene shows.
 
 If ``memory`` reaches the expert's success, 64 demonstrations and a per-step policy suffice and a
 camera policy's failures are perception; if it does not, behaviour cloning of this expert is itself
@@ -32,20 +34,19 @@ from nativemem_rl.collectors.policies import LABEL_KEY, make_policy
 from nativemem_rl.envs import make_expert
 from nativemem_rl.evaluation import HELDOUT_SEED, StepPolicy, num_stages, run_episodes, summarize
 
-#: privileged fields that hold the task's recorded progress: invisible in the current scene
-MEMORY_FIELDS = ("stage", "original_pad", "steps_since_event", "delay_steps")
+#: privileged fields invisible in the current scene: the recorded progress, and the clock of the waits
+PROGRESS_FIELDS = ("stage", "original_pad")
+TIMER_FIELDS = ("steps_since_event", "delay_steps")
+FEATURE_SETS = {"memory": (), "timer": PROGRESS_FIELDS, "memory-free": PROGRESS_FIELDS + TIMER_FIELDS}
 #: integer fields read as categories (one-hot, this many classes)
 CATEGORIES = {"stage": 4, "original_pad": 5, "order": 3}
 TRAIN_SEED = 0
 
 
 def feature_fields(task: str, features: str) -> list[str]:
-    fields = list(make_expert(task).fields)
-    if features == "memory":
-        return fields
-    if features == "memory-free":
-        return [f for f in fields if f not in MEMORY_FIELDS]
-    raise ValueError(f"unknown feature set {features!r}; choose memory or memory-free")
+    if features not in FEATURE_SETS:
+        raise ValueError(f"unknown feature set {features!r}; choose one of {list(FEATURE_SETS)}")
+    return [f for f in make_expert(task).fields if f not in FEATURE_SETS[features]]
 
 
 def encode(privileged: TensorDictBase, fields: list[str]) -> torch.Tensor:
@@ -116,8 +117,7 @@ def main(argv=None) -> dict:
     parser.add_argument("--noise-std", type=float, default=0.05, help="DART noise of the demonstrations")
     parser.add_argument("--steps", type=int, default=3000, help="Adam steps per feature set")
     parser.add_argument("--eval-episodes", type=int, default=50, help="held-out episodes (seed 1000)")
-    parser.add_argument("--features", nargs="+", default=["memory", "memory-free"],
-                        choices=["memory", "memory-free"])
+    parser.add_argument("--features", nargs="+", default=["memory", "memory-free"], choices=list(FEATURE_SETS))
     parser.add_argument("--json", help="write the report here")
     parser.add_argument("--no-progress", action="store_true")
     args = parser.parse_args(argv)

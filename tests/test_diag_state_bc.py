@@ -16,10 +16,11 @@ spec.loader.exec_module(diag)
 TASK = "PutBackBlock-v1"
 
 
-def test_memory_free_features_are_the_expert_inputs_without_the_recorded_progress():
-    memory, free = diag.feature_fields(TASK, "memory"), diag.feature_fields(TASK, "memory-free")
+def test_memory_free_features_are_the_expert_inputs_without_the_recorded_progress_and_clock():
+    memory, timer, free = (diag.feature_fields(TASK, f) for f in ("memory", "timer", "memory-free"))
     assert {"stage", "original_pad", "steps_since_event"} <= set(memory)
-    assert set(free) == set(memory) - set(diag.MEMORY_FIELDS) and "block_pos" in free
+    assert set(timer) == set(memory) - {"stage", "original_pad"}
+    assert set(free) == set(timer) - {"steps_since_event", "delay_steps"} and "block_pos" in free
     with pytest.raises(ValueError, match="'pixels'"):
         diag.feature_fields(TASK, "pixels")
 
