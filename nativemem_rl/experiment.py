@@ -45,11 +45,16 @@ def row_policy(out: Path, key: str) -> str:
     return str((out if stage == 0 else stage_root(out, variant)) / f"stage{stage}" / "model")
 
 
-def _cached_eval(path: Path, episodes: int, seed: int) -> dict | None:
+def _cached_eval(path: Path, episodes: int, seed: int, policy: str) -> dict | None:
+    """The report in ``path`` if it is of the same episodes, seed and policy, sampled the way ``evaluate``
+    samples by default (a report from before the ``sampling`` key sampled chunks at random)."""
     if not path.is_file():
         return None
     report = json.loads(path.read_text())
-    return report if report.get("episodes") == episodes and report.get("seed") == seed else None
+    same = (report.get("episodes") == episodes and report.get("seed") == seed
+            and report.get("sampling", "random") == EvalConfig.sampling
+            and Path(report.get("policy", "")).resolve() == Path(policy).resolve())
+    return report if same else None
 
 
 def run_experiment(suite: str, tasks: list[str], preset: str, out: str | Path, *, episodes: int = 50,
@@ -71,7 +76,7 @@ def run_experiment(suite: str, tasks: list[str], preset: str, out: str | Path, *
                 print(f"[experiment] {task} {key}: no model at {policy} (run without --no-train)")
                 continue
             eval_dir = task_out / "evals" / key
-            report = _cached_eval(eval_dir / "eval.json", episodes, seed) or evaluate(EvalConfig(
+            report = _cached_eval(eval_dir / "eval.json", episodes, seed, policy) or evaluate(EvalConfig(
                 task=task, policy=policy, episodes=episodes, num_envs=num_envs, seed=seed, out=str(eval_dir),
                 progress=progress))
             report["command"] = (f"nativemem eval --policy {policy} --task {task} --episodes {episodes} "

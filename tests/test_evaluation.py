@@ -181,6 +181,31 @@ def test_dagger_aggregates_labelled_rollouts_and_fine_tunes(tiny_run, tmp_path, 
     assert rows[2]["expert_labels"] > row["expert_labels"]
 
 
+def test_experiment_reuses_only_a_report_of_the_same_policy_episodes_seed_and_sampling(tmp_path):
+    from nativemem_rl.experiment import _cached_eval
+
+    run = tmp_path / "run"
+    (run / "stage2" / "model").mkdir(parents=True)
+    (tmp_path / "experiment").mkdir()
+    (tmp_path / "experiment" / TASK).symlink_to(run)  # the experiment's task folder links to the run
+    policy = str(tmp_path / "experiment" / TASK / "stage2" / "model")
+    path = tmp_path / "eval.json"
+
+    def cached(**report):
+        path.write_text(json.dumps({"episodes": 50, "seed": 1000, "policy": str(run / "stage2" / "model"),
+                                    "sampling": "deterministic", **report}))
+        return _cached_eval(path, 50, 1000, policy)
+
+    assert cached()["episodes"] == 50                       # the same checkpoint through the link
+    assert cached(sampling="random") is None
+    assert cached(sampling=None) is None
+    path.write_text(json.dumps({"episodes": 50, "seed": 1000, "policy": policy}))  # before the sampling key
+    assert _cached_eval(path, 50, 1000, policy) is None
+    assert cached(episodes=20) is None and cached(seed=0) is None
+    assert cached(policy=str(run / "stage0" / "model")) is None
+    assert _cached_eval(tmp_path / "missing.json", 50, 1000, policy) is None
+
+
 def test_table4_experiment_trains_each_ablation_and_writes_the_table(tiny_run, tmp_path, capfd):
     import shutil
 
