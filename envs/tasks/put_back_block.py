@@ -43,7 +43,9 @@ class PutBackBlockEnv(MemoryTaskEnv):
     After the press the expert returns to the same neutral pose (and waits
     ``delay_steps``): the block lies on the centre pad and every grey pad is empty
     and identical, whatever pad the block came from. Only the first frames tell
-    which pad to put it back on.
+    which pad to put it back on. Progress is needed before that too: holding the block above
+    its pad, the expert carries it off before the press and sets it down after it, from the same
+    state (and the reverse over the centre pad; docs/RESULTS.md, "Without vision").
 
     Stages: S1 block on the centre pad, S2 button pressed with the block there,
     S3 block back on its original pad (success).
