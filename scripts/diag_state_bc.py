@@ -91,7 +91,7 @@ def collect_demonstrations(task: str, episodes: int, noise_std: float, progress:
 
 
 def fit(trajectories, fields: list[str], steps: int, batch: int = 256, lr: float = 1e-3, seed: int = 0):
-    """-> (policy, first and last training loss): MSE on the clean expert action."""
+    """-> (policy, first loss, mean of the last 50 losses, training rows): MSE on the clean expert action."""
     torch.manual_seed(seed)
     x = torch.cat([encode(t.get("privileged"), fields) for t in trajectories])
     y = torch.cat([t.get(LABEL_KEY) for t in trajectories])
