@@ -13,12 +13,16 @@ Three feature sets can be fitted from the same episodes:
 - ``timer``: the scene and the steps since the last event, without the recorded progress;
 - ``memory-free``: only what the current scene shows.
 
+``--position-noise MM ...`` evaluates each fitted MLP again with Gaussian noise of that standard deviation
+(millimetres, drawn afresh every step) on every object position it reads: a stand-in for the
+localisation error of a camera policy, to see how precise perception must be.
+
 If ``memory`` reaches the expert's success, 64 demonstrations and a per-step policy suffice and a
 camera policy's failures are perception; if it does not, behaviour cloning of this expert is itself
 the bottleneck.
 
 Usage: python scripts/diag_state_bc.py --task PutBackBlock-v1 [--episodes 64] [--steps 3000]
-       [--eval-episodes 50] [--json OUT]
+       [--eval-episodes 50] [--position-noise 0 5 10] [--json OUT]
 """
 import argparse
 import json
@@ -38,6 +42,8 @@ from nativemem_rl.evaluation import HELDOUT_SEED, StepPolicy, num_stages, run_ep
 PROGRESS_FIELDS = ("stage", "original_pad")
 TIMER_FIELDS = ("steps_since_event", "delay_steps")
 FEATURE_SETS = {"memory": (), "timer": PROGRESS_FIELDS, "memory-free": PROGRESS_FIELDS + TIMER_FIELDS}
+#: object positions a camera policy has to localise
+POSITION_FIELDS = ("block_pos", "pad_xy", "centre_xy", "button_xy")
 #: integer fields read as categories (one-hot, this many classes)
 CATEGORIES = {"stage": 4, "original_pad": 5, "order": 3}
 TRAIN_SEED = 0
@@ -67,6 +73,8 @@ class StateBCPolicy(TensorDictModuleBase):
     def __init__(self, fields: list[str], mean: torch.Tensor, std: torch.Tensor, hidden: int = 256):
         super().__init__()
         self.fields = fields
+        self.position_noise = 0.0  # metres, on the POSITION_FIELDS read at each step
+        self._generator = torch.Generator().manual_seed(0)
         self.in_keys, self.out_keys = [("privileged", f) for f in fields], ["action"]
         self.register_buffer("mean", mean)
         self.register_buffer("std", std)
@@ -77,7 +85,14 @@ class StateBCPolicy(TensorDictModuleBase):
         return self.net((features - self.mean) / self.std)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        features = encode(tensordict.get("privileged"), self.fields)
+        privileged = tensordict.get("privileged")
+        if self.position_noise > 0:
+            privileged = privileged.select(*self.fields).clone()
+            for name in POSITION_FIELDS:
+                if name in self.fields:
+                    value = privileged.get(name)
+                    privileged.set(name, value + self.position_noise * torch.randn(value.shape, generator=self._generator))
+        features = encode(privileged, self.fields)
         return tensordict.set("action", self.predict(features).clamp(-1.0, 1.0))
 
 
@@ -118,6 +133,8 @@ def main(argv=None) -> dict:
     parser.add_argument("--steps", type=int, default=3000, help="Adam steps per feature set")
     parser.add_argument("--eval-episodes", type=int, default=50, help="held-out episodes (seed 1000)")
     parser.add_argument("--features", nargs="+", default=["memory", "memory-free"], choices=list(FEATURE_SETS))
+    parser.add_argument("--position-noise", type=float, nargs="+", default=[0.0], metavar="MM",
+                        help="evaluate each fit with this much noise (mm, std) on the object positions")
     parser.add_argument("--json", help="write the report here")
     parser.add_argument("--no-progress", action="store_true")
     args = parser.parse_args(argv)
@@ -135,16 +152,20 @@ def main(argv=None) -> dict:
         began = time.perf_counter()
         policy, first, last, rows = fit(trajectories, fields, args.steps)
         fit_s = time.perf_counter() - began
-        records, _, _ = run_episodes(args.task, StepPolicy(policy), episodes=args.eval_episodes, num_envs=1,
-                                     obs_mode="state", progress=not args.no_progress)
-        summary = summarize(records, num_stages(args.task), [])
-        row = {"fields": fields, "rows": rows, "loss_first": first, "loss_last": last, "fit_s": round(fit_s, 1),
-               **{k: summary[k] for k in ("success_rate", "ci_low", "ci_high", "stage_success", "failures",
-                                          "stuck_share_of_steps")}}
-        report["rows"][features] = row
-        stages = " ".join(f"{k} {v:.0%}" for k, v in row["stage_success"].items())
-        print(f"{features}: success {row['success_rate']:.0%} [{row['ci_low']:.0%}, {row['ci_high']:.0%}], "
-              f"{stages}; loss {first:.3f} -> {last:.4f} on {rows} rows; failures {row['failures']}")
+        for noise_mm in args.position_noise:
+            policy.position_noise = noise_mm / 1000
+            records, _, _ = run_episodes(args.task, StepPolicy(policy), episodes=args.eval_episodes, num_envs=1,
+                                         obs_mode="state", progress=not args.no_progress)
+            summary = summarize(records, num_stages(args.task), [])
+            row = {"fields": fields, "position_noise_mm": noise_mm, "rows": rows, "loss_first": first,
+                   "loss_last": last, "fit_s": round(fit_s, 1),
+                   **{k: summary[k] for k in ("success_rate", "ci_low", "ci_high", "stage_success", "failures",
+                                              "stuck_share_of_steps")}}
+            name = features if noise_mm == 0 else f"{features}, position noise {noise_mm:g} mm"
+            report["rows"][name] = row
+            stages = " ".join(f"{k} {v:.0%}" for k, v in row["stage_success"].items())
+            print(f"{name}: success {row['success_rate']:.0%} [{row['ci_low']:.0%}, {row['ci_high']:.0%}], "
+                  f"{stages}; loss {first:.3f} -> {last:.4f} on {rows} rows; failures {row['failures']}")
     if args.json:
         with open(args.json, "w") as f:
             json.dump(report, f, indent=1)

@@ -47,6 +47,28 @@ def test_the_state_policy_fits_the_expert_labels_of_real_episodes(demonstrations
     assert diag.encode(trajectories[0][:1].get("privileged"), ["stage"]).shape[-1] == 4
 
 
+def test_position_noise_perturbs_only_the_object_positions_the_policy_reads(demonstrations):
+    trajectories, _ = demonstrations
+    fields = diag.feature_fields(TASK, "memory")
+    policy, *_ = diag.fit(trajectories, fields, steps=5)
+    frame = trajectories[0][:8].clone()
+    features = diag.encode(frame.get("privileged"), fields)
+    seen = []
+    policy.predict = lambda x: seen.append(x) or torch.zeros(*x.shape[:-1], 4)
+    policy(frame.clone())
+    assert torch.equal(seen[-1], features)
+    policy.position_noise = 0.01
+    policy(frame)
+    changed = (seen[-1] - features).abs() > 0
+    columns = iter(range(features.shape[-1]))
+    for name in fields:  # each field's columns change exactly when it is a position
+        width = diag.encode(frame[:1].get("privileged"), [name]).shape[-1]
+        block = [next(columns) for _ in range(width)]
+        assert bool(changed[:, block].any()) == (name in diag.POSITION_FIELDS), name
+    assert (seen[-1] - features).abs().max() < 0.06  # 1 cm std: no error past 6 std
+    assert torch.equal(diag.encode(frame.get("privileged"), fields), features)  # the input is not modified
+
+
 def test_the_report_runs_both_feature_sets_closed_loop(tmp_path):
     out = tmp_path / "report.json"
     report = diag.main(["--task", TASK, "--episodes", "2", "--steps", "20", "--eval-episodes", "1",
