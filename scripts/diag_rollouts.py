@@ -33,8 +33,8 @@ def tcp_path(episode) -> torch.Tensor:
 
 
 def episodes(cache: str) -> list:
-    data = EpisodeDataset(cache).data
-    return [data[data["episode"] == e] for e in data["episode"].unique()]
+    dataset = EpisodeDataset(cache)
+    return [dataset.episode(i) for i in range(len(dataset.lengths))]
 
 
 def episode_report(episode) -> dict:
