@@ -222,13 +222,15 @@ def _episode_record(trajectory: TensorDictBase, seed: int, steps_per_frame: int)
     stage = int(nxt.get("stage")[-1])
     nonfinite = trajectory.get(NONFINITE_KEY, None)
     invalid = nxt.get(("privileged", "invalid"), None)
-    reason = None
+    reason = detail = None
     if nonfinite is not None and bool(nonfinite.any()):  # a policy that emitted NaN/inf fails, whatever followed
         reason = "non-finite action"
     elif invalid is not None and bool(invalid.any()):
         from .envs.maniskill_env import invalid_reason
 
-        reason = invalid_reason(float(nxt.get(("privileged", "object_speed"))[-1]),
+        # the reason is a category, so the failure table counts blow-ups together; the numbers go in the detail
+        reason = f"simulation blow-up at S{stage}"
+        detail = invalid_reason(float(nxt.get(("privileged", "object_speed"))[-1]),
                                 float(nxt.get(("privileged", "object_distance"))[-1]))
     elif bool(nxt.get("success")[-1]):
         pass
@@ -238,7 +240,7 @@ def _episode_record(trajectory: TensorDictBase, seed: int, steps_per_frame: int)
         reason = f"time limit at S{stage}" + (", arm stuck" if stuck is not None else "")
     index = int(trajectory.get("episode_index")[0])
     return {"episode_index": index, "seed": episode_seed(index, seed), "success": reason is None, "stage": stage,
-            "length": int(nxt.get("step_count")[-1]), "failure": reason, "stuck_since": stuck,
+            "length": int(nxt.get("step_count")[-1]), "failure": reason, "failure_detail": detail, "stuck_since": stuck,
             "stuck_steps": stuck_steps}
 
 
@@ -384,7 +386,8 @@ def markdown(report: dict) -> str:
              f"- held out: {'checked against %d training episodes' % r['heldout']['training_episodes'] if r['heldout']['checked'] else 'not checked'}",
              "", "| episode | seed | success | stage | length | failure |", "|---|---|---|---|---|---|"]
     lines += [f"| {e['episode_index']} | {e['seed']} | {e['success']} | S{e['stage']} | {e['length']} | "
-              f"{e['failure'] or ''} |" for e in r["episode_records"]]
+              f"{e['failure'] or ''}{': ' + e['failure_detail'] if e.get('failure_detail') else ''} |"
+              for e in r["episode_records"]]
     return "\n".join(lines) + "\n"
 
 

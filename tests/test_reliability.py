@@ -22,10 +22,12 @@ from hypothesis import strategies as st
 from nativemem_rl.collectors.collect import CollectConfig, collect
 from nativemem_rl.collectors.dataset import build_cache
 from nativemem_rl.collectors.mcap_episodes import read_episode, write_episode
+from nativemem_rl.collectors.policies import make_policy
 from nativemem_rl.config import NativeMemConfig, from_dict
 from nativemem_rl.envs import make_env, make_expert
 from nativemem_rl.envs.factory import WorkerEnvs
 from nativemem_rl.envs.maniskill_env import ManiSkillEnv
+from nativemem_rl.evaluation import StepPolicy, markdown, num_stages, run_episodes, summarize
 from nativemem_rl.train_config import load_train_config
 from nativemem_rl.training import latest_checkpoint
 
@@ -263,6 +265,30 @@ def test_blow_up_is_detected_marked_invalid_and_never_stored(tmp_path, monkeypat
                                   progress=False))
     assert again.written == [] and again.skipped_existing == 2 and again.env_steps == 0
     assert build_cache(out, tmp_path / "cache").episodes == 2
+
+
+def test_blow_ups_at_different_speeds_count_as_one_failure_reason_in_an_evaluation(monkeypatch):
+    """The same test-only hook, in episodes 0 and 1 at two speeds: the measured numbers go in the detail."""
+    original = ManiSkillEnv._step
+    speeds = {0: 100.0, 1: 60.0}
+
+    def step(self, tensordict):
+        if self._episode_index in speeds and int(self.base.elapsed_steps.max()) == 5:
+            actor = next(a for a in self.base.scene.actors.values() if a.px_body_type == "dynamic")
+            actor.set_linear_velocity(torch.tensor([[0.0, 0.0, speeds[self._episode_index]]]))
+        return original(self, tensordict)
+
+    monkeypatch.setattr(ManiSkillEnv, "_step", step)
+    policy = StepPolicy(make_policy("expert", TASK, None, seed=0))
+    records, _, _ = run_episodes(TASK, policy, episodes=3, num_envs=1, obs_mode="state", progress=False)
+    report = summarize(records, num_stages(TASK), [])
+    assert report["failures"] == {"simulation blow-up at S0": 2}
+    details = [r["failure_detail"] for r in records[:2]]
+    assert details[0] != details[1] and all(d.startswith("simulation blow-up: an object") for d in details)
+    assert records[2]["success"] and records[2]["failure_detail"] is None
+    table = markdown({**report, "task": TASK, "policy": "expert", "seed": 0, "num_envs": 1, "query_every": 1,
+                      "env_steps_per_s": 0, "heldout": {"checked": False}, "episode_records": records})
+    assert details[0] in table and details[1] in table
 
 
 # -- a ParallelEnv worker dies ------------------------------------------------------------------------
