@@ -210,7 +210,8 @@ def add_eval_verbs(sub) -> None:
     p.add_argument("--num-envs", type=int, default=2)
     p.add_argument("--scripted", action="store_true", help="add the expert and memory-free expert reference rows")
     p.add_argument("--no-train", action="store_true", help="only evaluate the models already there")
-    p.add_argument("--results", help="also write the Markdown table here (e.g. docs/RESULTS.md)")
+    p.add_argument("--results", help="also put the Markdown table in this file, between "
+                   "<!-- nativemem experiment SUITE --> markers: the rest of the file is kept")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=experiment_cmd)
 

@@ -105,9 +105,32 @@ def run_experiment(suite: str, tasks: list[str], preset: str, out: str | Path, *
     (out / f"results_{suite}.md").write_text(text)
     plot_table(table, out / f"results_{suite}.png")
     if results:
-        Path(results).parent.mkdir(parents=True, exist_ok=True)
-        Path(results).write_text(text)
+        write_marked_section(Path(results), f"nativemem experiment {suite}", text)
     return table
+
+
+def write_marked_section(path: Path, name: str, text: str) -> None:
+    """Put ``text`` between ``<!-- name -->`` markers in ``path``, leaving everything else in the file as it was.
+
+    The section replaces the same-named one already there, or is appended (the file is created if missing),
+    so a hand-written results file can hold the generated table without being overwritten."""
+    begin, end = f"<!-- {name} -->", f"<!-- /{name} -->"
+    section = f"{begin}\n{text.rstrip()}\n{end}\n"
+    old = path.read_text() if path.exists() else ""
+    if old.count(begin) != old.count(end) or old.count(begin) > 1:
+        raise ValueError(f"{path}: expected at most one {begin} ... {end} pair, found {old.count(begin)} "
+                         f"begin and {old.count(end)} end markers; fix the file by hand")
+    if begin in old:
+        head, rest = old.split(begin, 1)
+        if end not in rest:
+            raise ValueError(f"{path}: {end} comes before {begin}; fix the file by hand")
+        new = head + section + rest.split(end, 1)[1].removeprefix("\n")
+    else:
+        new = old + ("\n" if old and not old.endswith("\n") else "") + ("\n" if old else "") + section
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(new)
+    tmp.replace(path)
 
 
 def markdown(table: dict) -> str:

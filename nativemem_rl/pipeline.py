@@ -142,7 +142,8 @@ def run_pipeline(task: str, preset: str, out: str | Path, *, progress: bool = Tr
         print(f"[pipeline] {name}: {'already done' if skipped else 'done'} in {steps[-1]['seconds']:.1f} s")
 
     t0 = time.perf_counter()
-    c = PRESETS[preset]["collect"]
+    # the demonstrations are rendered at the stage 0 model's image size, so `model.image_size=...` sets both
+    c = {**PRESETS[preset]["collect"], "image_size": stage_config(0, preset, out, overrides)[0].model.image_size}
     result = collect(CollectConfig(task=task, out=str(out / "demos"), obs_mode="rgb", resume=True, progress=progress,
                                    **c))
     record("collect", not result.written, t0, episodes=c["episodes"], written=len(result.written),

@@ -206,6 +206,24 @@ def test_experiment_reuses_only_a_report_of_the_same_policy_episodes_seed_and_sa
     assert _cached_eval(tmp_path / "missing.json", 50, 1000, policy) is None
 
 
+def test_the_results_file_keeps_its_hand_written_text_around_the_generated_table(tmp_path):
+    from nativemem_rl.experiment import write_marked_section
+
+    path = tmp_path / "RESULTS.md"
+    path.write_text("# Results\n\nWritten by hand.")
+    write_marked_section(path, "nativemem experiment table1", "| a |\n")
+    write_marked_section(path, "nativemem experiment table4", "| b |\n")
+    write_marked_section(path, "nativemem experiment table1", "| c |\n")  # replaces its own section only
+    assert path.read_text() == ("# Results\n\nWritten by hand.\n\n"
+                                "<!-- nativemem experiment table1 -->\n| c |\n<!-- /nativemem experiment table1 -->\n\n"
+                                "<!-- nativemem experiment table4 -->\n| b |\n<!-- /nativemem experiment table4 -->\n")
+    broken = tmp_path / "BROKEN.md"
+    broken.write_text("text\n<!-- nativemem experiment table1 -->\nno end marker\n")
+    with pytest.raises(ValueError, match="BROKEN.md: expected at most one"):
+        write_marked_section(broken, "nativemem experiment table1", "| d |")
+    assert broken.read_text() == "text\n<!-- nativemem experiment table1 -->\nno end marker\n"  # untouched
+
+
 def test_table4_experiment_trains_each_ablation_and_writes_the_table(tiny_run, tmp_path, capfd):
     import shutil
 
@@ -214,6 +232,7 @@ def test_table4_experiment_trains_each_ablation_and_writes_the_table(tiny_run, t
     out = tmp_path / "experiment"
     shutil.copytree(tiny_run, out / TASK, symlinks=True)  # the plain run is done: only the variants train
     results = tmp_path / "RESULTS.md"
+    results.write_text("# Results\n\nHand-written notes that must survive.\n")
     assert main(["experiment", "--suite", "table4", "--tasks", TASK, "--preset", "tiny", "--out", str(out),
                  "--episodes", "1", "--num-envs", "1", "--results", str(results), "--no-progress"]) == 0
     table = json.loads((out / "results_table4.json").read_text())
@@ -239,6 +258,7 @@ def test_table4_experiment_trains_each_ablation_and_writes_the_table(tiny_run, t
     assert short["pin_first"] is False and short["memory_capacity"] == 10  # 2 s x 20 Hz / every 4
     assert json.loads((out / TASK / "evals" / "memory-free-vla" / "eval.json").read_text())["memory"] is False
     text = results.read_text()
+    assert text.startswith("# Results\n\nHand-written notes that must survive.\n")
     assert "w/o stage 1 (mean-pooled encoder features)" in text and "NativeMEM - memory-free VLA" in text
     assert (out / "results_table4.png").stat().st_size > 0
 

@@ -1,0 +1,127 @@
+"""Diagnostic: how precisely a checkpoint's vision encoder localises the block, in millimetres.
+
+The privileged-state check (``diag_state_bc.py --position-noise``) says how precise perception must be:
+the PutBackBlock memory MLP keeps 68% success with 5 mm of noise on the object positions and 12% with
+10 mm. This script measures what a camera policy's encoder delivers, on the same scale: it renders
+noisy-expert episodes at the checkpoint's image size (training collection seed 0 to fit, held-out seed
+1000 to score), runs the frozen vision encoder on both views of every frame, fits an MLP probe from the
+patch tokens to the block position (privileged state, never in any training data), and reports the
+held-out error per coordinate (RMS, the counterpart of the noise std) and of the xy distance.
+
+Two controls run beside each checkpoint: the same architecture untrained (what training the encoder
+added), and the mean position of the fitting frames (what knowing nothing gives).
+
+Usage: python scripts/diag_probe.py CHECKPOINT [CHECKPOINT ...] [--task PutBackBlock-v1]
+       [--fit-episodes 12] [--test-episodes 6] [--steps 2000] [--json OUT]
+"""
+import argparse
+import json
+import time
+
+import torch
+import torch.nn.functional as F
+from torchrl.modules import MLP
+
+from nativemem_rl.checkpoint import load_checkpoint
+from nativemem_rl.collectors.policies import make_policy
+from nativemem_rl.config import VIEWS
+from nativemem_rl.evaluation import HELDOUT_SEED, StepPolicy, run_episodes
+from nativemem_rl.policy import NativeMemPolicy
+
+TARGET = "block_pos"
+TRAIN_SEED = 0
+
+
+def render_frames(task: str, episodes: int, seed: int, image_size: int, progress: bool):
+    """-> (images {view: [N, 3, H, W] uint8}, block positions [N, 3] m) of noisy-expert episodes."""
+    behaviour = StepPolicy(make_policy("expert", task, None, seed=seed, noise_std=0.05))
+    _, trajectories, _ = run_episodes(task, behaviour, episodes=episodes, num_envs=2, seed=seed,
+                                      image_size=image_size, keep=episodes, progress=progress)
+    images = {v: torch.cat([t.get(("observation", v)) for t in trajectories]) for v in VIEWS}
+    target = torch.cat([t.get(("privileged", TARGET)).reshape(-1, 3) for t in trajectories]).float()
+    return images, target
+
+
+@torch.no_grad()
+def encoder_features(policy: NativeMemPolicy, images: dict, batch: int = 256) -> torch.Tensor:
+    """{view: [N, 3, H, W]} -> [N, V * P * Dv]: the frozen encoder's patch tokens of the policy's views, flattened."""
+    out = []
+    for start in range(0, len(images[policy.config.views[0]]), batch):
+        x = torch.stack([images[v][start:start + batch] for v in policy.config.views], 1)
+        out.append(policy.vision(x.flatten(0, 1)).reshape(len(x), -1))
+    return torch.cat(out)
+
+
+def fit_probe(x: torch.Tensor, y: torch.Tensor, steps: int, seed: int = 0, lr: float = 1e-3):
+    """-> a function from features to positions (m) through a fitted MLP probe."""
+    # MLP (2 x 256, GELU) on standardised features, MSE, Adam with cosine decay
+    torch.manual_seed(seed)
+    mean, std = x.mean(0), x.std(0).clamp_min(1e-4)
+    net = MLP(in_features=x.shape[1], out_features=y.shape[1], num_cells=[256, 256], activation_class=torch.nn.GELU)
+    optimiser = torch.optim.Adam(net.parameters(), lr=lr, weight_decay=1e-4)
+    schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimiser, steps)
+    y_mean = y.mean(0)
+    for _ in range(steps):
+        rows = torch.randint(0, len(x), (256,))
+        loss = F.mse_loss(net((x[rows] - mean) / std), (y[rows] - y_mean) * 10)  # decimetres: unit-scale targets
+        optimiser.zero_grad()
+        loss.backward()
+        optimiser.step()
+        schedule.step()
+    net.eval()
+    return lambda features: net((features - mean) / std) / 10 + y_mean
+
+
+def errors_mm(prediction: torch.Tensor, target: torch.Tensor) -> dict:
+    error = (prediction - target) * 1000
+    return {"rms_x_mm": float(error[:, 0].pow(2).mean().sqrt()), "rms_y_mm": float(error[:, 1].pow(2).mean().sqrt()),
+            "rms_z_mm": float(error[:, 2].pow(2).mean().sqrt()),
+            "median_xy_mm": float(error[:, :2].norm(dim=-1).quantile(0.5))}
+
+
+def main(argv=None) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("checkpoints", nargs="+", help="model folders (e.g. runs/pbp/stage0/model)")
+    parser.add_argument("--task", default="PutBackBlock-v1")
+    parser.add_argument("--fit-episodes", type=int, default=12, help="noisy-expert episodes of seed 0 to fit on")
+    parser.add_argument("--test-episodes", type=int, default=6, help="held-out episodes of seed 1000 to score")
+    parser.add_argument("--steps", type=int, default=2000, help="Adam steps of each probe")
+    parser.add_argument("--json", help="write the report here")
+    parser.add_argument("--no-progress", action="store_true")
+    args = parser.parse_args(argv)
+    torch.set_num_threads(1)
+
+    report = {"task": args.task, "target": TARGET, "fit_episodes": args.fit_episodes,
+              "test_episodes": args.test_episodes, "steps": args.steps, "rows": {}}
+    frames = {}  # image size -> (fit images, fit targets, test images, test targets)
+    for path in args.checkpoints:
+        policy, _, _ = load_checkpoint(path)
+        size = policy.config.image_size
+        if size not in frames:
+            began = time.perf_counter()
+            frames[size] = (*render_frames(args.task, args.fit_episodes, TRAIN_SEED, size, not args.no_progress),
+                            *render_frames(args.task, args.test_episodes, HELDOUT_SEED, size, not args.no_progress))
+            print(f"{size}x{size}: {len(frames[size][1])} fit / {len(frames[size][3])} test frames rendered "
+                  f"in {time.perf_counter() - began:.0f} s")
+        fit_images, fit_y, test_images, test_y = frames[size]
+        report["rows"][f"mean of the fitting frames ({size} px)"] = errors_mm(fit_y.mean(0).expand_as(test_y), test_y)
+        torch.manual_seed(0)
+        untrained = NativeMemPolicy(policy.config, policy.vocabulary).eval()
+        for name, encoder in ((path, policy.eval()), (f"{path} architecture, untrained", untrained)):
+            began = time.perf_counter()
+            probe = fit_probe(encoder_features(encoder, fit_images), fit_y, args.steps)
+            with torch.no_grad():
+                row = errors_mm(probe(encoder_features(encoder, test_images)), test_y)
+            row.update(image_size=size, patch_size=policy.config.patch_size, seconds=round(time.perf_counter() - began, 1))
+            report["rows"][name] = row
+    for name, row in report["rows"].items():
+        print(f"{name}: RMS x {row['rms_x_mm']:.1f} / y {row['rms_y_mm']:.1f} / z {row['rms_z_mm']:.1f} mm, "
+              f"median xy {row['median_xy_mm']:.1f} mm")
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(report, f, indent=1)
+    return report
+
+
+if __name__ == "__main__":
+    main()
