@@ -104,6 +104,11 @@ def stage_config(stage: int, preset: str, out: Path, overrides=(), variant: str 
     return cfg, raw
 
 
+def collect_settings(preset: str, out: Path, overrides=()) -> dict:
+    """The preset's collection, rendered at the stage 0 model's image size (``model.image_size=...`` sets both)."""
+    return {**PRESETS[preset]["collect"], "image_size": stage_config(0, preset, out, overrides)[0].model.image_size}
+
+
 def write_untrained_stage1(cfg) -> Path:
     """The "w/o stage 1" row: stage 0's VLA + a mean-pooling tokenizer over a copy of its encoder, untrained."""
     from .checkpoint import load_checkpoint, save_checkpoint
@@ -142,8 +147,7 @@ def run_pipeline(task: str, preset: str, out: str | Path, *, progress: bool = Tr
         print(f"[pipeline] {name}: {'already done' if skipped else 'done'} in {steps[-1]['seconds']:.1f} s")
 
     t0 = time.perf_counter()
-    # the demonstrations are rendered at the stage 0 model's image size, so `model.image_size=...` sets both
-    c = {**PRESETS[preset]["collect"], "image_size": stage_config(0, preset, out, overrides)[0].model.image_size}
+    c = collect_settings(preset, out, overrides)
     result = collect(CollectConfig(task=task, out=str(out / "demos"), obs_mode="rgb", resume=True, progress=progress,
                                    **c))
     record("collect", not result.written, t0, episodes=c["episodes"], written=len(result.written),
@@ -187,4 +191,4 @@ def run_pipeline(task: str, preset: str, out: str | Path, *, progress: bool = Tr
     return report
 
 
-__all__ = ["PRESETS", "VARIANTS", "run_pipeline", "stage_config"]
+__all__ = ["PRESETS", "VARIANTS", "collect_settings", "run_pipeline", "stage_config"]

@@ -193,6 +193,15 @@ def test_tiny_pipeline_end_to_end_then_skips_everything(tmp_path, capfd):
     assert all(s["skipped"] for s in again["steps"])
 
 
+def test_the_pipeline_renders_demonstrations_at_the_stage0_image_size(tmp_path):
+    from nativemem_rl.pipeline import PRESETS, collect_settings
+
+    assert collect_settings("cpu-small", tmp_path, []) == PRESETS["cpu-small"]["collect"]
+    bigger = collect_settings("cpu-small", tmp_path, ["model.image_size=128", "model.patch_size=32"])
+    assert bigger == {**PRESETS["cpu-small"]["collect"], "image_size": 128}
+    assert collect_settings("tiny", tmp_path, [])["image_size"] == 32
+
+
 def test_prioritized_sampling_prefers_high_loss_rows_and_resumes_exactly(cache, tmp_path):
     from nativemem_rl.training import StepSampler
 
