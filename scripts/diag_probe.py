@@ -11,22 +11,36 @@ held-out error per coordinate (RMS, the counterpart of the noise std) and of the
 Two controls run beside each checkpoint: the same architecture untrained (what training the encoder
 added), and the mean position of the fitting frames (what knowing nothing gives).
 
+``--closed-loop N`` then puts that perception in the loop: the privileged-state memory MLP of
+``diag_state_bc.py`` (fitted on ``--state-demos`` state-mode demonstrations, 64 as there) drives the arm on N held-out episodes,
+rendered, with the block position it reads replaced at every step by the probe's estimate from the two
+camera views (everything else it reads stays privileged, the recorded progress included). Beside it,
+the same MLP on the true position. If the camera estimate keeps most of the success, the encoder sees
+precisely enough and what the camera policy lacks is in learning the rest from 64 demonstrations.
+
 Usage: python scripts/diag_probe.py CHECKPOINT [CHECKPOINT ...] [--task PutBackBlock-v1]
-       [--fit-episodes 12] [--test-episodes 6] [--steps 2000] [--json OUT]
+       [--fit-episodes 12] [--test-episodes 6] [--steps 2000] [--closed-loop 50] [--json OUT]
 """
 import argparse
 import json
+import sys
 import time
+from pathlib import Path
 
 import torch
 import torch.nn.functional as F
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModuleBase
 from torchrl.modules import MLP
 
 from nativemem_rl.checkpoint import load_checkpoint
 from nativemem_rl.collectors.policies import make_policy
 from nativemem_rl.config import VIEWS
-from nativemem_rl.evaluation import HELDOUT_SEED, StepPolicy, run_episodes
+from nativemem_rl.evaluation import HELDOUT_SEED, StepPolicy, num_stages, run_episodes, summarize
 from nativemem_rl.policy import NativeMemPolicy
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import diag_state_bc  # noqa: E402  (the sibling script: its demonstrations, fit and state policy)
 
 TARGET = "block_pos"
 TRAIN_SEED = 0
@@ -72,11 +86,44 @@ def fit_probe(x: torch.Tensor, y: torch.Tensor, steps: int, seed: int = 0, lr: f
     return lambda features: net((features - mean) / std) / 10 + y_mean
 
 
+def fit_state_policy(task: str, demonstrations: int, progress: bool):
+    """``diag_state_bc``'s memory MLP: noisy-expert demonstrations of seed 0 in state mode, 3000 steps."""
+    trajectories, _ = diag_state_bc.collect_demonstrations(task, demonstrations, 0.05, progress)
+    return diag_state_bc.fit(trajectories, diag_state_bc.feature_fields(task, "memory"), 3000)[0]
+
+
 def errors_mm(prediction: torch.Tensor, target: torch.Tensor) -> dict:
     error = (prediction - target) * 1000
     return {"rms_x_mm": float(error[:, 0].pow(2).mean().sqrt()), "rms_y_mm": float(error[:, 1].pow(2).mean().sqrt()),
             "rms_z_mm": float(error[:, 2].pow(2).mean().sqrt()),
             "median_xy_mm": float(error[:, :2].norm(dim=-1).quantile(0.5))}
+
+
+class CameraBlockPolicy(TensorDictModuleBase):
+    """A state policy whose ``("privileged", "block_pos")`` is the probe's estimate from the camera views."""
+
+    def __init__(self, encoder: NativeMemPolicy, probe, state_policy):
+        super().__init__()
+        self.encoder, self.probe, self.state_policy = encoder, probe, state_policy
+        self.in_keys = [("observation", v) for v in encoder.config.views] + list(state_policy.in_keys)
+        self.out_keys = ["action"]
+
+    @torch.no_grad()
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        images = {v: tensordict.get(("observation", v)).reshape(-1, *tensordict.get(("observation", v)).shape[-3:])
+                  for v in self.encoder.config.views}
+        estimate = self.probe(encoder_features(self.encoder, images)).reshape(*tensordict.batch_size, 3)
+        seen = tensordict.get("privileged").clone(False).set(TARGET, estimate)
+        action = self.state_policy(TensorDict(privileged=seen, batch_size=tensordict.batch_size)).get("action")
+        return tensordict.set("action", action)
+
+
+def closed_loop_row(task: str, policy, episodes: int, image_size: int, obs_mode: str, progress: bool) -> dict:
+    records, _, _ = run_episodes(task, StepPolicy(policy), episodes=episodes, num_envs=2, obs_mode=obs_mode,
+                                 image_size=image_size, progress=progress)
+    summary = summarize(records, num_stages(task), [])
+    return {k: summary[k] for k in ("success_rate", "ci_low", "ci_high", "stage_success", "failures",
+                                    "stuck_share_of_steps")}
 
 
 def main(argv=None) -> dict:
@@ -86,6 +133,9 @@ def main(argv=None) -> dict:
     parser.add_argument("--fit-episodes", type=int, default=12, help="noisy-expert episodes of seed 0 to fit on")
     parser.add_argument("--test-episodes", type=int, default=6, help="held-out episodes of seed 1000 to score")
     parser.add_argument("--steps", type=int, default=2000, help="Adam steps of each probe")
+    parser.add_argument("--closed-loop", type=int, default=0, metavar="N",
+                        help="also run the state memory MLP on N held-out episodes with the probed block position")
+    parser.add_argument("--state-demos", type=int, default=64, help="demonstrations the state MLP is fitted on")
     parser.add_argument("--json", help="write the report here")
     parser.add_argument("--no-progress", action="store_true")
     args = parser.parse_args(argv)
@@ -114,9 +164,22 @@ def main(argv=None) -> dict:
                 row = errors_mm(probe(encoder_features(encoder, test_images)), test_y)
             row.update(image_size=size, patch_size=policy.config.patch_size, seconds=round(time.perf_counter() - began, 1))
             report["rows"][name] = row
+            if args.closed_loop and encoder is not untrained:
+                if "closed_loop" not in report:
+                    state_policy = fit_state_policy(args.task, args.state_demos, not args.no_progress)
+                    report["closed_loop"] = {"episodes": args.closed_loop, "rows": {
+                        "true block position": closed_loop_row(args.task, state_policy, args.closed_loop, size,
+                                                               "state", not args.no_progress)}}
+                report["closed_loop"]["rows"][f"block position probed from {path}"] = closed_loop_row(
+                    args.task, CameraBlockPolicy(encoder, probe, state_policy), args.closed_loop, size, "rgb",
+                    not args.no_progress)
     for name, row in report["rows"].items():
         print(f"{name}: RMS x {row['rms_x_mm']:.1f} / y {row['rms_y_mm']:.1f} / z {row['rms_z_mm']:.1f} mm, "
               f"median xy {row['median_xy_mm']:.1f} mm")
+    for name, row in report.get("closed_loop", {}).get("rows", {}).items():
+        stages = " ".join(f"{k} {v:.0%}" for k, v in row["stage_success"].items())
+        print(f"state memory MLP, {name}: success {row['success_rate']:.0%} [{row['ci_low']:.0%}, "
+              f"{row['ci_high']:.0%}], {stages}; failures {row['failures']}")
     if args.json:
         with open(args.json, "w") as f:
             json.dump(report, f, indent=1)
