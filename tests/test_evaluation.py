@@ -222,6 +222,9 @@ def test_the_results_file_keeps_its_hand_written_text_around_the_generated_table
     with pytest.raises(ValueError, match="BROKEN.md: expected at most one"):
         write_marked_section(broken, "nativemem experiment table1", "| d |")
     assert broken.read_text() == "text\n<!-- nativemem experiment table1 -->\nno end marker\n"  # untouched
+    broken.write_text("<!-- /nativemem experiment table1 -->\n<!-- nativemem experiment table1 -->\n")
+    with pytest.raises(ValueError, match="comes before"):
+        write_marked_section(broken, "nativemem experiment table1", "| d |")
 
 
 def test_table4_experiment_trains_each_ablation_and_writes_the_table(tiny_run, tmp_path, capfd):
