@@ -12,11 +12,12 @@ Two controls run beside each checkpoint: the same architecture untrained (what t
 added), and the mean position of the fitting frames (what knowing nothing gives).
 
 ``--closed-loop N`` then puts that perception in the loop: the privileged-state memory MLP of
-``diag_state_bc.py`` (fitted on ``--state-demos`` state-mode demonstrations, 64 as there) drives the arm on N held-out episodes,
-rendered, with the block position it reads replaced at every step by the probe's estimate from the two
-camera views (everything else it reads stays privileged, the recorded progress included). Beside it,
-the same MLP on the true position. If the camera estimate keeps most of the success, the encoder sees
-precisely enough and what the camera policy lacks is in learning the rest from 64 demonstrations.
+``diag_state_bc.py`` (fitted on ``--state-demos`` state-mode demonstrations, 64 as there) drives the arm
+on N held-out episodes, rendered, with the block position it reads replaced at every step by the probe's
+estimate from the two camera views (everything else it reads stays privileged, the recorded progress
+included). Beside it, the same MLP on the true position. If the camera estimate keeps most of the
+success, the encoder sees precisely enough and what the camera policy lacks is in learning the rest from
+the demonstrations; if it loses most of it, perception caps the task whatever the memory.
 
 Usage: python scripts/diag_probe.py CHECKPOINT [CHECKPOINT ...] [--task PutBackBlock-v1]
        [--fit-episodes 12] [--test-episodes 6] [--steps 2000] [--closed-loop 50] [--json OUT]
