@@ -37,7 +37,7 @@ from torchrl.modules import MLP
 from nativemem_rl.checkpoint import load_checkpoint
 from nativemem_rl.collectors.policies import make_policy
 from nativemem_rl.config import VIEWS
-from nativemem_rl.evaluation import HELDOUT_SEED, StepPolicy, num_stages, run_episodes, summarize
+from nativemem_rl.evaluation import HELDOUT_SEED, StepPolicy, run_episodes
 from nativemem_rl.policy import NativeMemPolicy
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -119,14 +119,6 @@ class CameraBlockPolicy(TensorDictModuleBase):
         return tensordict.set("action", action)
 
 
-def closed_loop_row(task: str, policy, episodes: int, image_size: int, obs_mode: str, progress: bool) -> dict:
-    records, _, _ = run_episodes(task, StepPolicy(policy), episodes=episodes, num_envs=2, obs_mode=obs_mode,
-                                 image_size=image_size, progress=progress)
-    summary = summarize(records, num_stages(task), [])
-    return {k: summary[k] for k in ("success_rate", "ci_low", "ci_high", "stage_success", "failures",
-                                    "stuck_share_of_steps")}
-
-
 def main(argv=None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("checkpoints", nargs="+", help="model folders (e.g. runs/pbp/stage0/model)")
@@ -169,18 +161,16 @@ def main(argv=None) -> dict:
                 if "closed_loop" not in report:
                     state_policy = fit_state_policy(args.task, args.state_demos, not args.no_progress)
                     report["closed_loop"] = {"episodes": args.closed_loop, "rows": {
-                        "true block position": closed_loop_row(args.task, state_policy, args.closed_loop, size,
-                                                               "state", not args.no_progress)}}
-                report["closed_loop"]["rows"][f"block position probed from {path}"] = closed_loop_row(
-                    args.task, CameraBlockPolicy(encoder, probe, state_policy), args.closed_loop, size, "rgb",
-                    not args.no_progress)
+                        "true block position": diag_state_bc.closed_loop(
+                            args.task, state_policy, args.closed_loop, num_envs=2, progress=not args.no_progress)}}
+                report["closed_loop"]["rows"][f"block position probed from {path}"] = diag_state_bc.closed_loop(
+                    args.task, CameraBlockPolicy(encoder, probe, state_policy), args.closed_loop, num_envs=2,
+                    obs_mode="rgb", image_size=size, progress=not args.no_progress)
     for name, row in report["rows"].items():
         print(f"{name}: RMS x {row['rms_x_mm']:.1f} / y {row['rms_y_mm']:.1f} / z {row['rms_z_mm']:.1f} mm, "
               f"median xy {row['median_xy_mm']:.1f} mm")
     for name, row in report.get("closed_loop", {}).get("rows", {}).items():
-        stages = " ".join(f"{k} {v:.0%}" for k, v in row["stage_success"].items())
-        print(f"state memory MLP, {name}: success {row['success_rate']:.0%} [{row['ci_low']:.0%}, "
-              f"{row['ci_high']:.0%}], {stages}; failures {row['failures']}")
+        print(f"state memory MLP, {name}: {diag_state_bc.describe(row)}")
     if args.json:
         with open(args.json, "w") as f:
             json.dump(report, f, indent=1)

@@ -125,6 +125,22 @@ def fit(trajectories, fields: list[str], steps: int, batch: int = 256, lr: float
     return policy.eval(), losses[0], sum(losses[-50:]) / len(losses[-50:]), len(x)
 
 
+def closed_loop(task: str, policy, episodes: int, *, num_envs: int = 1, obs_mode: str = "state",
+                image_size: int = 64, progress: bool = True) -> dict:
+    """Success, stages, failures and stuck share of ``policy`` queried every step on held-out episodes."""
+    records, _, _ = run_episodes(task, StepPolicy(policy), episodes=episodes, num_envs=num_envs, obs_mode=obs_mode,
+                                 image_size=image_size, progress=progress)
+    summary = summarize(records, num_stages(task), [])
+    return {k: summary[k] for k in ("success_rate", "ci_low", "ci_high", "stage_success", "failures",
+                                    "stuck_share_of_steps")}
+
+
+def describe(row: dict) -> str:
+    stages = " ".join(f"{k} {v:.0%}" for k, v in row["stage_success"].items())
+    return (f"success {row['success_rate']:.0%} [{row['ci_low']:.0%}, {row['ci_high']:.0%}], {stages}; "
+            f"failures {row['failures']}")
+
+
 def main(argv=None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--task", default="PutBackBlock-v1")
@@ -154,18 +170,12 @@ def main(argv=None) -> dict:
         fit_s = time.perf_counter() - began
         for noise_mm in args.position_noise:
             policy.position_noise = noise_mm / 1000
-            records, _, _ = run_episodes(args.task, StepPolicy(policy), episodes=args.eval_episodes, num_envs=1,
-                                         obs_mode="state", progress=not args.no_progress)
-            summary = summarize(records, num_stages(args.task), [])
             row = {"fields": fields, "position_noise_mm": noise_mm, "rows": rows, "loss_first": first,
                    "loss_last": last, "fit_s": round(fit_s, 1),
-                   **{k: summary[k] for k in ("success_rate", "ci_low", "ci_high", "stage_success", "failures",
-                                              "stuck_share_of_steps")}}
+                   **closed_loop(args.task, policy, args.eval_episodes, progress=not args.no_progress)}
             name = features if noise_mm == 0 else f"{features}, position noise {noise_mm:g} mm"
             report["rows"][name] = row
-            stages = " ".join(f"{k} {v:.0%}" for k, v in row["stage_success"].items())
-            print(f"{name}: success {row['success_rate']:.0%} [{row['ci_low']:.0%}, {row['ci_high']:.0%}], "
-                  f"{stages}; loss {first:.3f} -> {last:.4f} on {rows} rows; failures {row['failures']}")
+            print(f"{name}: {describe(row)}; loss {first:.3f} -> {last:.4f} on {rows} rows")
     if args.json:
         with open(args.json, "w") as f:
             json.dump(report, f, indent=1)
