@@ -24,7 +24,7 @@ from tqdm import tqdm
 from torchrl.collectors import Collector
 from torchrl.envs import TransformedEnv
 
-from nativemem_rl.envs import strip_privileged
+from nativemem_rl.envs import SCENE_LABEL_KEY, scene_labels, strip_privileged
 from nativemem_rl.envs.factory import make_scheduled_env
 from nativemem_rl.envs.maniskill_env import check_task, episode_seed, invalid_reason
 from nativemem_rl.memory import MemoryTokens
@@ -209,6 +209,9 @@ def _collect_pass(cfg: CollectConfig, out: Path, todo: list[int], result: Collec
                     break
                 continue
             episode = strip_privileged(trajectory.exclude("collector", "episode_index", "memory", "vla_action"))
+            labels = scene_labels(trajectory.get("privileged"))
+            if labels.shape[-1]:  # where things are at each step: a training label, never a policy input
+                episode.set(SCENE_LABEL_KEY, labels)
             success = bool(episode["next", "success"][-1])
             write_episode(episode_path(out, index), episode, {
                 "task": cfg.task, "episode_index": index, "seed": episode_seed(index, cfg.seed),

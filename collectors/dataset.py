@@ -30,7 +30,7 @@ STORAGE_DIR = "storage"
 CACHE_VERSION = 1
 # What a learner reads per step; next-step images are the next row's images.
 STEP_KEYS = [("observation", "image"), ("observation", "wrist_image"), ("observation", "state"), "action",
-             ("expert", "action"), ("next", "reward"), ("next", "done"), ("next", "terminated"),
+             ("expert", "action"), ("label", "scene"), ("next", "reward"), ("next", "done"), ("next", "terminated"),
              ("next", "truncated"), ("next", "success"), ("next", "fail"), ("next", "stage")]
 
 
@@ -113,6 +113,20 @@ def _episode_rows(td: TensorDictBase, episode: int, instruction_id: int) -> Tens
     return rows
 
 
+def _pad_scene_labels(rows: list[TensorDict]) -> list[TensorDict]:
+    """Tasks label different numbers of things: pad every episode's scene labels to the widest with NaN
+    (the scene loss skips NaN entries)."""
+    key = ("label", "scene")
+    widths = {r.get(key).shape[-1] for r in rows if key in r.keys(include_nested=True)}
+    if len(widths) < 2:
+        return rows
+    width = max(widths)
+    for r in rows:
+        labels = r.get(key)
+        r.set(key, torch.cat([labels, labels.new_full((*labels.shape[:-1], width - labels.shape[-1]), float("nan"))], -1))
+    return rows
+
+
 def build_cache(src: str | Path, out: str | Path, *, skip_bad: bool = False) -> BuildResult:
     src, out = Path(src), Path(out)
     files = episode_files(src)
@@ -148,7 +162,7 @@ def build_cache(src: str | Path, out: str | Path, *, skip_bad: bool = False) -> 
                         "episode_index": meta.get("episode_index"), "seed": meta.get("seed"),
                         "length": td.shape[0], "start": start, "success": bool(meta.get("success"))})
         start += td.shape[0]
-    data = torch.cat(rows)
+    data = torch.cat(_pad_scene_labels(rows))
     tmp = out.with_name(f".{out.name}.building")
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)

@@ -10,6 +10,8 @@ topic                  schema                     content
 /robot/state           google.protobuf.Struct     proprioception, frames 0..T
 /action                google.protobuf.Struct     executed action, steps 0..T-1
 /expert/action         google.protobuf.Struct     expert label, steps 0..T-1 (if any)
+/label/scene           google.protobuf.Struct     scene labels (where things are, metres; see
+                                                  envs/privileged.py), frames 0..T-1 (if any)
 /task/step             google.protobuf.Struct     stage, success, fail, done flags after reset
                                                   (t=0) and each step's outcome and reward
 /task/events           foxglove.Log               instruction, stage changes, success/fail
@@ -48,11 +50,12 @@ from tensordict import NonTensorStack, TensorDict, TensorDictBase
 
 CAMERA_TOPICS = {("observation", "image"): "/camera/base", ("observation", "wrist_image"): "/camera/wrist"}
 STATE_TOPIC, ACTION_TOPIC, EXPERT_TOPIC = "/robot/state", "/action", "/expert/action"
+SCENE_TOPIC, SCENE_KEY = "/label/scene", ("label", "scene")
 STEP_TOPIC, EVENT_TOPIC = "/task/step", "/task/events"
 SCHEMAS = {
     "/camera/base": "foxglove.CompressedImage", "/camera/wrist": "foxglove.CompressedImage",
     STATE_TOPIC: "google.protobuf.Struct", ACTION_TOPIC: "google.protobuf.Struct",
-    EXPERT_TOPIC: "google.protobuf.Struct", STEP_TOPIC: "google.protobuf.Struct", EVENT_TOPIC: "foxglove.Log",
+    EXPERT_TOPIC: "google.protobuf.Struct", SCENE_TOPIC: "google.protobuf.Struct", STEP_TOPIC: "google.protobuf.Struct", EVENT_TOPIC: "foxglove.Log",
 }
 REQUIRED_TOPICS = (STATE_TOPIC, ACTION_TOPIC, STEP_TOPIC, EVENT_TOPIC)
 STEP_FIELDS = {"reward": torch.float32, "stage": torch.int64, "success": torch.bool, "fail": torch.bool,
@@ -154,6 +157,9 @@ def write_episode(path: str | Path, episode: TensorDictBase, meta: dict, *, imag
         if ("expert", "action") in keys:
             for t, action in enumerate(episode.get(("expert", "action"))):
                 put(EXPERT_TOPIC, Struct, _struct(action=action.double()), t)
+        if SCENE_KEY in keys:
+            for t, labels in enumerate(episode.get(SCENE_KEY)):
+                put(SCENE_TOPIC, Struct, _struct(scene=labels.double()), t)
         nxt = episode.get("next")
         # message 0 is the state after reset (root of step 0), message t+1 the outcome of step t
         first = {k: episode.get(k)[0].reshape(()).item() if k in episode.keys() else 0 for k in STEP_FIELDS}
@@ -177,9 +183,10 @@ def write_episode(path: str | Path, episode: TensorDictBase, meta: dict, *, imag
             event("success", length)
         elif bool(nxt.get("fail")[-1]):
             event("fail", length)
-        full_meta = {"format_version": FORMAT_VERSION, "length": length, "image_format": image_format,
-                     "views": [CAMERA_TOPICS[k] for k in CAMERA_TOPICS if k in keys], "topics": sorted(channels),
-                     "packages": package_versions(), **meta}
+        # what this file holds wins over ``meta`` (which may be the metadata of an episode read back)
+        full_meta = {"packages": package_versions(), **meta, "format_version": FORMAT_VERSION, "length": length,
+                     "image_format": image_format, "views": [CAMERA_TOPICS[k] for k in CAMERA_TOPICS if k in keys],
+                     "topics": sorted(channels)}
         writer.add_metadata("episode", {k: json.dumps(v) for k, v in full_meta.items()})
         writer.finish()
         stream.flush()
@@ -286,6 +293,8 @@ def _episode_from_messages(path: Path, messages: dict, meta: dict) -> TensorDict
     counts[STEP_TOPIC] = len(messages[STEP_TOPIC])
     if EXPERT_TOPIC in messages:
         counts[EXPERT_TOPIC] = len(messages[EXPERT_TOPIC]) + 1
+    if SCENE_TOPIC in messages:
+        counts[SCENE_TOPIC] = len(messages[SCENE_TOPIC]) + 1
     bad = {t: c for t, c in counts.items() if c != length + 1}
     if bad:
         raise EpisodeFileError(path, f"message counts {bad} do not match {length} steps")
@@ -313,6 +322,8 @@ def _episode_from_messages(path: Path, messages: dict, meta: dict) -> TensorDict
     td.set("action", vectors(ACTION_TOPIC, "action"))
     if EXPERT_TOPIC in messages:
         td.set(("expert", "action"), vectors(EXPERT_TOPIC, "action"))
+    if SCENE_TOPIC in messages:
+        td.set(SCENE_KEY, vectors(SCENE_TOPIC, "scene"))
     for name, dtype in STEP_FIELDS.items():
         values = torch.tensor([m[name] for m in messages[STEP_TOPIC]], dtype=torch.float64).to(dtype)
         nxt.set(name, values[1:].reshape(length, 1))

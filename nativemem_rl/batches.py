@@ -102,6 +102,8 @@ def loss_batch(data: TensorDictBase, rows: TensorDictBase, *, lengths: torch.Ten
                      batch_size=rows.batch_size)
     for view in views:
         out.set(view, rows.get(view))
+    if ("label", "scene") in rows.keys(include_nested=True):  # where things are: the scene read-out's target
+        out.set(("label", "scene"), rows.get(("label", "scene")))
     if memory == "none":
         return out
     h_index, h_mask = rows.get(("history", "index")), rows.get(("history", "mask"))

@@ -47,6 +47,10 @@ class NativeMemConfig:
     flow_steps: int = 10                 # Euler steps when sampling a chunk (flow head)
     flow_time_alpha: float = 1.5         # flow time t ~ Beta(alpha, beta), pi0's choice emphasises noisy t
     flow_time_beta: float = 1.0
+    # -- scene read-out (a training signal only; the action never reads it) ---
+    scene_dim: int = 0                   # > 0: an MLP from the current views' patch tokens predicts this many
+                                         # standardised scene labels ("label", "scene"), trained with
+                                         # stage.scene_weight; 0 = no read-out head
 
     def __post_init__(self):
         self.views = tuple(self.views)
@@ -60,6 +64,8 @@ class NativeMemConfig:
         for name in ("mlp_ratio", "step_period", "flow_time_alpha", "flow_time_beta"):
             if not getattr(self, name) > 0:
                 problems.append(f"{name} must be > 0, got {getattr(self, name)}")
+        if self.scene_dim < 0:
+            problems.append(f"scene_dim must be >= 0, got {self.scene_dim}")
         if problems:  # the checks below divide by these
             raise ValueError("; ".join(problems))
         if self.image_size % self.patch_size:

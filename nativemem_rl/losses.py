@@ -17,6 +17,11 @@ sub-modules stay in eval mode when the loss is put in train mode.
 Every loss reads the current observation through the policy's keys and the
 expert chunk ``("vla_action", "chunk")`` ``[B, H, A]`` with ``"action_is_pad"``
 ``[B, H]`` (True past the episode end), the TorchRL VLA schema's names.
+
+With ``scene_weight > 0`` (stages 0 and 2, a policy with ``model.scene_dim``) the
+loss also reads ``("label", "scene")`` ``[B, K]`` and adds ``loss_scene``: the
+policy's scene read-out from the same patch tokens the action sees, so the vision
+encoder learns where things are. The read-out head trains with the encoder.
 """
 
 from __future__ import annotations
@@ -40,20 +45,31 @@ PER_SAMPLE_KEY = ("loss", "per_sample")  # written into the input batch: each sa
 class _NativeActionLoss(LossModule):
     @dataclass
     class _AcceptedKeys:
-        """action_chunk: expert chunk [B, H, A]; action_is_pad: [B, H] bool, True = padding."""
+        """action_chunk: expert chunk [B, H, A]; action_is_pad: [B, H] bool, True = padding;
+        scene_labels: [B, K] where things are (read with scene_weight > 0)."""
 
         action_chunk: NestedKey = ACTION_CHUNK_KEY
         action_is_pad: NestedKey = ACTION_IS_PAD_KEY
+        scene_labels: NestedKey = ("label", "scene")
 
     default_keys = _AcceptedKeys
     out_keys = ["loss_action"]
 
-    def __init__(self, policy: NativeMemPolicy, *, reduction: str = "mean"):
+    def __init__(self, policy: NativeMemPolicy, *, reduction: str = "mean", scene_weight: float = 0.0):
         if reduction not in ("mean", "sum", "none"):
             raise ValueError(f"reduction must be 'mean', 'sum' or 'none', got {reduction!r}")
+        if scene_weight < 0:
+            raise ValueError(f"scene_weight must be >= 0, got {scene_weight}")
+        if scene_weight and not policy.config.scene_dim:
+            raise ValueError("scene_weight > 0 needs a policy with a scene read-out (model.scene_dim > 0; stage 2 "
+                             "gets it from a stage 0 trained with stage.scene_weight > 0)")
         super().__init__()
         self.policy = policy
         self.reduction = reduction
+        self.scene_weight = scene_weight
+
+    def _scene_trainable(self) -> list[tuple[str, nn.Parameter]]:
+        return self.policy.parameter_groups()["scene"] if self.scene_weight else []
 
     # -- which parameters this stage trains ----------------------------------------
     def _trainable(self) -> list[tuple[str, nn.Parameter]]:
@@ -90,7 +106,7 @@ class _NativeActionLoss(LossModule):
         keys = self.tensor_keys
         p = self.policy.tensor_keys
         return [*self.policy.view_keys, p.state, p.instruction_tokens, keys.action_chunk, keys.action_is_pad,
-                *self._memory_keys()]
+                *([keys.scene_labels] if self.scene_weight else []), *self._memory_keys()]
 
     def _memory_keys(self) -> list[NestedKey]:
         return []
@@ -104,10 +120,21 @@ class _NativeActionLoss(LossModule):
     def _native_objective(self, td: TensorDictBase, memory: Memory | None) -> TensorDict:
         images, state, words, _ = self.policy.read_observation(td)
         target, is_pad = self._target(td, images.shape[0])
-        per_sample = self.policy.objective(images, state, words, target, is_pad, memory)
+        patches = self.policy.view_patches(images)
+        per_sample = self.policy.objective(images, state, words, target, is_pad, memory, patches)
         td.set(PER_SAMPLE_KEY, per_sample.detach().reshape(td.batch_size))  # read by prioritized sampling
-        loss = {"mean": per_sample.mean, "sum": per_sample.sum, "none": lambda: per_sample}[self.reduction]()
-        return TensorDict({"loss_action": loss}, batch_size=[])
+        out = {"loss_action": self._reduce(per_sample)}
+        if self.scene_weight:
+            labels = td.get(self.tensor_keys.scene_labels, None)
+            if labels is None:
+                raise KeyError(f"scene_weight > 0 but the batch has no {self.tensor_keys.scene_labels!r} (collect "
+                               "the data again: episodes recorded before scene labels lack them)")
+            scene = self.policy.scene_objective(patches, labels.reshape(images.shape[0], -1).float())
+            out["loss_scene"] = self.scene_weight * self._reduce(scene)
+        return TensorDict(out, batch_size=[])
+
+    def _reduce(self, per_sample: torch.Tensor) -> torch.Tensor:
+        return {"mean": per_sample.mean, "sum": per_sample.sum, "none": lambda: per_sample}[self.reduction]()
 
 
 class ActionLoss(_NativeActionLoss):
@@ -118,14 +145,15 @@ class ActionLoss(_NativeActionLoss):
         train_vision: train the VLA's vision encoder too (default True).
     """
 
-    def __init__(self, policy: NativeMemPolicy, *, train_vision: bool = True, reduction: str = "mean"):
-        super().__init__(policy, reduction=reduction)
+    def __init__(self, policy: NativeMemPolicy, *, train_vision: bool = True, reduction: str = "mean",
+                 scene_weight: float = 0.0):
+        super().__init__(policy, reduction=reduction, scene_weight=scene_weight)
         self.train_vision = train_vision
         self._apply_freezing()
 
     def _trainable(self):
         g = self.policy.parameter_groups()
-        return (g["vision"] if self.train_vision else []) + g["backbone"] + g["head"]
+        return (g["vision"] if self.train_vision else []) + g["backbone"] + g["head"] + self._scene_trainable()
 
     def _frozen_modules(self):
         return [] if self.train_vision else [self.policy.vision]
@@ -203,15 +231,16 @@ class Stage2FinetuneLoss(_NativeActionLoss):
     default_keys = _AcceptedKeys
 
     def __init__(self, policy: NativeMemPolicy, tokenizer: MemoryTokenizer | None = None, *,
-                 train_vision: bool = True, reduction: str = "mean"):
-        super().__init__(policy, reduction=reduction)
+                 train_vision: bool = True, reduction: str = "mean", scene_weight: float = 0.0):
+        super().__init__(policy, reduction=reduction, scene_weight=scene_weight)
         self.tokenizer = tokenizer
         self.train_vision = train_vision
         self._apply_freezing()
 
     def _trainable(self):
         g = self.policy.parameter_groups()
-        return (g["vision"] if self.train_vision else []) + g["backbone"] + g["head"] + g["memory"]
+        return ((g["vision"] if self.train_vision else []) + g["backbone"] + g["head"] + g["memory"]
+                + self._scene_trainable())
 
     def _frozen_modules(self):
         frozen = [] if self.tokenizer is None else [self.tokenizer]

@@ -49,6 +49,7 @@ from .vision import VisionEncoder
 
 
 LAYOUT_FEATURES = 16
+SCENE_HIDDEN = 256
 
 
 class Memory(NamedTuple):
@@ -91,15 +92,22 @@ class NativeMemPolicy(VLAWrapperBase):
         self.blocks = nn.ModuleList(Block(width, cfg.heads, cfg.mlp_ratio) for _ in range(cfg.depth))
         self.norm = nn.LayerNorm(width)
         self.head = make_action_head(cfg)
+        if cfg.scene_dim:  # read-out of where things are, from every view's patch tokens (training signal only)
+            self.scene_head = nn.Sequential(nn.Linear(views * cfg.tokens_per_view * cfg.vision_width, SCENE_HIDDEN),
+                                            nn.GELU(), nn.Linear(SCENE_HIDDEN, cfg.scene_dim))
+            self.register_buffer("scene_mean", torch.zeros(cfg.scene_dim))
+            self.register_buffer("scene_std", torch.ones(cfg.scene_dim))
         self._update_keys()
 
     # -- parameters by role (the losses freeze by these groups) ----------------------
     def parameter_groups(self) -> dict[str, list[tuple[str, nn.Parameter]]]:
-        """``vision`` (VLA encoder), ``memory`` (W_mem, b_mem), ``head``, ``backbone`` (everything else)."""
-        groups = {"vision": [], "memory": [], "head": [], "backbone": []}
+        """``vision`` (VLA encoder), ``memory`` (W_mem, b_mem), ``head``, ``scene`` (the scene read-out, if
+        any), ``backbone`` (everything else)."""
+        groups = {"vision": [], "memory": [], "head": [], "scene": [], "backbone": []}
         for name, param in self.named_parameters():
             root = name.split(".")[0]
-            group = {"vision": "vision", "w_mem": "memory", "b_mem": "memory", "head": "head"}.get(root, "backbone")
+            group = {"vision": "vision", "w_mem": "memory", "b_mem": "memory", "head": "head",
+                     "scene_head": "scene"}.get(root, "backbone")
             groups[group].append((name, param))
         return groups
 
@@ -163,10 +171,15 @@ class NativeMemPolicy(VLAWrapperBase):
         return Memory(tokens.reshape(-1, *tokens.shape[-3:]), mask.reshape(-1, slots), step.reshape(-1, slots))
 
     # -- the model ----------------------------------------------------------------------
-    def observation_tokens(self, images: torch.Tensor) -> torch.Tensor:
-        """x_obs: [B, V, 3, H, W] -> [B, V * P, width] ([B, V * (P + 1), width] with the layout token)."""
+    def view_patches(self, images: torch.Tensor) -> torch.Tensor:
+        """[B, V, 3, H, W] -> the vision encoder's patch tokens [B*V, P, Dv]."""
+        return self.vision(images.flatten(0, 1))
+
+    def observation_tokens(self, images: torch.Tensor, patches: torch.Tensor | None = None) -> torch.Tensor:
+        """x_obs: [B, V, 3, H, W] -> [B, V * P, width] ([B, V * (P + 1), width] with the layout token).
+        ``patches``: ``view_patches(images)`` when the caller has them already."""
         b, v = images.shape[:2]
-        patches = self.vision(images.flatten(0, 1))  # [B*V, P, Dv]
+        patches = self.view_patches(images) if patches is None else patches  # [B*V, P, Dv]
         x = self.obs_proj(patches)
         if self.config.layout_token:
             x = torch.cat([x, self.layout(patches)[:, None]], 1)
@@ -197,9 +210,9 @@ class NativeMemPolicy(VLAWrapperBase):
         tokens = torch.cat([bos, m], 1)                                            # [b_mem, {m_τ^v}] (eq. 6)
         return tokens, torch.cat([mask.bool().any(1, keepdim=True), valid], 1)
 
-    def encode(self, images, state, words, memory: Memory | None = None):
+    def encode(self, images, state, words, memory: Memory | None = None, patches: torch.Tensor | None = None):
         """Backbone tokens over x_t = [x_obs, x_prompt, M_t] (eq. 7) -> (context [B, S, width], valid [B, S])."""
-        obs = self.observation_tokens(images)
+        obs = self.observation_tokens(images, patches)
         prompt, prompt_valid = self.prompt_tokens(words, state)
         parts = [obs, prompt]
         valid = [torch.ones(obs.shape[:2], dtype=torch.bool, device=obs.device), prompt_valid]
@@ -213,10 +226,29 @@ class NativeMemPolicy(VLAWrapperBase):
             x = block(x, mask=mask)
         return self.norm(x), valid
 
-    def objective(self, images, state, words, target, is_pad=None, memory: Memory | None = None) -> torch.Tensor:
+    def objective(self, images, state, words, target, is_pad=None, memory: Memory | None = None,
+                  patches: torch.Tensor | None = None) -> torch.Tensor:
         """The base policy's native action loss, per sample [B]."""
-        context, valid = self.encode(images, state, words, memory)
+        context, valid = self.encode(images, state, words, memory, patches)
         return self.head.objective(context, valid, target, is_pad)
+
+    # -- scene read-out (model.scene_dim > 0) --------------------------------------------
+    def set_scene_statistics(self, mean: torch.Tensor, std: torch.Tensor) -> None:
+        """Label mean and std [scene_dim] of the training data: the head predicts standardised labels."""
+        with torch.no_grad():
+            self.scene_mean.copy_(mean)
+            self.scene_std.copy_(std.clamp_min(1e-6))
+
+    def predict_scene(self, patches: torch.Tensor, batch: int) -> torch.Tensor:
+        """``view_patches`` output [B*V, P, Dv] -> scene labels [B, scene_dim] in the labels' own units."""
+        return self.scene_head(patches.reshape(batch, -1)) * self.scene_std + self.scene_mean
+
+    def scene_objective(self, patches: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
+        """Mean squared error of the standardised read-out, per sample [B]; NaN labels (padding) are skipped."""
+        pred = self.scene_head(patches.reshape(labels.shape[0], -1))
+        known = ~labels.isnan()
+        error = ((pred - (labels.nan_to_num() - self.scene_mean) / self.scene_std) ** 2) * known
+        return error.sum(-1) / known.sum(-1).clamp_min(1)
 
     def sample_chunk(self, images, state, words, memory: Memory | None = None, *, random: bool = False):
         context, valid = self.encode(images, state, words, memory)

@@ -59,6 +59,10 @@ class StageConfig:
     train_vision: bool = True             # stages 0 and 2: also train the VLA's vision encoder
     token_cache: str = ""                 # stage 2: q̂ cache file; "" = the one of init's tokenizer in data.cache
     train_vla: bool = False               # stage 1 ablation: also train the VLA (the paper freezes it)
+    scene_weight: float = 0.0             # stages 0 and 2: weight of the scene read-out loss (the vision
+                                          # encoder learns where things are from the ("label", "scene")
+                                          # labels, as a pretrained VLA is co-trained on localisation);
+                                          # stage 0 sizes model.scene_dim from the data; 0 = off
 
 
 @dataclass

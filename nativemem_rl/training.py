@@ -148,6 +148,27 @@ def check_data_fits_model(dataset, model: NativeMemConfig, target: str = "action
         raise ValueError(f"model.action_dim is {model.action_dim} but {dataset.path} has action size {action}")
 
 
+def scene_labels_of(dataset, scene_weight: float) -> torch.Tensor | None:
+    """The cache's ("label", "scene") rows [N, K] when the stage trains the scene read-out, else None."""
+    if not scene_weight:
+        return None
+    key = ("label", "scene")
+    if key not in dataset.data.keys(include_nested=True):
+        raise ValueError(f"stage.scene_weight={scene_weight} but {dataset.path} has no scene labels {key!r}: its "
+                         "episodes were collected before collection recorded them (or not by every episode); "
+                         "collect them again")
+    return dataset.data.get(key)[:].float()
+
+
+def scene_statistics(labels: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-label mean and std over the rows, NaN (a task without that label) skipped."""
+    known = ~labels.isnan()
+    count = known.sum(0).clamp_min(1)
+    mean = labels.nan_to_num().sum(0) / count
+    var = (((labels - mean).nan_to_num()) ** 2).sum(0) / count
+    return mean, var.sqrt()
+
+
 # -- learning rate ---------------------------------------------------------------------------------------
 def lr_factor(step: int, *, warmup: int, total: int, min_ratio: float) -> float:
     """Linear warm-up to 1 over ``warmup`` steps, then cosine decay to ``min_ratio`` at ``total``."""
@@ -204,6 +225,8 @@ class TrainLog:
         now = time.perf_counter()
         out = {"loss_action": loss, "grad_norm": float(average_losses.get("grad_norm", torch.tensor(0.0))),
                "lr": self.optimizer.param_groups[0]["lr"], "log_pbar": True}
+        if "loss_scene" in average_losses.keys():
+            out["loss_scene"] = float(average_losses["loss_scene"])
         if last_step is None:
             self._mark = (step, now)
         elif step - last_step >= self.log_every:
@@ -238,10 +261,19 @@ def _model_matches(given: dict, model: NativeMemConfig, source: str) -> None:
 def build_stage(cfg: TrainConfig, dataset, *, resume_from: Path | None = None,
                 given_model: dict | None = None) -> StageModel:
     stage = cfg.stage.stage
+    weight = cfg.stage.scene_weight if stage != 1 else 0.0
+    labels = scene_labels_of(dataset, weight)
     if resume_from is not None:
         policy, tokenizer, _ = load_checkpoint(resume_from)
     elif stage == 0:
+        if labels is not None:
+            if cfg.model.scene_dim not in (0, labels.shape[-1]):
+                raise ValueError(f"model.scene_dim={cfg.model.scene_dim} but {dataset.path} has "
+                                 f"{labels.shape[-1]} scene labels per step (leave it 0 to size it from the data)")
+            cfg.model.scene_dim = labels.shape[-1]
         policy = NativeMemPolicy(cfg.model, Vocabulary.from_instructions(dataset.instructions))
+        if labels is not None:
+            policy.set_scene_statistics(*scene_statistics(labels))
         tokenizer = None
     else:
         policy, tokenizer, _ = load_checkpoint(cfg.stage.init)
@@ -254,8 +286,13 @@ def build_stage(cfg: TrainConfig, dataset, *, resume_from: Path | None = None,
             raise CheckpointError(f"stage.init {cfg.stage.init} holds no memory tokenizer; stage 2 starts from "
                                   "a stage 1 checkpoint")
     cfg.model = policy.config
+    if labels is not None and labels.shape[-1] != policy.config.scene_dim:
+        raise ValueError(f"stage.scene_weight={weight}: {dataset.path} has {labels.shape[-1]} scene labels per step "
+                         f"but the policy reads out {policy.config.scene_dim} (model.scene_dim; stage 2 needs a "
+                         "stage 0 trained with stage.scene_weight > 0 on data of the same tasks)")
     if stage == 0:
-        return StageModel(ActionLoss(policy, train_vision=cfg.stage.train_vision), policy, None, "none", 1)
+        loss = ActionLoss(policy, train_vision=cfg.stage.train_vision, scene_weight=weight)
+        return StageModel(loss, policy, None, "none", 1)
     if stage == 1:
         loss = Stage1MemoryLoss(policy, tokenizer, train_vla=cfg.stage.train_vla)
         return StageModel(loss, policy, tokenizer, "frames", cfg.data.window + 1)
@@ -265,7 +302,7 @@ def build_stage(cfg: TrainConfig, dataset, *, resume_from: Path | None = None,
     if tokens.shape[0] != len(dataset) or tokens.shape[1] != len(policy.config.views):
         raise ValueError(f"token cache {path} has shape {list(tokens.shape)}, the dataset has {len(dataset)} rows "
                          f"and the model {len(policy.config.views)} views")
-    loss = Stage2FinetuneLoss(policy, tokenizer, train_vision=cfg.stage.train_vision)
+    loss = Stage2FinetuneLoss(policy, tokenizer, train_vision=cfg.stage.train_vision, scene_weight=weight)
     return StageModel(loss, policy, tokenizer, "cached", cfg.data.capacity, tokens, {"token_cache": str(path), **info})
 
 
@@ -410,6 +447,8 @@ def train(cfg: TrainConfig, *, evaluate: Evaluate | None = None, given_model: di
             now = cfg.to_dict()
             if cfg.stage.stage:  # stages 1 and 2 take the model from their init checkpoint
                 now["model"] = saved.get("model", {})
+            elif not now["model"].get("scene_dim") and cfg.stage.scene_weight:  # sized from the data
+                now["model"]["scene_dim"] = saved.get("model", {}).get("scene_dim", 0)
             diff = _first_difference(_comparable(now), _comparable(saved)) if saved else "train_config (missing)"
             if diff:
                 raise ValueError(f"cannot resume {resume_from}: its config differs at {diff}; "

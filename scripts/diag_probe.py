@@ -5,8 +5,9 @@ the PutBackBlock memory MLP keeps 68% success with 5 mm of noise on the object p
 10 mm. This script measures what a camera policy's encoder delivers, on the same scale: it renders
 noisy-expert episodes at the checkpoint's image size (training collection seed 0 to fit, held-out seed
 1000 to score), runs the frozen vision encoder on both views of every frame, fits an MLP probe from the
-patch tokens to the block position (privileged state, never in any training data), and reports the
-held-out error per coordinate (RMS, the counterpart of the noise std) and of the xy distance.
+patch tokens to the block position (privileged state; in training data only as a scene label), and
+reports the held-out error per coordinate (RMS, the counterpart of the noise std) and of the xy distance.
+A checkpoint trained with ``stage.scene_weight`` also gets a row for its own scene read-out (no probe).
 
 Two controls run beside each checkpoint: the same architecture untrained (what training the encoder
 added), and the mean position of the fitting frames (what knowing nothing gives).
@@ -37,6 +38,7 @@ from torchrl.modules import MLP
 from nativemem_rl.checkpoint import load_checkpoint
 from nativemem_rl.collectors.policies import make_policy
 from nativemem_rl.config import VIEWS
+from nativemem_rl.envs.privileged import scene_label_slice
 from nativemem_rl.evaluation import HELDOUT_SEED, StepPolicy, run_episodes
 from nativemem_rl.policy import NativeMemPolicy
 
@@ -48,13 +50,14 @@ TRAIN_SEED = 0
 
 
 def render_frames(task: str, episodes: int, seed: int, image_size: int, progress: bool):
-    """-> (images {view: [N, 3, H, W] uint8}, block positions [N, 3] m) of noisy-expert episodes."""
+    """-> (images {view: [N, 3, H, W] uint8}, block positions [N, 3] m, where the block sits in the scene
+    labels) of noisy-expert episodes."""
     behaviour = StepPolicy(make_policy("expert", task, None, seed=seed, noise_std=0.05))
     _, trajectories, _ = run_episodes(task, behaviour, episodes=episodes, num_envs=2, seed=seed,
                                       image_size=image_size, keep=episodes, progress=progress)
     images = {v: torch.cat([t.get(("observation", v)) for t in trajectories]) for v in VIEWS}
     target = torch.cat([t.get(("privileged", TARGET)).reshape(-1, 3) for t in trajectories]).float()
-    return images, target
+    return images, target, scene_label_slice(trajectories[0].get("privileged"), TARGET)
 
 
 @torch.no_grad()
@@ -144,10 +147,15 @@ def main(argv=None) -> dict:
             began = time.perf_counter()
             frames[size] = (*render_frames(args.task, args.fit_episodes, TRAIN_SEED, size, not args.no_progress),
                             *render_frames(args.task, args.test_episodes, HELDOUT_SEED, size, not args.no_progress))
-            print(f"{size}x{size}: {len(frames[size][1])} fit / {len(frames[size][3])} test frames rendered "
+            print(f"{size}x{size}: {len(frames[size][1])} fit / {len(frames[size][4])} test frames rendered "
                   f"in {time.perf_counter() - began:.0f} s")
-        fit_images, fit_y, test_images, test_y = frames[size]
+        fit_images, fit_y, _, test_images, test_y, block = frames[size]
         report["rows"][f"mean of the fitting frames ({size} px)"] = errors_mm(fit_y.mean(0).expand_as(test_y), test_y)
+        if policy.config.scene_dim:  # trained with stage.scene_weight: the policy's own read-out, no probe fitted
+            with torch.no_grad():
+                features = encoder_features(policy.eval(), test_images)
+                readout = policy.predict_scene(features, len(features))[:, block]
+            report["rows"][f"{path} own scene read-out"] = errors_mm(readout, test_y)
         torch.manual_seed(0)
         untrained = NativeMemPolicy(policy.config, policy.vocabulary).eval()
         for name, encoder in ((path, policy.eval()), (f"{path} architecture, untrained", untrained)):
