@@ -7,7 +7,8 @@ noisy-expert episodes at the checkpoint's image size (training collection seed 0
 1000 to score), runs the frozen vision encoder on both views of every frame, fits an MLP probe from the
 patch tokens to the block position (privileged state; in training data only as a scene label), and
 reports the held-out error per coordinate (RMS, the counterpart of the noise std) and of the xy distance.
-A checkpoint trained with ``stage.scene_weight`` also gets a row for its own scene read-out (no probe).
+A checkpoint trained with ``stage.scene_weight`` also gets a row for its own scene read-out (no probe),
+and with ``--closed-loop`` that read-out drives the MLP too (``--readout-only``: no probes at all).
 
 Two controls run beside each checkpoint: the same architecture untrained (what training the encoder
 added), and the mean position of the fitting frames (what knowing nothing gives).
@@ -21,7 +22,8 @@ success, the encoder sees precisely enough and what the camera policy lacks is i
 the demonstrations; if it loses most of it, perception caps the task whatever the memory.
 
 Usage: python scripts/diag_probe.py CHECKPOINT [CHECKPOINT ...] [--task PutBackBlock-v1]
-       [--fit-episodes 12] [--test-episodes 6] [--steps 2000] [--closed-loop 50] [--json OUT]
+       [--fit-episodes 12] [--test-episodes 6] [--steps 2000] [--closed-loop 50] [--readout-only]
+       [--json OUT]
 """
 import argparse
 import json
@@ -132,6 +134,9 @@ def main(argv=None) -> dict:
     parser.add_argument("--closed-loop", type=int, default=0, metavar="N",
                         help="also run the state memory MLP on N held-out episodes with the probed block position")
     parser.add_argument("--state-demos", type=int, default=64, help="demonstrations the state MLP is fitted on")
+    parser.add_argument("--readout-only", action="store_true",
+                        help="fit no probes: only each checkpoint's own scene read-out (stage.scene_weight > 0), "
+                             "in the table and, with --closed-loop, in the loop")
     parser.add_argument("--json", help="write the report here")
     parser.add_argument("--no-progress", action="store_true")
     args = parser.parse_args(argv)
@@ -139,7 +144,8 @@ def main(argv=None) -> dict:
 
     report = {"task": args.task, "target": TARGET, "fit_episodes": args.fit_episodes,
               "test_episodes": args.test_episodes, "steps": args.steps, "rows": {}}
-    frames = {}  # image size -> (fit images, fit targets, test images, test targets)
+    frames = {}  # image size -> (fit images, fit targets, block slice, test images, test targets, block slice)
+    state_policy = []  # the memory MLP, fitted once when the first closed loop runs
     for path in args.checkpoints:
         policy, _, _ = load_checkpoint(path)
         size = policy.config.image_size
@@ -151,14 +157,33 @@ def main(argv=None) -> dict:
                   f"in {time.perf_counter() - began:.0f} s")
         fit_images, fit_y, _, test_images, test_y, block = frames[size]
         report["rows"][f"mean of the fitting frames ({size} px)"] = errors_mm(fit_y.mean(0).expand_as(test_y), test_y)
+
+        def in_the_loop(name, encoder, estimate):
+            if "closed_loop" not in report:
+                report["closed_loop"] = {"episodes": args.closed_loop, "rows": {}}
+                state_policy.append(fit_state_policy(args.task, args.state_demos, not args.no_progress))
+                report["closed_loop"]["rows"]["true block position"] = diag_state_bc.closed_loop(
+                    args.task, state_policy[0], args.closed_loop, num_envs=2, progress=not args.no_progress)
+            report["closed_loop"]["rows"][name] = diag_state_bc.closed_loop(
+                args.task, CameraBlockPolicy(encoder, estimate, state_policy[0]), args.closed_loop,
+                num_envs=2, obs_mode="rgb", image_size=size, progress=not args.no_progress)
+
+        policy.eval()
         if policy.config.scene_dim:  # trained with stage.scene_weight: the policy's own read-out, no probe fitted
+            def readout(features, policy=policy, block=block):
+                return policy.predict_scene(features, len(features))[:, block]
             with torch.no_grad():
-                features = encoder_features(policy.eval(), test_images)
-                readout = policy.predict_scene(features, len(features))[:, block]
-            report["rows"][f"{path} own scene read-out"] = errors_mm(readout, test_y)
+                report["rows"][f"{path} own scene read-out"] = errors_mm(
+                    readout(encoder_features(policy, test_images)), test_y)
+            if args.closed_loop:
+                in_the_loop(f"block position read out by {path}", policy, readout)
+        elif args.readout_only:
+            raise SystemExit(f"--readout-only: {path} has no scene read-out (train with stage.scene_weight > 0)")
+        if args.readout_only:
+            continue
         torch.manual_seed(0)
         untrained = NativeMemPolicy(policy.config, policy.vocabulary).eval()
-        for name, encoder in ((path, policy.eval()), (f"{path} architecture, untrained", untrained)):
+        for name, encoder in ((path, policy), (f"{path} architecture, untrained", untrained)):
             began = time.perf_counter()
             probe = fit_probe(encoder_features(encoder, fit_images), fit_y, args.steps)
             with torch.no_grad():
@@ -166,14 +191,7 @@ def main(argv=None) -> dict:
             row.update(image_size=size, patch_size=policy.config.patch_size, seconds=round(time.perf_counter() - began, 1))
             report["rows"][name] = row
             if args.closed_loop and encoder is not untrained:
-                if "closed_loop" not in report:
-                    state_policy = fit_state_policy(args.task, args.state_demos, not args.no_progress)
-                    report["closed_loop"] = {"episodes": args.closed_loop, "rows": {
-                        "true block position": diag_state_bc.closed_loop(
-                            args.task, state_policy, args.closed_loop, num_envs=2, progress=not args.no_progress)}}
-                report["closed_loop"]["rows"][f"block position probed from {path}"] = diag_state_bc.closed_loop(
-                    args.task, CameraBlockPolicy(encoder, probe, state_policy), args.closed_loop, num_envs=2,
-                    obs_mode="rgb", image_size=size, progress=not args.no_progress)
+                in_the_loop(f"block position probed from {path}", encoder, probe)
     for name, row in report["rows"].items():
         print(f"{name}: RMS x {row['rms_x_mm']:.1f} / y {row['rms_y_mm']:.1f} / z {row['rms_z_mm']:.1f} mm, "
               f"median xy {row['median_xy_mm']:.1f} mm")
