@@ -104,6 +104,9 @@ def loss_batch(data: TensorDictBase, rows: TensorDictBase, *, lengths: torch.Ten
         out.set(view, rows.get(view))
     if ("label", "scene") in rows.keys(include_nested=True):  # where things are: the scene read-out's target
         out.set(("label", "scene"), rows.get(("label", "scene")))
+    if ("next", "stage") in data.keys(include_nested=True):  # the stage reached before this step: progress target
+        before = data.get(("next", "stage"))[(index - 1).clamp_min(0)].reshape(-1)
+        out.set(("label", "stage"), torch.where(rows.get("step").reshape(-1) > 0, before, 0))
     if memory == "none":
         return out
     h_index, h_mask = rows.get(("history", "index")), rows.get(("history", "mask"))

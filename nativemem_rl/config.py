@@ -51,6 +51,9 @@ class NativeMemConfig:
     scene_dim: int = 0                   # > 0: an MLP from the current views' patch tokens predicts this many
                                          # standardised scene labels ("label", "scene"), trained with
                                          # stage.scene_weight; 0 = no read-out head
+    progress_classes: int = 0            # > 0: a linear read-out of the backbone's memory tokens predicts the
+                                         # task stage reached so far (one of this many), trained with
+                                         # stage.progress_weight from stage 1 on; 0 = none
 
     def __post_init__(self):
         self.views = tuple(self.views)
@@ -64,8 +67,9 @@ class NativeMemConfig:
         for name in ("mlp_ratio", "step_period", "flow_time_alpha", "flow_time_beta"):
             if not getattr(self, name) > 0:
                 problems.append(f"{name} must be > 0, got {getattr(self, name)}")
-        if self.scene_dim < 0:
-            problems.append(f"scene_dim must be >= 0, got {self.scene_dim}")
+        for name in ("scene_dim", "progress_classes"):
+            if getattr(self, name) < 0:
+                problems.append(f"{name} must be >= 0, got {getattr(self, name)}")
         if problems:  # the checks below divide by these
             raise ValueError("; ".join(problems))
         if self.image_size % self.patch_size:

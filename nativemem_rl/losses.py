@@ -22,6 +22,10 @@ With ``scene_weight > 0`` (stages 0 and 2, a policy with ``model.scene_dim``) th
 loss also reads ``("label", "scene")`` ``[B, K]`` and adds ``loss_scene``: the
 policy's scene read-out from the same patch tokens the action sees, so the vision
 encoder learns where things are. The read-out head trains with the encoder.
+With ``progress_weight > 0`` (stages 1 and 2, ``model.progress_classes``) it reads
+``("label", "stage")`` ``[B]`` (the task stage reached before this step) and adds
+``loss_progress``: a read-out of it from the backbone's outputs at the memory
+tokens, so the memory learns to carry the task's progress.
 """
 
 from __future__ import annotations
@@ -51,11 +55,13 @@ class _NativeActionLoss(LossModule):
         action_chunk: NestedKey = ACTION_CHUNK_KEY
         action_is_pad: NestedKey = ACTION_IS_PAD_KEY
         scene_labels: NestedKey = ("label", "scene")
+        progress_labels: NestedKey = ("label", "stage")
 
     default_keys = _AcceptedKeys
     out_keys = ["loss_action"]
 
-    def __init__(self, policy: NativeMemPolicy, *, reduction: str = "mean", scene_weight: float = 0.0):
+    def __init__(self, policy: NativeMemPolicy, *, reduction: str = "mean", scene_weight: float = 0.0,
+                 progress_weight: float = 0.0):
         if reduction not in ("mean", "sum", "none"):
             raise ValueError(f"reduction must be 'mean', 'sum' or 'none', got {reduction!r}")
         if scene_weight < 0:
@@ -63,13 +69,21 @@ class _NativeActionLoss(LossModule):
         if scene_weight and not policy.config.scene_dim:
             raise ValueError("scene_weight > 0 needs a policy with a scene read-out (model.scene_dim > 0; stage 2 "
                              "gets it from a stage 0 trained with stage.scene_weight > 0)")
+        if progress_weight < 0:
+            raise ValueError(f"progress_weight must be >= 0, got {progress_weight}")
+        if progress_weight and not policy.config.progress_classes:
+            raise ValueError("progress_weight > 0 needs a policy with a progress read-out (model.progress_classes "
+                             "> 0; stage 1 adds it, stage 2 gets it from a stage 1 trained with "
+                             "stage.progress_weight > 0)")
         super().__init__()
         self.policy = policy
         self.reduction = reduction
         self.scene_weight = scene_weight
+        self.progress_weight = progress_weight
 
-    def _scene_trainable(self) -> list[tuple[str, nn.Parameter]]:
-        return self.policy.parameter_groups()["scene"] if self.scene_weight else []
+    def _read_out_trainable(self) -> list[tuple[str, nn.Parameter]]:
+        g = self.policy.parameter_groups()
+        return (g["scene"] if self.scene_weight else []) + (g["progress"] if self.progress_weight else [])
 
     # -- which parameters this stage trains ----------------------------------------
     def _trainable(self) -> list[tuple[str, nn.Parameter]]:
@@ -106,7 +120,8 @@ class _NativeActionLoss(LossModule):
         keys = self.tensor_keys
         p = self.policy.tensor_keys
         return [*self.policy.view_keys, p.state, p.instruction_tokens, keys.action_chunk, keys.action_is_pad,
-                *([keys.scene_labels] if self.scene_weight else []), *self._memory_keys()]
+                *([keys.scene_labels] if self.scene_weight else []),
+                *([keys.progress_labels] if self.progress_weight else []), *self._memory_keys()]
 
     def _memory_keys(self) -> list[NestedKey]:
         return []
@@ -121,7 +136,8 @@ class _NativeActionLoss(LossModule):
         images, state, words, _ = self.policy.read_observation(td)
         target, is_pad = self._target(td, images.shape[0])
         patches = self.policy.view_patches(images)
-        per_sample = self.policy.objective(images, state, words, target, is_pad, memory, patches)
+        context, valid = self.policy.encode(images, state, words, memory, patches)
+        per_sample = self.policy.head.objective(context, valid, target, is_pad)
         td.set(PER_SAMPLE_KEY, per_sample.detach().reshape(td.batch_size))  # read by prioritized sampling
         out = {"loss_action": self._reduce(per_sample)}
         if self.scene_weight:
@@ -131,6 +147,12 @@ class _NativeActionLoss(LossModule):
                                "the data again: episodes recorded before scene labels lack them)")
             scene = self.policy.scene_objective(patches, labels.reshape(images.shape[0], -1).float())
             out["loss_scene"] = self.scene_weight * self._reduce(scene)
+        if self.progress_weight:
+            stage = td.get(self.tensor_keys.progress_labels, None)
+            if stage is None:
+                raise KeyError(f"progress_weight > 0 but the batch has no {self.tensor_keys.progress_labels!r}")
+            progress = self.policy.progress_objective(context, valid, memory, stage.reshape(-1))
+            out["loss_progress"] = self.progress_weight * self._reduce(progress)
         return TensorDict(out, batch_size=[])
 
     def _reduce(self, per_sample: torch.Tensor) -> torch.Tensor:
@@ -153,7 +175,7 @@ class ActionLoss(_NativeActionLoss):
 
     def _trainable(self):
         g = self.policy.parameter_groups()
-        return (g["vision"] if self.train_vision else []) + g["backbone"] + g["head"] + self._scene_trainable()
+        return (g["vision"] if self.train_vision else []) + g["backbone"] + g["head"] + self._read_out_trainable()
 
     def _frozen_modules(self):
         return [] if self.train_vision else [self.policy.vision]
@@ -182,8 +204,8 @@ class Stage1MemoryLoss(_NativeActionLoss):
     default_keys = _AcceptedKeys
 
     def __init__(self, policy: NativeMemPolicy, tokenizer: MemoryTokenizer, *, reduction: str = "mean",
-                 train_vla: bool = False):
-        super().__init__(policy, reduction=reduction)
+                 train_vla: bool = False, progress_weight: float = 0.0):
+        super().__init__(policy, reduction=reduction, progress_weight=progress_weight)
         self.tokenizer = tokenizer
         self.train_vla = train_vla  # the "unfrozen VLA during stage 1" ablation
         self._apply_freezing()
@@ -191,7 +213,8 @@ class Stage1MemoryLoss(_NativeActionLoss):
     def _trainable(self):
         policy = (list(self.policy.named_parameters(prefix="policy")) if self.train_vla
                   else self.policy.parameter_groups()["memory"])
-        return list(self.tokenizer.named_parameters(prefix="tokenizer")) + policy
+        return list(self.tokenizer.named_parameters(prefix="tokenizer")) + policy + (
+            [] if self.train_vla else self._read_out_trainable())
 
     def _frozen_modules(self):
         return [] if self.train_vla else [self.policy]
@@ -231,8 +254,9 @@ class Stage2FinetuneLoss(_NativeActionLoss):
     default_keys = _AcceptedKeys
 
     def __init__(self, policy: NativeMemPolicy, tokenizer: MemoryTokenizer | None = None, *,
-                 train_vision: bool = True, reduction: str = "mean", scene_weight: float = 0.0):
-        super().__init__(policy, reduction=reduction, scene_weight=scene_weight)
+                 train_vision: bool = True, reduction: str = "mean", scene_weight: float = 0.0,
+                 progress_weight: float = 0.0):
+        super().__init__(policy, reduction=reduction, scene_weight=scene_weight, progress_weight=progress_weight)
         self.tokenizer = tokenizer
         self.train_vision = train_vision
         self._apply_freezing()
@@ -240,7 +264,7 @@ class Stage2FinetuneLoss(_NativeActionLoss):
     def _trainable(self):
         g = self.policy.parameter_groups()
         return ((g["vision"] if self.train_vision else []) + g["backbone"] + g["head"] + g["memory"]
-                + self._scene_trainable())
+                + self._read_out_trainable())
 
     def _frozen_modules(self):
         frozen = [] if self.tokenizer is None else [self.tokenizer]

@@ -97,17 +97,19 @@ class NativeMemPolicy(VLAWrapperBase):
                                             nn.GELU(), nn.Linear(SCENE_HIDDEN, cfg.scene_dim))
             self.register_buffer("scene_mean", torch.zeros(cfg.scene_dim))
             self.register_buffer("scene_std", torch.ones(cfg.scene_dim))
+        if cfg.progress_classes:
+            self.add_progress_head(cfg.progress_classes)
         self._update_keys()
 
     # -- parameters by role (the losses freeze by these groups) ----------------------
     def parameter_groups(self) -> dict[str, list[tuple[str, nn.Parameter]]]:
-        """``vision`` (VLA encoder), ``memory`` (W_mem, b_mem), ``head``, ``scene`` (the scene read-out, if
-        any), ``backbone`` (everything else)."""
-        groups = {"vision": [], "memory": [], "head": [], "scene": [], "backbone": []}
+        """``vision`` (VLA encoder), ``memory`` (W_mem, b_mem), ``head``, ``scene`` and ``progress`` (the
+        read-outs, if any), ``backbone`` (everything else)."""
+        groups = {"vision": [], "memory": [], "head": [], "scene": [], "progress": [], "backbone": []}
         for name, param in self.named_parameters():
             root = name.split(".")[0]
             group = {"vision": "vision", "w_mem": "memory", "b_mem": "memory", "head": "head",
-                     "scene_head": "scene"}.get(root, "backbone")
+                     "scene_head": "scene", "progress_head": "progress"}.get(root, "backbone")
             groups[group].append((name, param))
         return groups
 
@@ -242,6 +244,24 @@ class NativeMemPolicy(VLAWrapperBase):
     def predict_scene(self, patches: torch.Tensor, batch: int) -> torch.Tensor:
         """``view_patches`` output [B*V, P, Dv] -> scene labels [B, scene_dim] in the labels' own units."""
         return self.scene_head(patches.reshape(batch, -1)) * self.scene_std + self.scene_mean
+
+    # -- progress read-out (model.progress_classes > 0) -----------------------------------
+    def add_progress_head(self, classes: int) -> None:
+        """A linear read-out of the task stage from the backbone's memory tokens (stage 1 adds it)."""
+        self.config.progress_classes = classes
+        self.progress_head = nn.Linear(self.config.width, classes)
+
+    def progress_objective(self, context: torch.Tensor, valid: torch.Tensor, memory: Memory | None,
+                           stage: torch.Tensor) -> torch.Tensor:
+        """Cross-entropy of the stage reached so far [B] from the mean of the backbone's outputs at the memory
+        tokens, per sample [B] (0 for a sample without memory: nothing to read it from)."""
+        if memory is None or not bool(memory.mask.any()):
+            return context.new_zeros(context.shape[0])
+        start = context.shape[1] - (1 + int(memory.mask.bool().any(0).sum()) * len(self.config.views))  # [b_mem, m]
+        mem_valid = valid[:, start:].float()
+        pooled = (context[:, start:] * mem_valid[..., None]).sum(1) / mem_valid.sum(1, keepdim=True).clamp_min(1)
+        loss = nn.functional.cross_entropy(self.progress_head(pooled), stage.long(), reduction="none")
+        return loss * memory.mask.any(1).float()
 
     def scene_objective(self, patches: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
         """Mean squared error of the standardised read-out, per sample [B]; NaN labels (padding) are skipped."""

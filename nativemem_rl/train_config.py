@@ -63,6 +63,10 @@ class StageConfig:
                                           # encoder learns where things are from the ("label", "scene")
                                           # labels, as a pretrained VLA is co-trained on localisation);
                                           # stage 0 sizes model.scene_dim from the data; 0 = off
+    progress_weight: float = 0.0          # stages 1 and 2: weight of the progress read-out loss (cross-entropy
+                                          # of the task stage reached so far, read from the backbone's memory
+                                          # tokens: memory learns to carry the task's progress); stage 1 adds
+                                          # the head (model.progress_classes from the data); 0 = off
 
 
 @dataclass

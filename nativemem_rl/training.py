@@ -225,8 +225,9 @@ class TrainLog:
         now = time.perf_counter()
         out = {"loss_action": loss, "grad_norm": float(average_losses.get("grad_norm", torch.tensor(0.0))),
                "lr": self.optimizer.param_groups[0]["lr"], "log_pbar": True}
-        if "loss_scene" in average_losses.keys():
-            out["loss_scene"] = float(average_losses["loss_scene"])
+        for key in ("loss_scene", "loss_progress"):
+            if key in average_losses.keys():
+                out[key] = float(average_losses[key])
         if last_step is None:
             self._mark = (step, now)
         elif step - last_step >= self.log_every:
@@ -282,6 +283,8 @@ def build_stage(cfg: TrainConfig, dataset, *, resume_from: Path | None = None,
             # the VLA of stage 0 is frozen; E_mem starts as its encoder, W_mem as its own projection
             tokenizer = MemoryTokenizer.from_policy(policy)
             policy.init_memory_projection()
+            if cfg.stage.progress_weight and not policy.config.progress_classes:
+                policy.add_progress_head(int(dataset.data.get(("next", "stage")).max()) + 1)
         elif tokenizer is None:
             raise CheckpointError(f"stage.init {cfg.stage.init} holds no memory tokenizer; stage 2 starts from "
                                   "a stage 1 checkpoint")
@@ -294,7 +297,8 @@ def build_stage(cfg: TrainConfig, dataset, *, resume_from: Path | None = None,
         loss = ActionLoss(policy, train_vision=cfg.stage.train_vision, scene_weight=weight)
         return StageModel(loss, policy, None, "none", 1)
     if stage == 1:
-        loss = Stage1MemoryLoss(policy, tokenizer, train_vla=cfg.stage.train_vla)
+        loss = Stage1MemoryLoss(policy, tokenizer, train_vla=cfg.stage.train_vla,
+                                progress_weight=cfg.stage.progress_weight)
         return StageModel(loss, policy, tokenizer, "frames", cfg.data.window + 1)
     digest = weights_hash(tokenizer)
     path = Path(cfg.stage.token_cache) if cfg.stage.token_cache else cache_path(cfg.data.cache, digest)
@@ -302,7 +306,8 @@ def build_stage(cfg: TrainConfig, dataset, *, resume_from: Path | None = None,
     if tokens.shape[0] != len(dataset) or tokens.shape[1] != len(policy.config.views):
         raise ValueError(f"token cache {path} has shape {list(tokens.shape)}, the dataset has {len(dataset)} rows "
                          f"and the model {len(policy.config.views)} views")
-    loss = Stage2FinetuneLoss(policy, tokenizer, train_vision=cfg.stage.train_vision, scene_weight=weight)
+    loss = Stage2FinetuneLoss(policy, tokenizer, train_vision=cfg.stage.train_vision, scene_weight=weight,
+                              progress_weight=cfg.stage.progress_weight)
     return StageModel(loss, policy, tokenizer, "cached", cfg.data.capacity, tokens, {"token_cache": str(path), **info})
 
 

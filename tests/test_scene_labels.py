@@ -15,6 +15,7 @@ from nativemem_rl.collectors.dataset import EpisodeDataset, _pad_scene_labels, b
 from nativemem_rl.collectors.mcap_episodes import read_episode, write_episode
 from nativemem_rl.envs import SCENE_LABEL_KEY, make_env, scene_labels
 from nativemem_rl.envs.privileged import scene_label_names
+from nativemem_rl.language import Vocabulary
 from nativemem_rl.losses import ActionLoss
 from nativemem_rl.pipeline import TINY_MODEL
 from nativemem_rl.train_config import load_train_config
@@ -133,3 +134,68 @@ def test_scene_weight_on_episodes_without_labels_names_the_cache(tiny_run, tmp_p
     with pytest.raises(ValueError, match=f"{tmp_path / 'cache'}.*no scene labels"):
         train(stage0(tmp_path / "cache", tmp_path / "s0", "stage.scene_weight=1", "optim.steps=5"))
     assert not (tmp_path / "s0" / "model").exists()
+
+
+def test_the_progress_label_is_the_stage_reached_before_each_step(tiny_run):
+    from nativemem_rl.batches import loss_batch
+
+    dataset = EpisodeDataset(tiny_run / "cache")
+    index = torch.arange(len(dataset))
+    rows = dataset.data[index]
+    rows.set("index", index)
+    batch = loss_batch(dataset.data, rows, lengths=dataset.lengths, vocabulary=Vocabulary.from_instructions(
+        dataset.instructions), instructions=dataset.instructions, horizon=4, max_words=24)
+    stage, reached = batch.get(("label", "stage")), dataset.data.get(("next", "stage")).reshape(-1)
+    for start, length in zip(dataset.starts.tolist(), dataset.lengths.tolist()):
+        assert stage[start] == 0  # nothing reached before an episode's first step
+        assert torch.equal(stage[start + 1:start + length], reached[start:start + length - 1])
+    # the tiny run's expert episodes reach every stage of PutBackBlock, S3 (success) with their last step
+    assert int(stage.max()) == 2 and int(reached.max()) == 3
+
+
+def test_the_progress_read_out_trains_the_tokenizer_through_the_frozen_vla_and_needs_memory():
+    from nativemem_rl.losses import Stage1MemoryLoss
+    from nativemem_rl.memory_tokenizer import MemoryTokenizer
+    from tiny_models import random_batch
+
+    policy = tiny_policy()
+    with pytest.raises(ValueError, match="model.progress_classes"):
+        Stage1MemoryLoss(policy, MemoryTokenizer.from_policy(policy), progress_weight=1.0)
+    policy.add_progress_head(4)
+    tokenizer = MemoryTokenizer.from_policy(policy)
+    loss = Stage1MemoryLoss(policy, tokenizer, progress_weight=1.0)
+    trainable = {id(p) for p in loss.trainable_parameters()}
+    assert {id(p) for p in policy.progress_head.parameters()} <= trainable
+    assert not {id(p) for p in policy.blocks.parameters()} & trainable  # the VLA stays frozen
+    td = random_batch(policy, 6, frames=3)
+    td.set(("label", "stage"), torch.tensor([0, 1, 2, 3, 0, 1]))
+    out = loss(td)
+    out["loss_progress"].backward()  # the progress loss alone reaches E_mem (through the frozen backbone)
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in tokenizer.parameters())
+    td.set(("history", "mask"), torch.zeros(6, 3, dtype=torch.bool))  # no memory: nothing to read progress from
+    assert loss(td)["loss_progress"].item() == 0.0
+
+
+def test_scene_and_progress_read_outs_train_through_the_pipeline_and_the_policy_evaluates(tiny_run, tmp_path,
+                                                                                           capfd):
+    import shutil
+
+    from nativemem_rl.checkpoint import load_checkpoint
+    from nativemem_rl.cli import main
+    from nativemem_rl.pipeline import run_pipeline
+
+    shutil.copytree(tiny_run / "demos", tmp_path / "run" / "demos")  # the same episodes, collected once
+    run_pipeline(TASK, "tiny", tmp_path / "run", progress=False,
+                 overrides=["stage.scene_weight=1", "stage.progress_weight=1"])
+    for stage in (1, 2):
+        rows = [r.split(",") for r in (tmp_path / f"run/stage{stage}/logs/stage{stage}/scalars/loss_progress.csv")
+                .read_text().splitlines()]
+        assert rows and all(math.isfinite(float(v)) for _, v in rows)
+    rows = [r.split(",") for r in (tmp_path / "run/stage2/logs/stage2/scalars/loss_scene.csv").read_text().splitlines()]
+    assert rows
+    policy, tokenizer, _ = load_checkpoint(tmp_path / "run" / "stage2" / "model")
+    assert (policy.config.scene_dim, policy.config.progress_classes) == (13, 4) and tokenizer is not None
+    capfd.readouterr()
+    assert main(["eval", "--policy", str(tmp_path / "run" / "stage2" / "model"), "--task", TASK, "--episodes", "1",
+                 "--num-envs", "1", "--out", str(tmp_path / "eval"), "--no-progress"]) == 0
+    assert (tmp_path / "eval" / "eval.json").is_file()
