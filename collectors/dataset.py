@@ -122,8 +122,7 @@ def _pad_scene_labels(rows: list[TensorDict]) -> list[TensorDict]:
         return rows
     width = max(widths)
     for r in rows:
-        labels = r.get(key)
-        r.set(key, torch.cat([labels, labels.new_full((*labels.shape[:-1], width - labels.shape[-1]), float("nan"))], -1))
+        r.set(key, torch.nn.functional.pad(r.get(key), (0, width - r.get(key).shape[-1]), value=float("nan")))
     return rows
 
 

@@ -162,11 +162,8 @@ def scene_labels_of(dataset, scene_weight: float) -> torch.Tensor | None:
 
 def scene_statistics(labels: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Per-label mean and std over the rows, NaN (a task without that label) skipped."""
-    known = ~labels.isnan()
-    count = known.sum(0).clamp_min(1)
-    mean = labels.nan_to_num().sum(0) / count
-    var = (((labels - mean).nan_to_num()) ** 2).sum(0) / count
-    return mean, var.sqrt()
+    mean = labels.nanmean(0)
+    return mean, (labels - mean).square().nanmean(0).sqrt()
 
 
 # -- learning rate ---------------------------------------------------------------------------------------
