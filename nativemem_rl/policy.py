@@ -228,10 +228,9 @@ class NativeMemPolicy(VLAWrapperBase):
             x = block(x, mask=mask)
         return self.norm(x), valid
 
-    def objective(self, images, state, words, target, is_pad=None, memory: Memory | None = None,
-                  patches: torch.Tensor | None = None) -> torch.Tensor:
+    def objective(self, images, state, words, target, is_pad=None, memory: Memory | None = None) -> torch.Tensor:
         """The base policy's native action loss, per sample [B]."""
-        context, valid = self.encode(images, state, words, memory, patches)
+        context, valid = self.encode(images, state, words, memory)
         return self.head.objective(context, valid, target, is_pad)
 
     # -- scene read-out (model.scene_dim > 0) --------------------------------------------
