@@ -6,7 +6,8 @@ robot's own ``tcp_pos``, which the proprioceptive state already holds). A camera
 current frame; the recorded progress (``stage``, ``original_pad``, ``order``, ...) is memory and is
 never a label. Collection writes them as ``("label", "scene")``; a policy built with
 ``model.scene_dim`` learns to read them off its views (``stage.scene_weight``), as a pretrained VLA
-is co-trained on object localisation.
+is co-trained on object localisation. (With ``model.scene_token`` the action reads the policy's own
+estimate from its views, never the label.)
 """
 
 from __future__ import annotations

@@ -47,10 +47,12 @@ class NativeMemConfig:
     flow_steps: int = 10                 # Euler steps when sampling a chunk (flow head)
     flow_time_alpha: float = 1.5         # flow time t ~ Beta(alpha, beta), pi0's choice emphasises noisy t
     flow_time_beta: float = 1.0
-    # -- scene read-out (a training signal only; the action never reads it) ---
+    # -- scene read-out (a training signal; with scene_token the action reads its estimate too) ---
     scene_dim: int = 0                   # > 0: an MLP from the current views' patch tokens predicts this many
                                          # standardised scene labels ("label", "scene"), trained with
                                          # stage.scene_weight; 0 = no read-out head
+    scene_token: bool = False            # the read-out's estimate (detached: only the scene loss trains the
+                                         # read-out) enters x_prompt as one more token; needs scene_dim > 0
     progress_classes: int = 0            # > 0: a linear read-out of the backbone's memory tokens predicts the
                                          # task stage reached so far (one of this many), trained with
                                          # stage.progress_weight from stage 1 on; 0 = none

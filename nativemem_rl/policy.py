@@ -9,8 +9,9 @@ The backbone is a transformer over
   per view: every patch token cut to 16 features and flattened through one
   linear layer, so where things lie reaches the backbone without attention
   having to find the patch first);
-- x_prompt: one token per instruction word (word + position embedding) and one
-  token for the proprioceptive state;
+- x_prompt: one token per instruction word (word + position embedding), one
+  token for the proprioceptive state and, with ``scene_token``, one for the
+  scene read-out's estimate of where things are (computed from x_obs's patches);
 - M_t = [b_mem, {m_τ^v}] with m_τ^v = W_mem q̂_τ^v (eqs. 5, 6), plus the same view
   embedding as x_obs and a sinusoidal encoding of the control step τ at which
   the frame was seen. Memory slots are unordered (``MemoryTokens`` keeps a ring
@@ -97,6 +98,11 @@ class NativeMemPolicy(VLAWrapperBase):
                                             nn.GELU(), nn.Linear(SCENE_HIDDEN, cfg.scene_dim))
             self.register_buffer("scene_mean", torch.zeros(cfg.scene_dim))
             self.register_buffer("scene_std", torch.ones(cfg.scene_dim))
+        if cfg.scene_token:
+            if not cfg.scene_dim:
+                raise ValueError("model.scene_token needs a scene read-out (model.scene_dim > 0: train stage 0 "
+                                 "with stage.scene_weight > 0 on data with scene labels)")
+            self.scene_in = nn.Linear(cfg.scene_dim, width)
         if cfg.progress_classes:
             self.add_progress_head(cfg.progress_classes)
         self._update_keys()
@@ -188,11 +194,15 @@ class NativeMemPolicy(VLAWrapperBase):
         x = x.unflatten(0, (b, v)) + self.view_embed[None, :, None]
         return x.flatten(1, 2)
 
-    def prompt_tokens(self, words: torch.Tensor, state: torch.Tensor):
-        """x_prompt(ℓ, s): words [B, Nw] (0 = pad) and state [B, S] -> tokens [B, Nw + 1, width], valid."""
+    def prompt_tokens(self, words: torch.Tensor, state: torch.Tensor, patches: torch.Tensor | None = None):
+        """x_prompt(ℓ, s): words [B, Nw] (0 = pad) and state [B, S] -> tokens [B, Nw + 1, width], valid.
+        With ``scene_token``, ``patches`` (``view_patches`` output) adds the scene token: [B, Nw + 2, width]."""
         n = words.shape[1]
-        x = torch.cat([self.word_embed(words) + self.word_position[:n], self.state_in(state)[:, None]], 1)
-        valid = torch.cat([words != 0, words.new_ones(words.shape[0], 1, dtype=torch.bool)], 1)
+        extra = [self.state_in(state)[:, None]]
+        if self.config.scene_token:
+            extra.append(self.scene_in(self.scene_head(patches.reshape(words.shape[0], -1)).detach())[:, None])
+        x = torch.cat([self.word_embed(words) + self.word_position[:n], *extra], 1)
+        valid = torch.cat([words != 0, words.new_ones(words.shape[0], len(extra), dtype=torch.bool)], 1)
         return x, valid
 
     def memory_tokens(self, memory: Memory):
@@ -214,8 +224,9 @@ class NativeMemPolicy(VLAWrapperBase):
 
     def encode(self, images, state, words, memory: Memory | None = None, patches: torch.Tensor | None = None):
         """Backbone tokens over x_t = [x_obs, x_prompt, M_t] (eq. 7) -> (context [B, S, width], valid [B, S])."""
+        patches = self.view_patches(images) if patches is None else patches
         obs = self.observation_tokens(images, patches)
-        prompt, prompt_valid = self.prompt_tokens(words, state)
+        prompt, prompt_valid = self.prompt_tokens(words, state, patches)
         parts = [obs, prompt]
         valid = [torch.ones(obs.shape[:2], dtype=torch.bool, device=obs.device), prompt_valid]
         if memory is not None and bool(memory.mask.any()):

@@ -77,6 +77,26 @@ def test_scene_weight_needs_a_read_out_head():
     assert not {id(p) for p in ActionLoss(tiny_policy(scene_dim=5)).trainable_parameters()} & heads
 
 
+def test_the_scene_token_gives_the_action_the_read_out_estimate_without_training_the_read_out():
+    from tiny_models import random_batch
+
+    with pytest.raises(ValueError, match="model.scene_token needs a scene read-out"):
+        tiny_policy(scene_token=True)
+    policy = tiny_policy(scene_dim=5, scene_token=True)
+    td = random_batch(policy, 4)
+    images, state, words, _ = policy.read_observation(td)
+    context, valid = policy.encode(images, state, words)
+    assert context.shape[1] == tiny_policy(scene_dim=5).encode(images, state, words)[0].shape[1] + 1
+    before = policy.sample_chunk(images, state, words)
+    with torch.no_grad():
+        policy.scene_head[-1].bias.add_(1.0)  # another estimate of where things are ...
+    assert not torch.allclose(policy.sample_chunk(images, state, words), before)  # ... another action
+    loss = ActionLoss(policy)  # the action loss alone: it reaches the token's projection, not the read-out
+    loss(td)["loss_action"].backward()
+    assert policy.scene_in.weight.grad.abs().sum() > 0
+    assert all(p.grad is None for p in policy.scene_head.parameters())
+
+
 def stage0(cache, out, *extra):
     cfg, _ = load_train_config(None, [*TINY_MODEL, f"data.cache={cache}", *FAST, f"run.out={out}", *extra],
                                base={"stage": {"stage": 0}})
@@ -176,8 +196,8 @@ def test_the_progress_read_out_trains_the_tokenizer_through_the_frozen_vla_and_n
     assert loss(td)["loss_progress"].item() == 0.0
 
 
-def test_scene_and_progress_read_outs_train_through_the_pipeline_and_the_policy_evaluates(tiny_run, tmp_path,
-                                                                                           capfd):
+def test_scene_and_progress_read_outs_and_the_scene_token_train_through_the_pipeline_and_the_policy_evaluates(
+        tiny_run, tmp_path, capfd):
     import shutil
 
     from nativemem_rl.checkpoint import load_checkpoint
@@ -186,7 +206,7 @@ def test_scene_and_progress_read_outs_train_through_the_pipeline_and_the_policy_
 
     shutil.copytree(tiny_run / "demos", tmp_path / "run" / "demos")  # the same episodes, collected once
     run_pipeline(TASK, "tiny", tmp_path / "run", progress=False,
-                 overrides=["stage.scene_weight=1", "stage.progress_weight=1"])
+                 overrides=["stage.scene_weight=1", "stage.progress_weight=1", "model.scene_token=true"])
     for stage in (1, 2):
         rows = [r.split(",") for r in (tmp_path / f"run/stage{stage}/logs/stage{stage}/scalars/loss_progress.csv")
                 .read_text().splitlines()]
@@ -195,6 +215,7 @@ def test_scene_and_progress_read_outs_train_through_the_pipeline_and_the_policy_
     assert rows
     policy, tokenizer, _ = load_checkpoint(tmp_path / "run" / "stage2" / "model")
     assert (policy.config.scene_dim, policy.config.progress_classes) == (13, 4) and tokenizer is not None
+    assert policy.config.scene_token and policy.scene_in.weight.shape == (policy.config.width, 13)
     capfd.readouterr()
     assert main(["eval", "--policy", str(tmp_path / "run" / "stage2" / "model"), "--task", TASK, "--episodes", "1",
                  "--num-envs", "1", "--out", str(tmp_path / "eval"), "--no-progress"]) == 0
