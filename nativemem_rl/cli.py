@@ -138,7 +138,7 @@ def pipeline_cmd(args) -> int:
     from nativemem_rl.pipeline import stage_root
 
     report = run_pipeline(args.task, args.preset, out, progress=not args.no_progress, overrides=args.overrides,
-                          variant=args.variant)
+                          variant=args.variant, episodes=args.episodes)
     print(Path(stage_root(Path(out), args.variant), "pipeline.md").read_text())
     print(json.dumps(report))
     return 0
@@ -263,6 +263,7 @@ def add_training_verbs(sub) -> None:
     p.add_argument("--task", required=True, help="e.g. PutBackBlock-v1")
     p.add_argument("--preset", required=True, choices=["cpu-small", "tiny", "full"])
     p.add_argument("--out", help="run folder (default runs/pipeline_<task>_<preset>)")
+    p.add_argument("--episodes", type=int, help="demonstrations to collect (default: the preset's; cpu-small 64)")
     p.add_argument("--variant", default="nativemem",
                    help="ablation of stages 1-2: nativemem | no-stage1 | unfrozen-vla | sparse-0.5hz "
                         "(shares the demos, cache and stage 0 of --out; stages in <out>/variants/<name>)")

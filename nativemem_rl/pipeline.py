@@ -104,9 +104,15 @@ def stage_config(stage: int, preset: str, out: Path, overrides=(), variant: str 
     return cfg, raw
 
 
-def collect_settings(preset: str, out: Path, overrides=()) -> dict:
-    """The preset's collection, rendered at the stage 0 model's image size (``model.image_size=...`` sets both)."""
-    return {**PRESETS[preset]["collect"], "image_size": stage_config(0, preset, out, overrides)[0].model.image_size}
+def collect_settings(preset: str, out: Path, overrides=(), episodes: int | None = None) -> dict:
+    """The preset's collection, rendered at the stage 0 model's image size (``model.image_size=...`` sets both);
+    ``episodes`` replaces the preset's number of demonstrations."""
+    settings = {**PRESETS[preset]["collect"], "image_size": stage_config(0, preset, out, overrides)[0].model.image_size}
+    if episodes is not None:
+        if episodes < 1:
+            raise ValueError(f"episodes must be at least 1, got {episodes}")
+        settings["episodes"] = episodes
+    return settings
 
 
 def write_untrained_stage1(cfg) -> Path:
@@ -126,7 +132,7 @@ def write_untrained_stage1(cfg) -> Path:
 
 
 def run_pipeline(task: str, preset: str, out: str | Path, *, progress: bool = True, overrides=(),
-                 variant: str = "nativemem") -> dict:
+                 variant: str = "nativemem", episodes: int | None = None) -> dict:
     """-> a report dict (also written to ``<stages>/pipeline.json`` and ``.md``; see ``VARIANTS``)."""
     from .collectors.collect import CollectConfig, collect
     from .collectors.dataset import build_cache
@@ -147,7 +153,7 @@ def run_pipeline(task: str, preset: str, out: str | Path, *, progress: bool = Tr
         print(f"[pipeline] {name}: {'already done' if skipped else 'done'} in {steps[-1]['seconds']:.1f} s")
 
     t0 = time.perf_counter()
-    c = collect_settings(preset, out, overrides)
+    c = collect_settings(preset, out, overrides, episodes)
     result = collect(CollectConfig(task=task, out=str(out / "demos"), obs_mode="rgb", resume=True, progress=progress,
                                    **c))
     record("collect", not result.written, t0, episodes=c["episodes"], written=len(result.written),

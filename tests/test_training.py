@@ -200,6 +200,10 @@ def test_the_pipeline_renders_demonstrations_at_the_stage0_image_size(tmp_path):
     bigger = collect_settings("cpu-small", tmp_path, ["model.image_size=128", "model.patch_size=32"])
     assert bigger == {**PRESETS["cpu-small"]["collect"], "image_size": 128}
     assert collect_settings("tiny", tmp_path, [])["image_size"] == 32
+    assert collect_settings("cpu-small", tmp_path, [], episodes=256) == {**PRESETS["cpu-small"]["collect"],
+                                                                          "episodes": 256}
+    with pytest.raises(ValueError, match="episodes must be at least 1, got 0"):
+        collect_settings("cpu-small", tmp_path, [], episodes=0)
 
 
 def test_prioritized_sampling_prefers_high_loss_rows_and_resumes_exactly(cache, tmp_path):
