@@ -106,13 +106,9 @@ def stage_config(stage: int, preset: str, out: Path, overrides=(), variant: str 
 
 def collect_settings(preset: str, out: Path, overrides=(), episodes: int | None = None) -> dict:
     """The preset's collection, rendered at the stage 0 model's image size (``model.image_size=...`` sets both);
-    ``episodes`` replaces the preset's number of demonstrations."""
+    ``episodes`` replaces the preset's number of demonstrations (``CollectConfig`` validates it)."""
     settings = {**PRESETS[preset]["collect"], "image_size": stage_config(0, preset, out, overrides)[0].model.image_size}
-    if episodes is not None:
-        if episodes < 1:
-            raise ValueError(f"episodes must be at least 1, got {episodes}")
-        settings["episodes"] = episodes
-    return settings
+    return settings if episodes is None else {**settings, "episodes": episodes}
 
 
 def write_untrained_stage1(cfg) -> Path:

@@ -194,7 +194,7 @@ def test_tiny_pipeline_end_to_end_then_skips_everything(tmp_path, capfd):
 
 
 def test_the_pipeline_renders_demonstrations_at_the_stage0_image_size(tmp_path):
-    from nativemem_rl.pipeline import PRESETS, collect_settings
+    from nativemem_rl.pipeline import PRESETS, collect_settings, run_pipeline
 
     assert collect_settings("cpu-small", tmp_path, []) == PRESETS["cpu-small"]["collect"]
     bigger = collect_settings("cpu-small", tmp_path, ["model.image_size=128", "model.patch_size=32"])
@@ -202,8 +202,9 @@ def test_the_pipeline_renders_demonstrations_at_the_stage0_image_size(tmp_path):
     assert collect_settings("tiny", tmp_path, [])["image_size"] == 32
     assert collect_settings("cpu-small", tmp_path, [], episodes=256) == {**PRESETS["cpu-small"]["collect"],
                                                                           "episodes": 256}
-    with pytest.raises(ValueError, match="episodes must be at least 1, got 0"):
-        collect_settings("cpu-small", tmp_path, [], episodes=0)
+    with pytest.raises(ValueError, match=r"episodes=0 \(must be >= 1\)"):
+        run_pipeline("PutBackBlock-v1", "tiny", tmp_path / "run", progress=False, episodes=0)
+    assert not (tmp_path / "run" / "demos").exists()
 
 
 def test_prioritized_sampling_prefers_high_loss_rows_and_resumes_exactly(cache, tmp_path):
