@@ -197,6 +197,8 @@ def add_eval_verbs(sub) -> None:
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--bc-baseline", action="store_true",
                    help="also run behaviour cloning with as many new (noisy-expert) labels, for the comparison plot")
+    p.add_argument("--bc-only", action="store_true",
+                   help="run only that behaviour-cloning chain (e.g. in its own --out, beside a DAgger run)")
     p.add_argument("overrides", nargs="*", metavar="key=value", help="stage 2 config overrides")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=dagger_cmd)
@@ -223,7 +225,7 @@ def dagger_cmd(args) -> int:
     cfg = DaggerConfig(policy=args.policy, task=args.task, out=args.out, iters=args.iters,
                        episodes_per_iter=args.episodes_per_iter, beta=args.beta, steps_per_iter=args.steps_per_iter,
                        eval_episodes=args.eval_episodes, eval_sampling=args.eval_sampling, workers=args.workers,
-                       bc_baseline=args.bc_baseline,
+                       bc_baseline=args.bc_baseline, bc_only=args.bc_only,
                        progress=not args.no_progress, overrides=args.overrides)
     report = run_dagger(cfg)
     print(Path(args.out, "dagger.md").read_text())

@@ -14,6 +14,7 @@ Iteration i:
 With ``bc_baseline=True`` a second chain continues stage 2 from the same start on the same
 number of new expert labels collected by the noisy expert instead of the policy (behaviour
 cloning with as many labels), so the plot compares the two at equal label counts.
+``bc_only=True`` runs that chain alone (for instance in its own folder, beside a DAgger run).
 Finished iterations are skipped when the command is run again: collections resume, trained models and
 evaluation reports of the same policy, seed, episode count and sampling are reused.
 """
@@ -66,6 +67,7 @@ class DaggerConfig:
     eval_sampling: str = "deterministic"  # chunk sampling of the evaluations (EvalConfig.sampling)
     workers: int = 2
     bc_baseline: bool = False
+    bc_only: bool = False        # only the behaviour-cloning chain (e.g. beside a DAgger run in another folder)
     noise_std: float = 0.3       # BC baseline's noisy expert
     progress: bool = True
     overrides: list = field(default_factory=list)
@@ -184,8 +186,8 @@ def run_dagger(cfg: DaggerConfig) -> dict:
     start = _evaluate_once(cfg, cfg.policy, out / "eval_start")
     start_labels = json.loads((Path(saved["data"]["cache"]) / "manifest.json").read_text())["total_steps"]
     first = {"iteration": -1, "beta": None, "model": cfg.policy, "expert_labels": start_labels, **_scores(start)}
-    rows = [{"chain": "dagger", **first}] + _chain(cfg, "dagger", "dagger", 0, demos)
-    if cfg.bc_baseline:
+    rows = [] if cfg.bc_only else [{"chain": "dagger", **first}] + _chain(cfg, "dagger", "dagger", 0, demos)
+    if cfg.bc_baseline or cfg.bc_only:
         rows += [{"chain": "bc", **first}] + _chain(cfg, "bc", "bc", 500, demos)
     report = {"task": cfg.task, "start": cfg.policy, "betas": cfg.betas, "eval_sampling": cfg.eval_sampling,
               "rows": rows}

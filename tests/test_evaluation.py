@@ -179,6 +179,14 @@ def test_dagger_aggregates_labelled_rollouts_and_fine_tunes(tiny_run, tmp_path, 
     rows = json.loads((out / "dagger.json").read_text())["rows"]
     assert rows[:2] == report["rows"] and rows[2]["iteration"] == 1 and rows[2]["episodes"] == 7
     assert rows[2]["expert_labels"] > row["expert_labels"]
+    # the behaviour-cloning chain alone, in its own folder: no DAgger chain, the noisy expert's labels added
+    bc_out = tmp_path / "bc"
+    assert main(["dagger", "--policy", str(start), "--task", TASK, "--out", str(bc_out), "--iters", "1",
+                 "--episodes-per-iter", "2", "--steps-per-iter", "4", "--eval-episodes", "2", "--bc-only",
+                 "--no-progress"]) == 0
+    bc_rows = json.loads((bc_out / "dagger.json").read_text())["rows"]
+    assert [r["chain"] for r in bc_rows] == ["bc", "bc"] and not (bc_out / "dagger").exists()
+    assert bc_rows[1]["rollouts"] == 2 and bc_rows[1]["expert_labels"] > bc_rows[0]["expert_labels"]
 
 
 def test_experiment_reuses_only_a_report_of_the_same_policy_episodes_seed_and_sampling(tmp_path):
