@@ -183,14 +183,15 @@ def add_eval_verbs(sub) -> None:
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=eval_cmd)
     p = sub.add_parser("dagger", help=dagger_cmd.__doc__, description=dagger_cmd.__doc__)
-    p.add_argument("--policy", required=True, help="stage 2 checkpoint folder to start from")
+    p.add_argument("--policy", required=True, help="stage 2 checkpoint folder to start from, or a memory-free "
+                   "stage 0 one (continued by stage 0: the memory-free baseline trained the same way)")
     p.add_argument("--task", required=True)
     p.add_argument("--out", required=True, help="run folder: data/, cache/, iter_NN/, dagger.json/.md/.png")
     p.add_argument("--iters", type=int, default=3)
     p.add_argument("--episodes-per-iter", type=int, default=16)
     p.add_argument("--beta", default="0.5,0.25,0",
                    help="expert-mixing probability per iteration: comma list (last repeats) or exp:BASE")
-    p.add_argument("--steps-per-iter", type=int, default=500, help="stage 2 optimizer steps per iteration")
+    p.add_argument("--steps-per-iter", type=int, default=500, help="optimizer steps per iteration")
     p.add_argument("--eval-episodes", type=int, default=50)
     p.add_argument("--eval-sampling", choices=["deterministic", "random"], default="deterministic",
                    help="chunk sampling of the evaluations (see nativemem eval --sampling)")
@@ -199,7 +200,7 @@ def add_eval_verbs(sub) -> None:
                    help="also run behaviour cloning with as many new (noisy-expert) labels, for the comparison plot")
     p.add_argument("--bc-only", action="store_true",
                    help="run only that behaviour-cloning chain (e.g. in its own --out, beside a DAgger run)")
-    p.add_argument("overrides", nargs="*", metavar="key=value", help="stage 2 config overrides")
+    p.add_argument("overrides", nargs="*", metavar="key=value", help="config overrides of the continued stage")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=dagger_cmd)
     p = sub.add_parser("experiment", help=experiment_cmd.__doc__, description=experiment_cmd.__doc__)
@@ -219,7 +220,7 @@ def add_eval_verbs(sub) -> None:
 
 
 def dagger_cmd(args) -> int:
-    """DAgger: roll out a stage 2 policy (beta-mixed with the expert), label every state, aggregate, fine-tune, evaluate."""
+    """DAgger: roll out a policy (beta-mixed with the expert), label every state, aggregate, fine-tune, evaluate."""
     from nativemem_rl.dagger import DaggerConfig, run_dagger
 
     cfg = DaggerConfig(policy=args.policy, task=args.task, out=args.out, iters=args.iters,

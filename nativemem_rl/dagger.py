@@ -1,4 +1,4 @@
-"""DAgger-style online fine-tuning of a stage 2 NativeMEM checkpoint.
+"""DAgger-style online fine-tuning of a stage 2 NativeMEM checkpoint (or of a memory-free stage 0 one).
 
 Iteration i:
 
@@ -8,7 +8,8 @@ Iteration i:
 2. add the episodes to the dataset: ``out/data`` holds hard links to the original episode
    files and to every iteration's rollouts (no copy, nothing rewritten), rebuilt into
    ``out/cache`` and its q̂ token cache (the tokenizer stays frozen, so cached q̂ stay valid);
-3. continue stage 2 from the current checkpoint on the aggregated data (``data.target=expert``);
+3. continue training from the current checkpoint on the aggregated data (``data.target=expert``): stage 2
+   for a NativeMEM checkpoint, stage 0 for a memory-free one (the Table 1 baseline trained the same way);
 4. evaluate on the held-out episodes.
 
 With ``bc_baseline=True`` a second chain continues stage 2 from the same start on the same
@@ -55,7 +56,7 @@ def parse_beta(schedule: str, iters: int) -> list[float]:
 
 @dataclass
 class DaggerConfig:
-    policy: str                  # stage 2 checkpoint to start from
+    policy: str                  # stage 2 checkpoint to start from, or a memory-free stage 0 one
     task: str
     out: str
     iters: int = 3
@@ -79,9 +80,10 @@ class DaggerConfig:
             raise ValueError("dagger config: " + "; ".join(bad))
         meta = read_meta(self.policy)
         stage = meta.get("extra", {}).get("train_config", {}).get("stage", {}).get("stage")
-        if not meta.get("has_tokenizer") or stage != 2:
+        if (stage, bool(meta.get("has_tokenizer"))) not in ((2, True), (0, False)):
             raise ValueError(f"dagger --policy {self.policy}: expected a stage 2 checkpoint with a memory tokenizer "
-                             f"(got stage {stage}, tokenizer {bool(meta.get('has_tokenizer'))})")
+                             f"or a memory-free stage 0 one (got stage {stage}, tokenizer "
+                             f"{bool(meta.get('has_tokenizer'))})")
         self.betas = parse_beta(self.beta, self.iters)
 
 
@@ -102,7 +104,8 @@ def _link_prefix(name: str) -> int:
     return int(Path(name).stem.split("_")[1]) // 100_000
 
 
-def _stage2_config(start: str, cache: Path, out: Path, steps: int, overrides) -> TrainConfig:
+def _continue_config(start: str, cache: Path, out: Path, steps: int, overrides) -> TrainConfig:
+    """``start``'s own stage (2, or 0 for a memory-free policy) continued from it on ``cache`` for ``steps``."""
     from .train_config import load_train_config
 
     saved = read_meta(start)["extra"]["train_config"]
@@ -155,8 +158,9 @@ def _chain(cfg: DaggerConfig, name: str, label: str, seed_offset: int, demos: Pa
         collect(collect_cfg)
         _link_episodes(it / "rollouts", data, i + 1)
         build_cache(data, cache)
-        write_token_cache(current, cache, progress=cfg.progress)
-        train_cfg, _ = _stage2_config(current, cache, it / "train", cfg.steps_per_iter, cfg.overrides)
+        if read_meta(current).get("has_tokenizer"):  # stage 2 reads cached q̂; stage 0 has no memory
+            write_token_cache(current, cache, progress=cfg.progress)
+        train_cfg, _ = _continue_config(current, cache, it / "train", cfg.steps_per_iter, cfg.overrides)
         if not completed_model(train_cfg.run.out):
             train(train_cfg)
         current = str(it / "train" / "model")

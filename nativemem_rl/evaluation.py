@@ -159,7 +159,7 @@ class EvalConfig:
 def training_seeds(checkpoint: str | Path) -> tuple[set[int], list[str]]:
     """Episode seeds of every dataset the checkpoint chain was trained on -> (seeds, manifests read).
 
-    Follows ``stage.init`` back to stage 0; raises if a training cache cannot be found."""
+    Follows ``stage.init`` back to the first checkpoint; raises if a training cache cannot be found."""
     from .checkpoint import read_meta
 
     seeds, manifests, folder, seen = set(), [], Path(checkpoint), set()
@@ -176,7 +176,7 @@ def training_seeds(checkpoint: str | Path) -> tuple[set[int], list[str]]:
             manifests.append(str(manifest))
             seeds.update(int(f["seed"]) for f in json.loads(manifest.read_text())["files"])
         init = train_config.get("stage", {}).get("init") or ""
-        folder = Path(init) if init and int(train_config["stage"]["stage"]) > 0 else None
+        folder = Path(init) if init else None
     return seeds, manifests
 
 

@@ -5,7 +5,7 @@
 ``run`` (``RunConfig``). ``load_train_config(path, ["optim.lr=1e-4", ...])``
 applies ``key=value`` overrides (dotted keys, values parsed as YAML scalars);
 an unknown key or a value of the wrong type is an error naming the dotted key.
-For stages 1 and 2 the model comes from the ``stage.init`` checkpoint; a
+For stages 1 and 2 (and stage 0 when it is set) the model comes from the ``stage.init`` checkpoint; a
 ``model`` section that disagrees with it is an error (see ``training``).
 """
 
@@ -55,7 +55,8 @@ class OptimConfig:
 @dataclass
 class StageConfig:
     stage: int = 0                        # 0: single-frame VLA; 1: memory tokenizer; 2: fine-tune with memory
-    init: str = ""                        # checkpoint to start from (stage 1: stage 0's, stage 2: stage 1's)
+    init: str = ""                        # checkpoint to start from (stage 1: stage 0's, stage 2: stage 1's;
+                                          # stage 0: optional, continues a stage 0 checkpoint, as DAgger does)
     train_vision: bool = True             # stages 0 and 2: also train the VLA's vision encoder
     token_cache: str = ""                 # stage 2: q̂ cache file; "" = the one of init's tokenizer in data.cache
     train_vla: bool = False               # stage 1 ablation: also train the VLA (the paper freezes it)

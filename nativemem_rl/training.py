@@ -253,7 +253,7 @@ def _model_matches(given: dict, model: NativeMemConfig, source: str) -> None:
         value = list(value) if isinstance(value, tuple) else value
         if key in saved and saved[key] != value:
             raise ValueError(f"model.{key}={value!r} but the checkpoint {source} has {saved[key]!r} "
-                             "(stages 1 and 2 keep the model of their init checkpoint)")
+                             "(a stage started from a checkpoint keeps its model)")
 
 
 def build_stage(cfg: TrainConfig, dataset, *, resume_from: Path | None = None,
@@ -263,7 +263,7 @@ def build_stage(cfg: TrainConfig, dataset, *, resume_from: Path | None = None,
     labels = scene_labels_of(dataset, weight)
     if resume_from is not None:
         policy, tokenizer, _ = load_checkpoint(resume_from)
-    elif stage == 0:
+    elif stage == 0 and not cfg.stage.init:
         if labels is not None:
             if cfg.model.scene_dim not in (0, labels.shape[-1]):
                 raise ValueError(f"model.scene_dim={cfg.model.scene_dim} but {dataset.path} has "
@@ -275,6 +275,9 @@ def build_stage(cfg: TrainConfig, dataset, *, resume_from: Path | None = None,
         tokenizer = None
     else:
         policy, tokenizer, _ = load_checkpoint(cfg.stage.init)
+        if stage == 0 and tokenizer is not None:
+            raise CheckpointError(f"stage.init {cfg.stage.init} holds a memory tokenizer; stage 0 continues a "
+                                  "memory-free (stage 0) checkpoint")
         _model_matches(given_model, policy.config, cfg.stage.init)
         if stage == 1:
             # the VLA of stage 0 is frozen; E_mem starts as its encoder, W_mem as its own projection
@@ -282,7 +285,7 @@ def build_stage(cfg: TrainConfig, dataset, *, resume_from: Path | None = None,
             policy.init_memory_projection()
             if cfg.stage.progress_weight and not policy.config.progress_classes:
                 policy.add_progress_head(int(dataset.data.get(("next", "stage")).max()) + 1)
-        elif tokenizer is None:
+        elif stage == 2 and tokenizer is None:
             raise CheckpointError(f"stage.init {cfg.stage.init} holds no memory tokenizer; stage 2 starts from "
                                   "a stage 1 checkpoint")
     cfg.model = policy.config
@@ -447,7 +450,7 @@ def train(cfg: TrainConfig, *, evaluate: Evaluate | None = None, given_model: di
             if saved:  # fields added since that checkpoint was written compare at their defaults
                 saved = TrainConfig.from_dict(saved).to_dict()
             now = cfg.to_dict()
-            if cfg.stage.stage:  # stages 1 and 2 take the model from their init checkpoint
+            if cfg.stage.init:  # a stage started from a checkpoint takes that checkpoint's model
                 now["model"] = saved.get("model", {})
             elif not now["model"].get("scene_dim") and cfg.stage.scene_weight:  # sized from the data
                 now["model"]["scene_dim"] = saved.get("model", {}).get("scene_dim", 0)

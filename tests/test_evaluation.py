@@ -189,6 +189,32 @@ def test_dagger_aggregates_labelled_rollouts_and_fine_tunes(tiny_run, tmp_path, 
     assert bc_rows[1]["rollouts"] == 2 and bc_rows[1]["expert_labels"] > bc_rows[0]["expert_labels"]
 
 
+def test_dagger_continues_a_memory_free_stage0_policy_by_stage0(tiny_run, tmp_path):
+    from nativemem_rl.checkpoint import read_meta
+    from nativemem_rl.dagger import DaggerConfig
+
+    with pytest.raises(ValueError, match="got stage 1, tokenizer True"):
+        DaggerConfig(policy=str(tiny_run / "stage1" / "model"), task=TASK, out=str(tmp_path / "refused"))
+    start = tiny_run / "stage0" / "model"
+    out = tmp_path / "memory_free"
+    assert main(["dagger", "--policy", str(start), "--task", TASK, "--out", str(out), "--iters", "1",
+                 "--episodes-per-iter", "2", "--steps-per-iter", "4", "--eval-episodes", "2", "--beta", "0.5",
+                 "--no-progress"]) == 0
+    row = json.loads((out / "dagger.json").read_text())["rows"][1]
+    assert row["rollouts"] == 2 and row["episodes"] == 5
+    meta = read_meta(row["model"])
+    assert meta["extra"]["train_config"]["stage"]["stage"] == 0 and not meta["has_tokenizer"]
+    assert meta["extra"]["train_config"]["stage"]["init"] == str(start)
+    before, after = load_file(str(start / "model.safetensors")), load_file(row["model"] + "/model.safetensors")
+    assert set(after) == set(before) and any(not torch.equal(before[k], after[k]) for k in before)  # continued
+    assert not list((out / "dagger" / "cache").glob("tokens_*"))  # no memory, no token cache
+    report = json.loads((out / "dagger" / "iter_00" / "eval" / "eval.json").read_text())
+    assert not report["memory"] and report["stage"] == 0
+    # the held-out check follows stage.init from the DAgger cache back to the demonstrations' cache
+    assert report["heldout"]["manifests"] == [str(out / "dagger" / "cache" / "manifest.json"),
+                                              str(tiny_run / "cache" / "manifest.json")]
+
+
 def test_experiment_reuses_only_a_report_of_the_same_policy_episodes_seed_and_sampling(tmp_path):
     from nativemem_rl.experiment import _cached_eval
 

@@ -168,6 +168,10 @@ def test_config_file_errors_and_stage1_model_mismatch(stages, cache, tmp_path, c
     assert main(["train", "--config", str(CONFIGS / "stage1.yaml"), f"data.cache={cache}", *FAST,
                  f"stage.init={stages[0]['model']}", f"run.out={tmp_path / 's1'}", "model.width=64"]) == 2
     assert "model.width" in capfd.readouterr().err
+    # stage 0 continues a memory-free checkpoint only (DAgger's baseline chain); a tokenizer would be dropped
+    assert main(["train", "--config", str(CONFIGS / "stage0.yaml"), f"data.cache={cache}", *FAST,
+                 f"stage.init={stages[1]['model']}", f"run.out={tmp_path / 's0'}"]) == 2
+    assert "holds a memory tokenizer; stage 0 continues" in capfd.readouterr().err
     resolved = read_meta(stages[1]["model"])["extra"]["train_config"]
     assert resolved["model"]["width"] == 32 and resolved["data"]["window"] == 2  # the checkpoint's model, resolved
 
