@@ -7,12 +7,12 @@ Iteration i:
    expert labels every visited state (``("expert", "action")``);
 2. add the episodes to the dataset: ``out/data`` holds hard links to the original episode
    files and to every iteration's rollouts (no copy, nothing rewritten), rebuilt into
-   ``out/cache`` and its q̂ token cache (the tokenizer stays frozen, so cached q̂ stay valid);
+   ``out/cache`` and, for stage 2, its q̂ token cache (the tokenizer stays frozen, so cached q̂ stay valid);
 3. continue training from the current checkpoint on the aggregated data (``data.target=expert``): stage 2
    for a NativeMEM checkpoint, stage 0 for a memory-free one (the Table 1 baseline trained the same way);
 4. evaluate on the held-out episodes.
 
-With ``bc_baseline=True`` a second chain continues stage 2 from the same start on the same
+With ``bc_baseline=True`` a second chain continues the same stage from the same start on the same
 number of new expert labels collected by the noisy expert instead of the policy (behaviour
 cloning with as many labels), so the plot compares the two at equal label counts.
 ``bc_only=True`` runs that chain alone (for instance in its own folder, beside a DAgger run).
@@ -158,7 +158,7 @@ def _chain(cfg: DaggerConfig, name: str, label: str, seed_offset: int, demos: Pa
         collect(collect_cfg)
         _link_episodes(it / "rollouts", data, i + 1)
         build_cache(data, cache)
-        if read_meta(current).get("has_tokenizer"):  # stage 2 reads cached q̂; stage 0 has no memory
+        if start.get("has_tokenizer"):  # stage 2 reads cached q̂; a memory-free stage 0 has none
             write_token_cache(current, cache, progress=cfg.progress)
         train_cfg, _ = _continue_config(current, cache, it / "train", cfg.steps_per_iter, cfg.overrides)
         if not completed_model(train_cfg.run.out):
