@@ -147,8 +147,25 @@ def completed_indices(out: Path, cfg: CollectConfig) -> set[int]:
         if meta.get("task") != cfg.task or meta.get("collection_seed") != cfg.seed:
             raise EpisodeFileError(path, f"belongs to task {meta.get('task')!r} seed {meta.get('collection_seed')}, "
                                          f"not task {cfg.task!r} seed {cfg.seed}: use another --out")
+        differs = {key: (meta[key], wanted) for key, wanted in _behaviour(cfg).items()
+                   if key in meta and not _same_setting(meta[key], wanted)}
+        if differs:  # a resumed set must come from one behaviour policy (e.g. one DAgger beta)
+            found = ", ".join(f"{key}={was!r} (this run: {now!r})" for key, (was, now) in differs.items())
+            raise EpisodeFileError(path, f"was collected with {found}: use another --out, or the same settings")
         done.add(int(match.group(1)))
     return done
+
+
+def _behaviour(cfg: CollectConfig) -> dict:
+    """What decides the recorded actions and labels; every episode of one folder must share it."""
+    return {"policy": cfg.policy, "expert_labels": cfg.expert_labels, "noise_std": cfg.noise_std, "beta": cfg.beta}
+
+
+def _same_setting(recorded, wanted) -> bool:
+    """Equal values; checkpoint folders compare as resolved paths (relative or absolute alike)."""
+    if isinstance(wanted, str) and isinstance(recorded, str) and is_checkpoint(wanted):
+        return Path(recorded).resolve() == Path(wanted).resolve()
+    return recorded == wanted
 
 
 def collect(cfg: CollectConfig) -> CollectResult:

@@ -88,6 +88,15 @@ def test_existing_folder_needs_resume(tmp_path):
     with pytest.raises(ValueError, match="belongs to task 'PutBackBlock-v1'"):
         collect(CollectConfig(task="ClickButtons-v1", episodes=2, out=str(tmp_path), obs_mode="state",
                               resume=True, progress=False))
+    # a resumed set comes from one behaviour policy: another noise level (or DAgger beta) is refused
+    first = (tmp_path / "episode_000000.mcap").read_bytes()
+    with pytest.raises(ValueError, match=r"episode_000000.mcap.*noise_std=0.0 \(this run: 0.1\)"):
+        collect(CollectConfig(task=TASK, episodes=2, out=str(tmp_path), obs_mode="state", noise_std=0.1,
+                              expert_labels=True, resume=True, progress=False))
+    assert (tmp_path / "episode_000000.mcap").read_bytes() == first  # nothing already written is lost
+    again = collect(CollectConfig(task=TASK, episodes=2, out=str(tmp_path), obs_mode="state", resume=True,
+                                  progress=False))
+    assert again.written == [1] and again.skipped_existing == 1
 
 
 def test_kill_minus_9_then_resume_completes_the_set_without_duplicates_or_gaps(tmp_path):
