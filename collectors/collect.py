@@ -232,8 +232,7 @@ def _collect_pass(cfg: CollectConfig, out: Path, todo: list[int], result: Collec
             success = bool(episode["next", "success"][-1])
             write_episode(episode_path(out, index), episode, {
                 "task": cfg.task, "episode_index": index, "seed": episode_seed(index, cfg.seed),
-                "collection_seed": cfg.seed, "policy": cfg.policy, "expert_labels": cfg.expert_labels,
-                "noise_std": cfg.noise_std, "beta": cfg.beta,
+                "collection_seed": cfg.seed, **_behaviour(cfg),  # what a resume checks again
                 "env_kwargs": {"obs_mode": cfg.obs_mode, "image_size": cfg.image_size, **cfg.task_kwargs},
                 "controller": "pd_ee_delta_pos", "control_freq": CONTROL_FREQ,
                 "instruction": episode["language_instruction"][0], "success": success,
