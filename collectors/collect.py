@@ -257,7 +257,7 @@ def _record_invalid(cfg: CollectConfig, out: Path, index: int, trajectory, resul
     nxt = trajectory["next", "privileged"][step]
     reason = invalid_reason(float(nxt["object_speed"]), float(nxt["object_distance"]))
     marker = {"task": cfg.task, "episode_index": index, "seed": episode_seed(index, cfg.seed),
-              "collection_seed": cfg.seed, "policy": cfg.policy, "step": step, "reason": reason}
+              "collection_seed": cfg.seed, **_behaviour(cfg), "step": step, "reason": reason}
     path = invalid_path(out, index)
     tmp = path.with_name(f".{path.name}.tmp")
     tmp.write_text(json.dumps(marker, indent=2))

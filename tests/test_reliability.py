@@ -7,6 +7,7 @@ import contextlib
 import csv
 import os
 import pickle
+import shutil
 import signal
 import subprocess
 import sys
@@ -21,7 +22,7 @@ from hypothesis import strategies as st
 
 from nativemem_rl.collectors.collect import CollectConfig, collect
 from nativemem_rl.collectors.dataset import build_cache
-from nativemem_rl.collectors.mcap_episodes import read_episode, write_episode
+from nativemem_rl.collectors.mcap_episodes import EpisodeFileError, read_episode, write_episode
 from nativemem_rl.collectors.policies import make_policy
 from nativemem_rl.config import NativeMemConfig, from_dict
 from nativemem_rl.envs import make_env, make_expert
@@ -265,6 +266,14 @@ def test_blow_up_is_detected_marked_invalid_and_never_stored(tmp_path, monkeypat
                                   progress=False))
     assert again.written == [] and again.skipped_existing == 2 and again.env_steps == 0
     assert build_cache(out, tmp_path / "cache").episodes == 2
+    # the marker counts as done only for the behaviour that made it, as an episode file does
+    alone = tmp_path / "marker_only"
+    alone.mkdir()
+    shutil.copy(out / "episode_000001.invalid.json", alone)
+    with pytest.raises(EpisodeFileError, match=r"episode_000001\.invalid\.json.*noise_std=0\.0 \(this run: 0\.1\)"):
+        collect(CollectConfig(task=TASK, episodes=3, out=str(alone), obs_mode="state", resume=True,
+                              noise_std=0.1, expert_labels=True, progress=False))
+    assert sorted(p.name for p in alone.iterdir()) == ["episode_000001.invalid.json"]
 
 
 def test_blow_ups_at_different_speeds_count_as_one_failure_reason_in_an_evaluation(monkeypatch):
