@@ -30,7 +30,7 @@ from nativemem_rl.envs.maniskill_env import check_task, episode_seed, invalid_re
 from nativemem_rl.memory import MemoryTokens
 
 from .mcap_episodes import EpisodeFileError, read_metadata, write_episode
-from .policies import SCRIPTED, is_checkpoint, load_learned, make_policy
+from .policies import SAMPLING, SCRIPTED, is_checkpoint, load_learned, make_policy
 
 EPISODE_FILE = re.compile(r"^episode_(\d{6})\.mcap$")
 INVALID_FILE = re.compile(r"^episode_(\d{6})\.invalid\.json$")
@@ -63,6 +63,7 @@ class CollectConfig:
     progress: bool = True
     noise_std: float = 0.0      # expert policy: Gaussian noise on its motion (DART); pair with expert_labels
     beta: float = 0.0           # checkpoint policy: probability that the expert acts instead (DAgger)
+    sampling: str = "random"    # checkpoint policy: chunks from Gaussian noise (random) or zero noise (deterministic)
     # memory queue of a checkpoint policy that has a memory tokenizer
     memory_capacity: int = 32
     memory_every: int = 5
@@ -85,6 +86,7 @@ class CollectConfig:
                    f"one of {list(SCRIPTED)} or a checkpoint folder"),
                   ("memory_every", self.memory_every >= 1, ">= 1"), ("memory_capacity", self.memory_capacity >= 2, ">= 2"),
                   ("noise_std", self.noise_std >= 0, ">= 0"), ("beta", 0 <= self.beta <= 1, "in [0, 1]"),
+                  ("sampling", self.sampling in SAMPLING, f"one of {list(SAMPLING)}"),
                   ("obs_mode", self.obs_mode in ("rgb", "state"), "'rgb' or 'state'"),
                   ("image_format", self.image_format in ("png", "jpeg"), "'png' or 'jpeg'"),
                   ("jpeg_quality", 1 <= self.jpeg_quality <= 100, "in 1..100"),
@@ -158,7 +160,8 @@ def completed_indices(out: Path, cfg: CollectConfig) -> set[int]:
 
 def _behaviour(cfg: CollectConfig) -> dict:
     """What decides the recorded actions and labels; every episode of one folder must share it."""
-    return {"policy": cfg.policy, "expert_labels": cfg.expert_labels, "noise_std": cfg.noise_std, "beta": cfg.beta}
+    return {"policy": cfg.policy, "expert_labels": cfg.expert_labels, "noise_std": cfg.noise_std, "beta": cfg.beta,
+            **({"sampling": cfg.sampling} if is_checkpoint(cfg.policy) else {})}
 
 
 def _same_setting(recorded, wanted) -> bool:
@@ -207,7 +210,8 @@ def _collect_pass(cfg: CollectConfig, out: Path, todo: list[int], result: Collec
             env = TransformedEnv(env, MemoryTokens(tokenizer, capacity=cfg.memory_capacity,
                                                    update_every=cfg.memory_every))
     collector = Collector(env, policy, frames_per_batch=64 * workers, total_frames=-1, trajs_per_batch=1,
-                          traj_format="cat", auto_register_policy_transforms=False)
+                          traj_format="cat", auto_register_policy_transforms=False,
+                          exploration_type=SAMPLING[cfg.sampling])
     wanted, unscheduled = set(todo), 0
     try:
         for trajectory in collector:

@@ -8,10 +8,14 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torchrl.collectors import RandomPolicy
+from torchrl.envs import ExplorationType
 
 from nativemem_rl.envs import make_expert
 
 SCRIPTED = ("expert", "memory-free", "random")
+# how a checkpoint's flow head samples its chunks: from zero noise (as TorchRL evaluates) or from
+# Gaussian noise (a collector's default exploration type)
+SAMPLING = {"deterministic": ExplorationType.DETERMINISTIC, "random": ExplorationType.RANDOM}
 
 
 LABEL_KEY = ("expert", "action")
@@ -89,7 +93,9 @@ class FirstActionOfChunk(TensorDictModuleBase):
     """A chunk-predicting VLA queried every step, executing the first action (receding horizon).
 
     Chunked execution at a lower query rate is the evaluator's business; for
-    collection and DAgger every visited state gets a fresh prediction.
+    collection and DAgger every visited state gets a fresh prediction. The
+    collector's exploration type (``CollectConfig.sampling``, see ``SAMPLING``)
+    decides whether the chunk starts from Gaussian or zero noise.
     """
 
     def __init__(self, policy):

@@ -195,6 +195,11 @@ def add_eval_verbs(sub) -> None:
     p.add_argument("--eval-episodes", type=int, default=50)
     p.add_argument("--eval-sampling", choices=["deterministic", "random"], default="deterministic",
                    help="chunk sampling of the evaluations (see nativemem eval --sampling)")
+    p.add_argument("--eval-query-every", type=int, default=0,
+                   help="control steps per policy query in the evaluations (default: half the chunk)")
+    p.add_argument("--rollout-sampling", choices=["random", "deterministic"], default="random",
+                   help="chunk sampling of the policy in the rollouts: from Gaussian noise (random, default) or "
+                        "zero noise (deterministic, as the evaluations run it)")
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--bc-baseline", action="store_true",
                    help="also run behaviour cloning with as many new (noisy-expert) labels, for the comparison plot")
@@ -225,7 +230,8 @@ def dagger_cmd(args) -> int:
 
     cfg = DaggerConfig(policy=args.policy, task=args.task, out=args.out, iters=args.iters,
                        episodes_per_iter=args.episodes_per_iter, beta=args.beta, steps_per_iter=args.steps_per_iter,
-                       eval_episodes=args.eval_episodes, eval_sampling=args.eval_sampling, workers=args.workers,
+                       eval_episodes=args.eval_episodes, eval_sampling=args.eval_sampling,
+                       eval_query_every=args.eval_query_every, rollout_sampling=args.rollout_sampling, workers=args.workers,
                        bc_baseline=args.bc_baseline, bc_only=args.bc_only,
                        progress=not args.no_progress, overrides=args.overrides)
     report = run_dagger(cfg)
@@ -296,6 +302,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--expert-labels", action="store_true", default=None,
                    help="also store the expert's action at every state")
     p.add_argument("--resume", action="store_true", default=None, help="complete an interrupted collection in --out")
+    p.add_argument("--sampling", choices=["random", "deterministic"],
+                   help="checkpoint policy: chunks from Gaussian noise (random, default: the collector's exploration) "
+                        "or from zero noise (deterministic, as nativemem eval runs it)")
     p.add_argument("--seed", type=int, help="collection seed (default 0); episode i uses a seed derived from (seed, i)")
     p.add_argument("--obs-mode", choices=["rgb", "state"], help="default rgb")
     p.add_argument("--image-size", type=int, help="default 64")

@@ -17,7 +17,9 @@ number of new expert labels collected by the noisy expert instead of the policy 
 cloning with as many labels), so the plot compares the two at equal label counts.
 ``bc_only=True`` runs that chain alone (for instance in its own folder, beside a DAgger run).
 Finished iterations are skipped when the command is run again: collections resume, trained models and
-evaluation reports of the same policy, seed, episode count and sampling are reused.
+evaluation reports of the same policy, seed, episode count, sampling and query cadence are reused.
+A chain may start from a model of another chain: its aggregated data are the new chain's demonstrations,
+and the new rollouts are numbered after every iteration already in them.
 """
 
 from __future__ import annotations
@@ -31,11 +33,12 @@ from pathlib import Path
 from .checkpoint import read_meta
 from .collectors.collect import CollectConfig, collect
 from .collectors.dataset import build_cache, episode_files
-from .evaluation import HELDOUT_SEED, EvalConfig, evaluate
+from .collectors.policies import SAMPLING
+from .evaluation import HELDOUT_SEED, EvalConfig, default_query_every, evaluate
 from .token_cache import write_token_cache
 from .train_config import TrainConfig
 
-DAGGER_SEED = 2000  # iteration i collects with seed DAGGER_SEED + i (BC baseline: + 500)
+DAGGER_SEED = 2000  # iteration i collects with seed DAGGER_SEED + i (BC baseline: + 500; continued chains go on counting)
 
 
 def parse_beta(schedule: str, iters: int) -> list[float]:
@@ -66,6 +69,8 @@ class DaggerConfig:
     eval_episodes: int = 50
     eval_seed: int = HELDOUT_SEED
     eval_sampling: str = "deterministic"  # chunk sampling of the evaluations (EvalConfig.sampling)
+    eval_query_every: int = 0    # control steps per query in the evaluations (0: the evaluator's default)
+    rollout_sampling: str = "random"  # chunk sampling of the policy rollouts (CollectConfig.sampling)
     workers: int = 2
     bc_baseline: bool = False
     bc_only: bool = False        # only the behaviour-cloning chain (e.g. beside a DAgger run in another folder)
@@ -76,6 +81,9 @@ class DaggerConfig:
     def __post_init__(self):
         bad = [f"{k}={getattr(self, k)!r} (must be >= 1)" for k in ("iters", "episodes_per_iter", "steps_per_iter",
                                                                      "eval_episodes", "workers") if getattr(self, k) < 1]
+        bad += [f"eval_query_every={self.eval_query_every!r} (must be >= 0)"] if self.eval_query_every < 0 else []
+        bad += ([f"rollout_sampling={self.rollout_sampling!r} (must be one of {list(SAMPLING)})"]
+                if self.rollout_sampling not in SAMPLING else [])
         if bad:
             raise ValueError("dagger config: " + "; ".join(bad))
         meta = read_meta(self.policy)
@@ -100,7 +108,7 @@ def _link_episodes(src: Path, data: Path, prefix: int) -> None:
 
 
 def _link_prefix(name: str) -> int:
-    """episode_<prefix><index>.mcap (``_link_episodes``) -> prefix: 0 for the demonstrations, i + 1 for iteration i."""
+    """episode_<prefix><index>.mcap (``_link_episodes``) -> prefix: 0 for the demonstrations, then one per iteration."""
     return int(Path(name).stem.split("_")[1]) // 100_000
 
 
@@ -120,12 +128,15 @@ def _continue_config(start: str, cache: Path, out: Path, steps: int, overrides) 
 def _evaluate_once(cfg: DaggerConfig, policy: str, out: Path) -> dict:
     """``out/eval.json`` when it scored the same policy on the same held-out episodes, else a new evaluation."""
     eval_cfg = EvalConfig(task=cfg.task, policy=policy, episodes=cfg.eval_episodes, num_envs=cfg.workers,
-                          seed=cfg.eval_seed, sampling=cfg.eval_sampling, out=str(out), progress=cfg.progress)
+                          seed=cfg.eval_seed, query_every=cfg.eval_query_every, sampling=cfg.eval_sampling,
+                          out=str(out), progress=cfg.progress)
     report_path = out / "eval.json"
     if report_path.exists():
         report = json.loads(report_path.read_text())
         report.setdefault("sampling", "random")  # reports written before the option sampled from noise
-        if all(report.get(k) == getattr(eval_cfg, k) for k in ("task", "policy", "seed", "episodes", "sampling")):
+        wanted = {k: getattr(eval_cfg, k) for k in ("task", "policy", "seed", "episodes", "sampling")}
+        wanted["query_every"] = cfg.eval_query_every or default_query_every(read_meta(policy)["model"]["chunk_size"])
+        if all(report.get(k) == v for k, v in wanted.items()):
             print(f"[dagger] reusing {report_path}")
             return report
     return evaluate(eval_cfg)
@@ -137,6 +148,8 @@ def _chain(cfg: DaggerConfig, name: str, label: str, seed_offset: int, demos: Pa
     root = Path(cfg.out) / name
     data, cache = root / "data", root / "cache"
     _link_episodes(demos, data, 0)
+    # iteration i's rollouts are linked as prefix first + i: after any iterations the demonstrations already hold
+    first = 1 + max((_link_prefix(path.name) for path in episode_files(demos)), default=0)
     start = read_meta(cfg.policy)
     current, history = cfg.policy, []
     capacity = start["extra"]["train_config"]["data"]["capacity"]
@@ -144,10 +157,11 @@ def _chain(cfg: DaggerConfig, name: str, label: str, seed_offset: int, demos: Pa
     image_size = start["model"]["image_size"]
     for i, beta in enumerate(cfg.betas):
         it = root / f"iter_{i:02d}"
-        seed = DAGGER_SEED + seed_offset + i
+        seed = DAGGER_SEED + seed_offset + first - 1 + i  # a continued chain does not replay earlier seeds
         if label == "dagger":
             collect_cfg = CollectConfig(task=cfg.task, episodes=cfg.episodes_per_iter, out=str(it / "rollouts"),
                                         workers=cfg.workers, policy=current, beta=beta, expert_labels=True,
+                                        sampling=cfg.rollout_sampling,
                                         seed=seed, image_size=image_size, resume=True, progress=cfg.progress,
                                         memory_capacity=capacity, memory_every=every)
         else:
@@ -156,7 +170,7 @@ def _chain(cfg: DaggerConfig, name: str, label: str, seed_offset: int, demos: Pa
                                         expert_labels=True, seed=seed, image_size=image_size, resume=True,
                                         progress=cfg.progress)
         collect(collect_cfg)
-        _link_episodes(it / "rollouts", data, i + 1)
+        _link_episodes(it / "rollouts", data, first + i)
         build_cache(data, cache)
         if start.get("has_tokenizer"):  # stage 2 reads cached q̂; a memory-free stage 0 has none
             write_token_cache(current, cache, progress=cfg.progress)
@@ -167,8 +181,8 @@ def _chain(cfg: DaggerConfig, name: str, label: str, seed_offset: int, demos: Pa
         report = _evaluate_once(cfg, current, it / "eval")
         manifest = json.loads((cache / "manifest.json").read_text())
         # counted per iteration: on a rerun the cache already holds the later iterations' episodes too
-        so_far = [f for f in manifest["files"] if _link_prefix(f["name"]) <= i + 1]
-        rollouts = [f for f in so_far if _link_prefix(f["name"]) == i + 1]
+        so_far = [f for f in manifest["files"] if _link_prefix(f["name"]) <= first + i]
+        rollouts = [f for f in so_far if _link_prefix(f["name"]) == first + i]
         history.append({"chain": label, "iteration": i, "beta": beta, "model": current,
                         "rollouts": len(rollouts),
                         "rollout_successes": sum(bool(f.get("success")) for f in rollouts), "episodes": len(so_far),
@@ -194,11 +208,12 @@ def run_dagger(cfg: DaggerConfig) -> dict:
     if cfg.bc_baseline or cfg.bc_only:
         rows += [{"chain": "bc", **first}] + _chain(cfg, "bc", "bc", 500, demos)
     report = {"task": cfg.task, "start": cfg.policy, "betas": cfg.betas, "eval_sampling": cfg.eval_sampling,
-              "rows": rows}
+              "eval_query_every": start["query_every"], "rollout_sampling": cfg.rollout_sampling, "rows": rows}
     (out / "dagger.json").write_text(json.dumps(report, indent=2))
     plot_dagger(rows, out / "dagger.png", cfg.task)
     lines = [f"# DAgger {cfg.task} from {cfg.policy}", "",
-             f"{cfg.eval_episodes} held-out episodes per evaluation (seed {cfg.eval_seed}, {cfg.eval_sampling} chunks)",
+             f"{cfg.eval_episodes} held-out episodes per evaluation (seed {cfg.eval_seed}, {cfg.eval_sampling} chunks, "
+             f"a query every {start['query_every']} control steps); rollouts with {cfg.rollout_sampling} chunks",
              "", "| chain | iteration | beta | expert labels | success (95% CI) | cumulative stage success |",
              "|---|---|---|---|---|---|"]
     lines += [f"| {r['chain']} | {r['iteration']} | {r['beta']} | {r['expert_labels']} | {r['success_rate']:.0%} "

@@ -42,7 +42,7 @@ from torchrl.envs import Compose, ExplorationType, MultiAction, StepCounter, Tra
 from tqdm import tqdm
 
 from .collectors.dataset import MANIFEST
-from .collectors.policies import SCRIPTED, is_checkpoint, make_policy
+from .collectors.policies import SAMPLING, SCRIPTED, is_checkpoint, make_policy
 from .envs.factory import make_scheduled_env
 from .envs.maniskill_env import episode_seed
 from .memory import MemoryTokens
@@ -50,7 +50,6 @@ from .memory import MemoryTokens
 HELDOUT_SEED = 1000  # collection seed of evaluation episodes; training collections use small seeds
 CHUNK_KEY = "action_chunk"  # the actions MultiAction executes, [*B, query_every, A]
 NONFINITE_KEY = ("eval", "nonfinite_action")
-SAMPLING = {"deterministic": ExplorationType.DETERMINISTIC, "random": ExplorationType.RANDOM}
 
 
 def num_stages(task: str) -> int:
@@ -320,6 +319,11 @@ def summarize(records: list[dict], stages: int, latencies: list[float], *, gener
             "latency_ms_median": float(lat.median()), "latency_ms_p95": float(lat.quantile(0.95))}
 
 
+def default_query_every(chunk_size: int) -> int:
+    """The evaluator's cadence when none is given: a query every half chunk."""
+    return max(1, chunk_size // 2)
+
+
 def build_policy(cfg: EvalConfig):
     """-> (evaluator policy, MemoryTokens or None, image size, description of how it runs)."""
     if not is_checkpoint(cfg.policy):
@@ -330,7 +334,7 @@ def build_policy(cfg: EvalConfig):
     policy, tokenizer, meta = load_checkpoint(cfg.policy)
     policy.eval()
     data = meta.get("extra", {}).get("train_config", {}).get("data", {})
-    query_every = cfg.query_every or max(1, policy.config.chunk_size // 2)
+    query_every = cfg.query_every or default_query_every(policy.config.chunk_size)
     memory, how = None, {"kind": "checkpoint", "query_every": query_every, "memory": False,
                          "stage": meta.get("extra", {}).get("train_config", {}).get("stage", {}).get("stage")}
     if tokenizer is not None and cfg.use_memory:
@@ -445,7 +449,7 @@ def periodic_evaluator(task: str, *, episodes: int = 10, num_envs: int = 2, seed
             policy = copy.deepcopy(policy).cpu()
             tokenizer = copy.deepcopy(tokenizer).cpu() if tokenizer is not None else None
         memory = MemoryTokens(tokenizer, capacity=capacity, update_every=every) if tokenizer is not None else None
-        chunked = ChunkPolicy(policy, query_every or max(1, policy.config.chunk_size // 2))
+        chunked = ChunkPolicy(policy, query_every or default_query_every(policy.config.chunk_size))
         records, _, _ = run_episodes(task, chunked, episodes=episodes, num_envs=num_envs, seed=seed,
                                      image_size=policy.config.image_size, memory=memory, progress=False)
         s = summarize(records, num_stages(task), chunked.latencies)

@@ -14,7 +14,7 @@ from google.protobuf.struct_pb2 import Struct
 from mcap.reader import make_reader
 
 from nativemem_rl.collectors.collect import CollectConfig, collect
-from nativemem_rl.collectors.mcap_episodes import read_episode, read_metadata, write_episode
+from nativemem_rl.collectors.mcap_episodes import EpisodeFileError, read_episode, read_metadata, write_episode
 from nativemem_rl.envs import make_env, make_expert, strip_privileged
 from nativemem_rl.envs.maniskill_env import episode_seed
 
@@ -142,17 +142,24 @@ def test_expert_labels_at_the_states_a_random_policy_visits(tmp_path):
     env.close()
 
 
-def test_checkpoint_policy_with_memory_collects_with_expert_labels(tmp_path):
+def _untrained_checkpoint(path):
+    """A small NativeMEM policy and tokenizer, untrained (seeded), saved as a checkpoint folder."""
     from nativemem_rl.checkpoint import save_checkpoint
     from nativemem_rl.config import NativeMemConfig
     from nativemem_rl.language import Vocabulary
     from nativemem_rl.memory_tokenizer import MemoryTokenizer
     from nativemem_rl.policy import NativeMemPolicy
 
+    torch.manual_seed(0)
     cfg = NativeMemConfig(image_size=64, patch_size=16, vision_width=32, vision_depth=1, vision_heads=2, width=32,
                           depth=1, heads=2, head_depth=1, chunk_size=4, flow_steps=2)
     policy = NativeMemPolicy(cfg, Vocabulary.from_instructions(["move the block to the centre pad"]))
-    save_checkpoint(tmp_path / "ckpt", policy, MemoryTokenizer.from_policy(policy))
+    save_checkpoint(path, policy, MemoryTokenizer.from_policy(policy))
+    return path
+
+
+def test_checkpoint_policy_with_memory_collects_with_expert_labels(tmp_path):
+    _untrained_checkpoint(tmp_path / "ckpt")
     out = tmp_path / "rollouts"
     result = collect(CollectConfig(task=TASK, episodes=1, out=str(out), policy=str(tmp_path / "ckpt"),
                                    expert_labels=True, memory_capacity=4, memory_every=5, progress=False))
@@ -160,3 +167,26 @@ def test_checkpoint_policy_with_memory_collects_with_expert_labels(tmp_path):
     assert result.written == [0] and meta["policy"] == str(tmp_path / "ckpt")
     assert ("expert", "action") in td.keys(include_nested=True)
     assert td["action"].abs().max() <= 1.0 and not torch.allclose(td["action"], td["expert", "action"])
+
+
+def test_checkpoint_rollouts_sample_chunks_as_configured_and_a_resume_keeps_the_setting(tmp_path):
+    ckpt = str(_untrained_checkpoint(tmp_path / "ckpt"))
+
+    def actions(name, sampling):
+        collect(CollectConfig(task=TASK, episodes=1, out=str(tmp_path / name), policy=ckpt, sampling=sampling,
+                              memory_capacity=4, memory_every=5, task_kwargs={"max_episode_steps": 30},
+                              progress=False))
+        td, meta = read_episode(tmp_path / name / "episode_000000.mcap")
+        assert meta["sampling"] == sampling and meta["length"] == 30
+        return td["action"]
+
+    # zero-noise chunks: the same episode seed gives the same actions; Gaussian-noise chunks do not
+    deterministic = actions("deterministic", "deterministic")
+    assert torch.equal(deterministic, actions("deterministic_again", "deterministic"))
+    assert not torch.allclose(deterministic, actions("random", "random"))
+    with pytest.raises(EpisodeFileError, match=r"episode_000000\.mcap.*sampling='deterministic' \(this run: 'random'\)"):
+        collect(CollectConfig(task=TASK, episodes=2, out=str(tmp_path / "deterministic"), policy=ckpt,
+                              sampling="random", resume=True, memory_capacity=4, memory_every=5, progress=False))
+    assert sorted(p.name for p in (tmp_path / "deterministic").iterdir()) == ["episode_000000.mcap"]
+    with pytest.raises(ValueError, match="sampling='noisy'"):
+        CollectConfig(task=TASK, episodes=1, out=str(tmp_path / "bad"), policy=ckpt, sampling="noisy")

@@ -10,7 +10,9 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
+from nativemem_rl.checkpoint import read_meta
 from nativemem_rl.cli import main
+from nativemem_rl.collectors.mcap_episodes import read_metadata
 from nativemem_rl.envs.maniskill_env import episode_seed
 from nativemem_rl.evaluation import (ChunkPolicy, EvalConfig, StepPolicy, compare, evaluate, run_episodes, stuck_runs,
                                      stuck_since, wilson_interval)
@@ -179,6 +181,35 @@ def test_dagger_aggregates_labelled_rollouts_and_fine_tunes(tiny_run, tmp_path, 
     rows = json.loads((out / "dagger.json").read_text())["rows"]
     assert rows[:2] == report["rows"] and rows[2]["iteration"] == 1 and rows[2]["episodes"] == 7
     assert rows[2]["expert_labels"] > row["expert_labels"]
+    # a chain of its own from that model: the 7 aggregated episodes are its demonstrations (linked, names
+    # kept), the new rollouts come after them (prefix 3, seed 2002), deterministic, evaluated every step
+    more = tmp_path / "more"
+    more_args = ["dagger", "--policy", rows[2]["model"], "--task", TASK, "--out", str(more), "--iters", "1",
+                 "--episodes-per-iter", "2", "--steps-per-iter", "4", "--eval-episodes", "2", "--beta", "0",
+                 "--rollout-sampling", "deterministic", "--no-progress"]
+    assert main(more_args + ["--eval-query-every", "1"]) == 0
+    more_report = json.loads((more / "dagger.json").read_text())
+    more_start, more_row = more_report["rows"]
+    names = sorted(p.name for p in (more / "dagger" / "data").glob("episode_*.mcap"))
+    assert names == sorted(p.name for p in data) + ["episode_200000.mcap", "episode_200001.mcap",
+                                                     "episode_300000.mcap", "episode_300001.mcap"]
+    assert os.stat(out / "dagger" / "data" / "episode_200000.mcap").st_ino == os.stat(
+        more / "dagger" / "data" / "episode_200000.mcap").st_ino
+    new = [read_metadata(more / "dagger" / "data" / f"episode_30000{i}.mcap") for i in range(2)]
+    assert {(m["collection_seed"], m["sampling"], m["beta"]) for m in new} == {(2002, "deterministic", 0.0)}
+    assert more_start["expert_labels"] == rows[2]["expert_labels"]
+    assert more_row["rollouts"] == 2 and more_row["episodes"] == 9
+    assert more_row["expert_labels"] == more_start["expert_labels"] + sum(m["length"] for m in new)
+    assert more_report["eval_query_every"] == 1 and "a query every 1 control steps" in (more / "dagger.md").read_text()
+    assert json.loads((more / "dagger" / "iter_00" / "eval" / "eval.json").read_text())["query_every"] == 1
+    # a report at another cadence is not reused; at the default cadence (half the chunk) it is, once written
+    capfd.readouterr()
+    chunk = read_meta(rows[2]["model"])["model"]["chunk_size"]
+    assert main(more_args + ["--eval-query-every", str(chunk // 2)]) == 0
+    assert capfd.readouterr().out.count("[dagger] reusing") == 0
+    assert json.loads((more / "dagger" / "iter_00" / "eval" / "eval.json").read_text())["query_every"] == chunk // 2
+    assert main(more_args) == 0
+    assert capfd.readouterr().out.count("[dagger] reusing") == 2
     # the behaviour-cloning chain alone, in its own folder: no DAgger chain, the noisy expert's labels added
     bc_out = tmp_path / "bc"
     assert main(["dagger", "--policy", str(start), "--task", TASK, "--out", str(bc_out), "--iters", "1",
