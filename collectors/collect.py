@@ -132,7 +132,7 @@ class CollectResult:
 
 def completed_indices(out: Path, cfg: CollectConfig) -> set[int]:
     """Episodes already on disk; stray temporary files of an interrupted run are removed."""
-    done = set()
+    done, behaviour = set(), _behaviour(cfg)
     for tmp in [*out.glob(".episode_*.mcap.tmp"), *out.glob(".episode_*.invalid.json.tmp")]:
         tmp.unlink()
     for path in sorted([*out.glob("episode_*.mcap"), *out.glob("episode_*.invalid.json")]):
@@ -149,7 +149,7 @@ def completed_indices(out: Path, cfg: CollectConfig) -> set[int]:
         if meta.get("task") != cfg.task or meta.get("collection_seed") != cfg.seed:
             raise EpisodeFileError(path, f"belongs to task {meta.get('task')!r} seed {meta.get('collection_seed')}, "
                                          f"not task {cfg.task!r} seed {cfg.seed}: use another --out")
-        differs = {key: (meta[key], wanted) for key, wanted in _behaviour(cfg).items()
+        differs = {key: (meta[key], wanted) for key, wanted in behaviour.items()
                    if key in meta and not _same_setting(meta[key], wanted)}
         if differs:  # a resumed set must come from one behaviour policy (e.g. one DAgger beta)
             found = ", ".join(f"{key}={was!r} (this run: {now!r})" for key, (was, now) in differs.items())

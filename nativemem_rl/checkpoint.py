@@ -117,6 +117,18 @@ def read_meta(folder: str | Path) -> dict:
     return meta
 
 
+def lineage(folder: str | Path) -> list[tuple[Path, dict]]:
+    """``folder`` and every checkpoint its training started from (``stage.init``), nearest first, with its meta."""
+    chain, seen, current = [], set(), Path(folder)
+    while current is not None and str(current) not in seen:
+        seen.add(str(current))
+        meta = read_meta(current)
+        chain.append((current, meta))
+        init = meta.get("extra", {}).get("train_config", {}).get("stage", {}).get("init") or ""
+        current = Path(init) if init else None
+    return chain
+
+
 def load_checkpoint(folder: str | Path) -> tuple[NativeMemPolicy, MemoryTokenizer | None, dict]:
     """-> (policy, tokenizer or None, the config.json contents)."""
     folder = Path(folder)

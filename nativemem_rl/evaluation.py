@@ -159,12 +159,11 @@ def training_seeds(checkpoint: str | Path) -> tuple[set[int], list[str]]:
     """Episode seeds of every dataset the checkpoint chain was trained on -> (seeds, manifests read).
 
     Follows ``stage.init`` back to the first checkpoint; raises if a training cache cannot be found."""
-    from .checkpoint import read_meta
+    from .checkpoint import lineage
 
-    seeds, manifests, folder, seen = set(), [], Path(checkpoint), set()
-    while folder is not None and str(folder) not in seen:
-        seen.add(str(folder))
-        train_config = read_meta(folder).get("extra", {}).get("train_config")
+    seeds, manifests = set(), []
+    for folder, meta in lineage(checkpoint):
+        train_config = meta.get("extra", {}).get("train_config")
         if not train_config:
             raise FileNotFoundError(f"{folder}: no train_config recorded, so its training seeds are unknown")
         manifest = Path(train_config["data"]["cache"]) / MANIFEST
@@ -174,8 +173,6 @@ def training_seeds(checkpoint: str | Path) -> tuple[set[int], list[str]]:
         if str(manifest) not in manifests:
             manifests.append(str(manifest))
             seeds.update(int(f["seed"]) for f in json.loads(manifest.read_text())["files"])
-        init = train_config.get("stage", {}).get("init") or ""
-        folder = Path(init) if init else None
     return seeds, manifests
 
 

@@ -14,48 +14,37 @@ import sys
 from pathlib import Path
 
 import torch
+from tensordict import TensorDict
 
-from nativemem_rl.checkpoint import load_checkpoint, read_meta, save_checkpoint
-
-
-def ancestors(folder: str | Path) -> list[Path]:
-    """``folder`` and every checkpoint its training started from (``stage.init``), nearest first."""
-    chain, current = [], Path(folder)
-    while current and (current / "config.json").is_file() and current.resolve() not in chain:
-        chain.append(current.resolve())
-        init = read_meta(current).get("extra", {}).get("train_config", {}).get("stage", {}).get("init")
-        current = Path(init) if init else None
-    return chain
+from nativemem_rl.checkpoint import lineage, load_checkpoint, save_checkpoint
 
 
 def _same_weights(a: torch.nn.Module | None, b: torch.nn.Module | None) -> bool:
     if a is None or b is None:
         return a is b
-    sa, sb = a.state_dict(), b.state_dict()
-    return sa.keys() == sb.keys() and all(torch.equal(sa[k], sb[k]) for k in sa)
+    ta, tb = TensorDict.from_module(a), TensorDict.from_module(b)
+    return set(ta.keys(True, True)) == set(tb.keys(True, True)) and bool((ta == tb).all())
 
 
 def average_checkpoints(folders: list[str], out: str | Path) -> Path:
     if len(folders) < 2:
         raise ValueError("give at least two checkpoints")
     last = folders[-1]
-    lineage = ancestors(last)
-    strangers = [f for f in folders[:-1] if Path(f).resolve() not in lineage]
+    chain = [folder.resolve() for folder, _ in lineage(last)]
+    strangers = [f for f in folders[:-1] if Path(f).resolve() not in chain]
     if strangers:
         raise ValueError(f"{strangers[0]} is not in the stage.init chain of {last}; average "
                          "checkpoints of one chain (the held-out check follows the last one's)")
     policy, tokenizer, meta = load_checkpoint(last)
-    states = []
+    weights = []
     for folder in folders:
         other, other_tokenizer, other_meta = load_checkpoint(folder)
         if other_meta["model"] != meta["model"] or other.vocabulary.tokens != policy.vocabulary.tokens:
             raise ValueError(f"{folder} has another model config or vocabulary than {last}")
         if not _same_weights(other_tokenizer, tokenizer):  # the memory tokens are the last one's, unaveraged
             raise ValueError(f"{folder} has another memory tokenizer than {last}")
-        states.append(other.state_dict())
-    averaged = {k: torch.stack([s[k].float() for s in states]).mean(0).to(v.dtype) if v.is_floating_point() else v
-                for k, v in policy.state_dict().items()}
-    policy.load_state_dict(averaged)
+        weights.append(TensorDict.from_module(other))
+    torch.stack(weights).mean(0).to_module(policy)
     extra = {**meta.get("extra", {}), "averaged_from": [str(f) for f in folders]}
     return save_checkpoint(out, policy, tokenizer, extra=extra)
 
