@@ -50,6 +50,10 @@ class OptimConfig:
     warmup_steps: int = 50                # linear warm-up from 0 to lr ...
     min_lr_ratio: float = 0.1             # ... then cosine decay to lr * min_lr_ratio at `steps`
     clip_norm: float = 1.0                # global gradient-norm clip (<= 0: no clipping)
+    ema_decay: float = 0.0                # > 0: keep an exponential moving average of the weights, updated
+                                          # after every step from the first step's weights (horizon about
+                                          # 1 / (1 - ema_decay) steps); out/model and the periodic evaluation
+                                          # use it, the step checkpoints keep the raw weights; 0 = off
 
 
 @dataclass
@@ -124,6 +128,8 @@ class TrainConfig:
             problems.append(f"optim.lr must be > 0, got {self.optim.lr}")
         if self.optim.weight_decay < 0:
             problems.append(f"optim.weight_decay must be >= 0, got {self.optim.weight_decay}")
+        if not 0.0 <= self.optim.ema_decay < 1.0:
+            problems.append(f"optim.ema_decay must be in [0, 1) (0 = off), got {self.optim.ema_decay}")
         if problems:
             raise ValueError("train config: " + "; ".join(problems))
 

@@ -13,7 +13,10 @@ bar, ``log_interval`` and the checkpoint interval count.
 Hooks registered (``Trainer.register_op``):
 
 - ``process_optim_batch``: ``StepSampler`` rows -> ``batches.loss_batch``
-- ``post_optim``: the learning-rate schedule (linear warm-up, cosine decay)
+- ``post_optim``: the learning-rate schedule (linear warm-up, cosine decay), and with
+  ``optim.ema_decay`` the exponential moving average of the weights (``torch.optim.swa_utils``'
+  ``AveragedModel``): ``out/model`` and the periodic evaluation use the average, the step
+  checkpoints keep the raw weights and the average's state for an exact resume
 - ``post_optim_complete_log``: loss, grad norm, lr, steps/s -> CSV (and
   TensorBoard if installed) and the progress bar
 - ``post_steps``: checkpoint every ``run.checkpoint_every`` steps, and the
@@ -39,6 +42,7 @@ from typing import Callable
 
 import torch
 from tensordict import TensorDict, TensorDictBase
+from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 from torchrl.trainers import Trainer
 from torchrl.trainers.trainers import DefaultOptimizationStepper
 
@@ -246,6 +250,17 @@ class StageModel:
     token_cache: torch.Tensor | None = None
     info: dict = field(default_factory=dict)
 
+    def modules(self) -> torch.nn.ModuleDict:
+        return torch.nn.ModuleDict({"policy": self.policy, **({"tokenizer": self.tokenizer} if self.tokenizer is not None else {})})
+
+
+def weight_average(stage: StageModel, decay: float) -> AveragedModel:
+    """An EMA copy of the stage's policy and tokenizer: ``update_parameters(stage.modules())`` after each
+    optimizer step. Frozen weights stay bit-identical (lerp of equal tensors), so stage 2's tokenizer keeps
+    the hash its q̂ cache names. Parameters only: the buffers (scene statistics) are constants of the stage."""
+    average = AveragedModel(stage.modules(), multi_avg_fn=get_ema_multi_avg_fn(decay), use_buffers=False)
+    return average.eval()  # it is only ever run for evaluation
+
 
 def _model_matches(given: dict, model: NativeMemConfig, source: str) -> None:
     saved = model.to_dict()
@@ -357,8 +372,8 @@ class Checkpointer:
     """``post_steps`` hook: every ``checkpoint_every`` steps and at the last one, write a checkpoint."""
 
     def __init__(self, trainer: Trainer, cfg: TrainConfig, stage: StageModel, optimizer, scheduler,
-                 sampler: StepSampler, log: TrainLog):
-        self.trainer, self.cfg, self.stage = trainer, cfg, stage
+                 sampler: StepSampler, log: TrainLog, average: AveragedModel | None = None):
+        self.trainer, self.cfg, self.stage, self.average = trainer, cfg, stage, average
         self.optimizer, self.scheduler, self.sampler, self.log = optimizer, scheduler, sampler, log
         self.out = Path(cfg.run.out)
         self.saved: list[str] = []
@@ -378,12 +393,15 @@ class Checkpointer:
 
     def save(self, step: int) -> Path:
         folder = checkpoint_dir(self.out, step)
-        save_checkpoint(folder, self.stage.policy, self.stage.tokenizer, extra=self.extra(step))
+        weights = {"weights": "raw"} if self.average is not None else {}
+        save_checkpoint(folder, self.stage.policy, self.stage.tokenizer, extra={**self.extra(step), **weights})
         state = {"version": STATE_VERSION, "step": step, "optimizer": self.optimizer.state_dict(),
                  "scheduler": self.scheduler.state_dict(), "torch_rng": torch.get_rng_state(),
                  "sampler_rng": self.sampler.generator.get_state(), "sampler_priority": self.sampler.priority,
                  "last_log": dict(self.trainer._last_log),
                  "losses": torch.tensor(self.log.losses, dtype=torch.float64).reshape(-1, 2)}
+        if self.average is not None:
+            state["average"] = self.average.state_dict()
         tmp = folder / f".{STATE_FILE}.tmp"
         torch.save(state, tmp)
         tmp.replace(folder / STATE_FILE)
@@ -393,8 +411,18 @@ class Checkpointer:
         if step >= self.cfg.optim.steps:
             final = self.out / MODEL_DIR
             shutil.rmtree(final, ignore_errors=True)
-            save_checkpoint(final, self.stage.policy, self.stage.tokenizer, extra=self.extra(step))
+            policy, tokenizer = evaluated_weights(self.stage, self.average)
+            weights = {"weights": "ema", "ema_decay": self.cfg.optim.ema_decay} if self.average is not None else {}
+            save_checkpoint(final, policy, tokenizer, extra={**self.extra(step), **weights})
         return folder
+
+
+def evaluated_weights(stage: StageModel, average: AveragedModel | None):
+    """(policy, tokenizer) that the stage's output stands for: the moving average if one is kept."""
+    if average is None:
+        return stage.policy, stage.tokenizer
+    modules = average.module
+    return modules["policy"], modules["tokenizer"] if "tokenizer" in modules else None
 
 
 def load_trainer_state(folder: Path) -> dict:
@@ -409,8 +437,9 @@ class PeriodicEvaluation:
     """``post_steps`` hook: call ``evaluate(policy, tokenizer, step)`` every ``eval_every`` steps; its
     scalars are logged as ``eval/<name>``. The evaluation issue plugs its evaluator in here."""
 
-    def __init__(self, trainer: Trainer, stage: StageModel, evaluate: Evaluate, every: int):
-        self.trainer, self.stage, self.evaluate, self.every = trainer, stage, evaluate, every
+    def __init__(self, trainer: Trainer, stage: StageModel, evaluate: Evaluate, every: int,
+                 average: AveragedModel | None = None):
+        self.trainer, self.stage, self.evaluate, self.every, self.average = trainer, stage, evaluate, every, average
         self.results: list[dict] = []
 
     def __call__(self):
@@ -420,7 +449,7 @@ class PeriodicEvaluation:
         loss = self.stage.loss
         loss.eval()
         try:
-            result = self.evaluate(self.stage.policy, self.stage.tokenizer, step) or {}
+            result = self.evaluate(*evaluated_weights(self.stage, self.average), step) or {}
         finally:
             loss.train()
         self.results.append({"step": step, **result})
@@ -487,7 +516,10 @@ def train(cfg: TrainConfig, *, evaluate: Evaluate | None = None, given_model: di
                           progress_bar=cfg.run.progress, log_interval=cfg.run.log_every - 1,
                           auto_log_optim_steps=False)
         log = TrainLog(trainer, optimizer, cfg.run.log_every)
+        average = weight_average(stage, o.ema_decay) if o.ema_decay > 0 else None
         if state:
+            if average is not None:
+                average.load_state_dict(state["average"])
             optimizer.load_state_dict(state["optimizer"])
             scheduler.load_state_dict(state["scheduler"])
             torch.set_rng_state(state["torch_rng"])
@@ -523,16 +555,19 @@ def train(cfg: TrainConfig, *, evaluate: Evaluate | None = None, given_model: di
         def update_priority() -> None:  # the loss wrote each sample's loss into the batch it was given
             sampler.update_priority(last["index"], last["batch"].get(PER_SAMPLE_KEY).cpu())
 
-        checkpointer = Checkpointer(trainer, cfg, stage, optimizer, scheduler, sampler, log)
+        checkpointer = Checkpointer(trainer, cfg, stage, optimizer, scheduler, sampler, log, average)
         trainer.register_op("process_optim_batch", sample_loss_batch)
         trainer.register_op("post_optim", scheduler.step)
         if sampler.prioritized:
             trainer.register_op("post_optim", update_priority)
+        if average is not None:
+            modules = stage.modules()
+            trainer.register_op("post_optim", lambda: average.update_parameters(modules))
         trainer.register_op("post_optim_complete_log", log)
         trainer.register_op("post_steps", checkpointer)
         evaluation = None
         if evaluate is not None and cfg.run.eval_every:
-            evaluation = PeriodicEvaluation(trainer, stage, evaluate, cfg.run.eval_every)
+            evaluation = PeriodicEvaluation(trainer, stage, evaluate, cfg.run.eval_every, average)
             trainer.register_op("post_steps", evaluation)
         began = time.perf_counter()
         trainer.train()
@@ -545,7 +580,7 @@ def train(cfg: TrainConfig, *, evaluate: Evaluate | None = None, given_model: di
         tail = losses[-cfg.run.log_every:]
         result = {"stage": cfg.stage.stage, "out": str(out), "steps": trainer.collected_frames,
                   "total_steps": cfg.optim.steps, "resumed_from": str(resume_from) if resume_from else None,
-                  "steps_this_run": steps_now, "seconds": round(seconds, 2),
+                  "steps_this_run": steps_now, "seconds": round(seconds, 2), "ema_decay": o.ema_decay,
                   "steps_per_s": round(steps_now / seconds, 3) if seconds > 0 else None,
                   "loss_first": sum(head) / len(head) if head else None,
                   "loss_last": sum(tail) / len(tail) if tail else None,

@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from nativemem_rl.checkpoint import load_checkpoint, read_meta, save_checkpoint, weights_hash
+from nativemem_rl.checkpoint import load_checkpoint, read_meta, read_tensors, save_checkpoint, weights_hash
 from nativemem_rl.cli import main
 from nativemem_rl.collectors.collect import CollectConfig, collect
 from nativemem_rl.collectors.dataset import EpisodeDataset, build_cache
@@ -150,6 +150,7 @@ def test_stage2_refuses_a_cache_made_by_another_tokenizer(stages, cache, tmp_pat
     ("optim=3", "section.field"),
     ("steps", "section.key=value"),
     ("data.batch_size=0", "data.batch_size must be >= 1"),
+    ("optim.ema_decay=1", "optim.ema_decay must be in [0, 1)"),
 ])
 def test_config_errors_name_the_key(override, message, capfd):
     assert main(["train", "--config", str(CONFIGS / "stage0.yaml"), override]) == 2
@@ -233,3 +234,52 @@ def test_prioritized_sampling_prefers_high_loss_rows_and_resumes_exactly(cache, 
     whole = train(config(tmp_path / "whole"))["losses"]
     train(config(tmp_path / "killed"), stop_after=6)
     assert train(config(tmp_path / "killed"))["losses"] == whole
+
+
+def test_the_weight_average_is_the_ema_of_every_step_evaluated_saved_and_resumed_exactly(stages, cache, tmp_path):
+    """Stage 2 with optim.ema_decay: out/model holds the EMA of the raw weights of every step (each step's raw
+    weights are kept as a checkpoint here), the periodic evaluation gets that average, the frozen tokenizer
+    keeps its hash, and a killed run resumes to the same average bit for bit."""
+    decay, steps = 0.7, 6
+
+    def config(out, every):
+        cfg, _ = load_train_config(CONFIGS / "stage2.yaml", [f"data.cache={cache}", *FAST, f"run.out={out}",
+                                                              f"stage.init={stages[1]['model']}", "data.capacity=6",
+                                                              f"optim.steps={steps}", f"optim.ema_decay={decay}",
+                                                              f"run.checkpoint_every={every}", "run.log_every=2",
+                                                              "run.keep_checkpoints=10", "run.eval_every=3"])
+        return cfg
+
+    seen = {}
+
+    def evaluate(policy, tokenizer, step):
+        seen[step] = {k: v.clone() for k, v in policy.state_dict().items()}
+        return {"steps_seen": step}
+
+    whole = train(config(tmp_path / "whole", 1), evaluate=evaluate)
+    assert whole["ema_decay"] == decay and len(whole["checkpoints"]) == steps
+    raw = [read_tensors(Path(c) / "model.safetensors") for c in whole["checkpoints"]]
+    model = read_tensors(tmp_path / "whole" / "model" / "model.safetensors")
+    expected = dict(raw[0])
+    for step in raw[1:]:
+        expected = {k: v + (1 - decay) * (step[k] - v) for k, v in expected.items()}
+    policy_keys = [k for k in model if k.startswith("policy.")]
+    trained = [k for k in policy_keys if not torch.equal(raw[0][k], raw[-1][k])]
+    assert trained, "no weight changed in training"
+    for key in trained:
+        assert torch.allclose(model[key], expected[key], atol=1e-6), key
+        assert not torch.equal(model[key], raw[-1][key]), key  # the average, not the last raw weights
+    meta = read_meta(tmp_path / "whole" / "model")["extra"]
+    assert meta["weights"] == "ema" and meta["ema_decay"] == decay
+    assert read_meta(whole["checkpoints"][-1])["extra"]["weights"] == "raw"
+    _, tokenizer, _ = load_checkpoint(tmp_path / "whole" / "model")
+    assert weights_hash(tokenizer) == stages["cache"]["tokenizer_hash"]  # frozen: not averaged away
+    # the evaluation at the last step saw the saved average (its policy.state_dict keys lack the prefix)
+    assert sorted(seen) == [3, 6]
+    assert all(torch.equal(seen[6][k[len("policy."):]], model[k]) for k in trained)
+    # killed after step 5 with a checkpoint at 4: the average's state comes back with the optimizer's
+    train(config(tmp_path / "killed", 4), stop_after=5)
+    resumed = train(config(tmp_path / "killed", 4))
+    assert resumed["resumed_from"].endswith("step_0000004")
+    again = read_tensors(tmp_path / "killed" / "model" / "model.safetensors")
+    assert all(torch.equal(again[k], model[k]) for k in model)
