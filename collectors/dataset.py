@@ -5,13 +5,15 @@ flat, time-major TensorDict to a ``LazyMemmapStorage`` in ``out`` with the
 episode id and step of every row, plus ``manifest.json`` (per-file SHA-256,
 episode boundaries, instructions). Rebuilding compares checksums, so a changed,
 added or removed file is detected; a build that fails leaves the previous cache
-and every source file untouched.
+and every source file untouched; a build that succeeds keeps the old build's
+token caches (stale by manifest digest, updated by ``write_token_cache``).
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
+import os
 import shutil
 import statistics
 from dataclasses import dataclass
@@ -28,6 +30,8 @@ from .mcap_episodes import EpisodeFileError, read_episode, read_metadata
 MANIFEST = "manifest.json"
 STORAGE_DIR = "storage"
 CACHE_VERSION = 1
+# Token caches (nativemem_rl.token_cache) survive a rebuild: stale then, they are updated episode by episode.
+TOKEN_CACHES = "tokens_*.safetensors"
 # What a learner reads per step; next-step images are the next row's images.
 STEP_KEYS = [("observation", "image"), ("observation", "wrist_image"), ("observation", "state"), "action",
              ("expert", "action"), ("label", "scene"), ("next", "reward"), ("next", "done"), ("next", "terminated"),
@@ -173,6 +177,8 @@ def build_cache(src: str | Path, out: str | Path, *, skip_bad: bool = False) -> 
                 "instructions": instructions, "total_steps": int(data.shape[0]), "skipped": skipped}
     (tmp / MANIFEST).write_text(json.dumps(manifest, indent=2))
     if out.exists():
+        for kept in out.glob(TOKEN_CACHES):
+            os.replace(kept, tmp / kept.name)
         shutil.rmtree(out)
     tmp.rename(out)
     return BuildResult(True, len(entries), int(data.shape[0]), added, changed, removed, skipped)

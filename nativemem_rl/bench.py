@@ -218,7 +218,7 @@ def bench_cmd(args) -> int:
     json_path.write_text(json.dumps(results, indent=2))
     pngs = plot(results, figures)
     md = out / "BENCHMARKS.md"
-    md.write_text(report(results, {k: v.relative_to(out).as_posix() for k, v in pngs.items()}))
+    md.write_text(markdown(results, {k: v.relative_to(out).as_posix() for k, v in pngs.items()}))
     print(f"wrote {md}, {json_path} and {', '.join(str(p) for p in pngs.values())} in {results['seconds']} s")
     for name in only:
         for t in results[name].get("targets", []):
@@ -333,7 +333,7 @@ def _targets(rows: list[dict]) -> list[str]:
     return [f"| {t['name']} | {t['value']} | {t['target']} | {'met' if t['met'] else '**missed**'} |" for t in rows]
 
 
-def report(results: dict, pngs: dict) -> str:
+def markdown(results: dict, pngs: dict) -> str:
     m = results["machine"]
     lines = ["# Benchmarks", "",
              "Measured by `" + results["command"] + "` on " + results["started"] + f" ({results['seconds']} s).",

@@ -118,13 +118,15 @@ def train_cmd(args) -> int:
 
 
 def cache_tokens_cmd(args) -> int:
-    """Store q̂ of every frame-view of a dataset cache, computed by a stage 1 tokenizer, next to the cache."""
+    """Store q̂ of every frame-view of a dataset cache, computed by a stage 1 tokenizer, next to the cache
+    (after a rebuild of the dataset only new and changed episodes are computed)."""
     from nativemem_rl.token_cache import write_token_cache
 
     result = write_token_cache(args.tokenizer, args.data, batch_size=args.batch_size, progress=not args.no_progress,
                                force=args.force)
     state = "written" if result["computed"] else "already there"
-    print(f"token cache {result['path']} {state}: {result['rows']} rows x {len(result['views'])} views, "
+    print(f"token cache {result['path']} {state}: {result['rows']} rows x {len(result['views'])} views "
+          f"({result['computed_rows']} computed, {result['reused_rows']} reused), "
           f"tokenizer {result['tokenizer_hash'][:16]}")
     print(json.dumps(result))
     return 0
@@ -265,7 +267,7 @@ def add_training_verbs(sub) -> None:
     p.add_argument("--tokenizer", required=True, help="checkpoint folder with a memory tokenizer (stage 1 model)")
     p.add_argument("--data", required=True, help="dataset cache folder; the cache file is written inside it")
     p.add_argument("--batch-size", type=int, default=64)
-    p.add_argument("--force", action="store_true", help="recompute even if a valid cache is there")
+    p.add_argument("--force", action="store_true", help="recompute every row, even of a valid or updatable cache")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cache_tokens_cmd)
     p = sub.add_parser("pipeline", help=pipeline_cmd.__doc__, description=pipeline_cmd.__doc__)

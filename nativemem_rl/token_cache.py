@@ -6,6 +6,14 @@ one tensor ``q_hat`` [rows, V, D] (row = storage index of the dataset, so
 with metadata naming the tokenizer's full ``weights_hash``, the views and the
 dataset's row count and manifest digest. Stage 2 refuses a cache whose
 tokenizer hash is not the one of the tokenizer it starts from.
+
+The metadata also holds the cache's episode layout (``episodes``: name, sha256,
+start row and length of every episode file of the manifest it was made from).
+A rebuild of the dataset keeps the file (``build_cache``) but makes it stale;
+the next ``write_token_cache`` copies the rows of every episode whose file is
+unchanged and tokenizes only the others. Batches never straddle two episodes,
+so an episode's q̂ does not depend on which others are computed beside it and
+an update equals a full recompute bit for bit.
 """
 
 from __future__ import annotations
@@ -23,6 +31,7 @@ from .checkpoint import load_checkpoint, weights_hash
 from .memory_tokenizer import MemoryTokenizer
 
 FORMAT = "nativemem-token-cache"
+LAYOUT_FIELDS = ("name", "sha256", "start", "length")
 
 
 class TokenCacheError(ValueError):
@@ -37,24 +46,61 @@ def manifest_digest(dataset_cache: str | Path) -> str:
     return hashlib.sha256((Path(dataset_cache) / "manifest.json").read_bytes()).hexdigest()
 
 
-def compute_tokens(tokenizer: MemoryTokenizer, dataset, views: tuple[str, ...], *, batch_size: int = 64,
-                   progress: bool = False) -> torch.Tensor:
-    """q̂ [rows, V, D] of every row of an ``EpisodeDataset`` (eval mode, no grad)."""
+def episode_layout(manifest: dict) -> list[dict]:
+    """Name, sha256, start row and length of every episode of a dataset manifest."""
+    return [{k: f[k] for k in LAYOUT_FIELDS} for f in manifest["files"]]
+
+
+def _same_file(episode: dict) -> tuple:
+    return episode["name"], episode["sha256"], episode["length"]
+
+
+def compute_tokens(tokenizer: MemoryTokenizer, dataset, views: tuple[str, ...], *, episodes: list[dict] | None = None,
+                   out: torch.Tensor | None = None, batch_size: int = 64, progress: bool = False) -> torch.Tensor:
+    """q̂ [rows, V, D] of the rows of ``episodes`` (layout entries; default all) of an ``EpisodeDataset``,
+    written into ``out`` (eval mode, no grad). Each batch lies inside one episode."""
     tokenizer.eval()
-    rows = len(dataset)
-    out = torch.empty(rows, len(views), tokenizer.token_dim)
+    if episodes is None:
+        episodes = episode_layout(dataset.manifest)
+    if out is None:
+        out = torch.empty(len(dataset), len(views), tokenizer.token_dim)
+    batches = [(start, min(start + batch_size, e["start"] + e["length"]))
+               for e in episodes for start in range(e["start"], e["start"] + e["length"], batch_size)]
     with torch.no_grad():
-        for start in tqdm(range(0, rows, batch_size), desc="q̂ cache", disable=not progress, unit="batch"):
-            stop = min(start + batch_size, rows)
+        for start, stop in tqdm(batches, desc="q̂ cache", disable=not progress, unit="batch"):
             frames = torch.stack([dataset.data.get(("observation", v))[start:stop] for v in views], 1)
             out[start:stop] = tokenizer(frames)
     return out
 
 
+def stale_rows(path: Path, tokenizer_hash: str, views: tuple[str, ...]) -> tuple[torch.Tensor, dict[tuple, int]]:
+    """(q̂, start row of each episode by (name, sha256, length)) of an outdated cache of this tokenizer;
+    nothing where it holds nothing to reuse (unreadable, another tokenizer or views, no episode layout)."""
+    nothing = torch.empty(0), {}
+    try:
+        with safe_open(str(path), framework="pt") as f:
+            meta = f.metadata() or {}
+            if (meta.get("format") != FORMAT or meta.get("tokenizer_hash") != tokenizer_hash
+                    or meta.get("views") != json.dumps(list(views)) or "episodes" not in meta):
+                return nothing
+            tokens = f.get_tensor("q_hat")
+    except Exception:  # safetensors raises its own error types; an unreadable file is recomputed
+        return nothing
+    try:
+        layout = json.loads(meta["episodes"])
+        if any(int(e["start"]) + int(e["length"]) > tokens.shape[0] for e in layout):
+            raise ValueError(f"an episode ends after the cache's {tokens.shape[0]} rows")
+        return tokens, {_same_file(e): int(e["start"]) for e in layout}
+    except (ValueError, TypeError, KeyError) as err:
+        raise TokenCacheError(f"{path}: metadata 'episodes' is not an episode layout ({err!r}); delete the file "
+                              "or rerun cache-tokens with --force") from err
+
+
 def write_token_cache(tokenizer_checkpoint: str | Path, dataset_cache: str | Path, *, batch_size: int = 64,
                       progress: bool = False, force: bool = False) -> dict:
     """Tokenize every frame-view of ``dataset_cache`` with the tokenizer of a stage-1 checkpoint.
-    Skips the work when a valid cache for this tokenizer and dataset is already there."""
+    Skips the work when a valid cache for this tokenizer and dataset is already there; updates a stale one
+    (the dataset was rebuilt) by tokenizing only its new and changed episodes. ``force``: all rows anew."""
     from .collectors.dataset import EpisodeDataset
 
     policy, tokenizer, _ = load_checkpoint(tokenizer_checkpoint)
@@ -64,21 +110,34 @@ def write_token_cache(tokenizer_checkpoint: str | Path, dataset_cache: str | Pat
     path = cache_path(dataset_cache, digest)
     dataset = EpisodeDataset(dataset_cache)
     views = policy.config.views
+    old, old_starts = torch.empty(0), {}
     if path.is_file() and not force:
         try:
             info = read_token_cache(path, dataset_cache, expect_hash=digest)[1]
-            return {**info, "path": str(path), "computed": False}
+            return {**info, "path": str(path), "computed": False, "reused_rows": info["rows"], "computed_rows": 0}
         except TokenCacheError:
-            pass  # stale (dataset rebuilt): recompute
-    tokens = compute_tokens(tokenizer, dataset, views, batch_size=batch_size, progress=progress)
+            old, old_starts = stale_rows(path, digest, views)
+    layout = episode_layout(dataset.manifest)
+    tokens = torch.empty(len(dataset), len(views), tokenizer.token_dim)
+    todo = []
+    for episode in layout:
+        start, length = old_starts.get(_same_file(episode)), episode["length"]
+        if start is None:
+            todo.append(episode)
+        else:
+            tokens[episode["start"]:episode["start"] + length] = old[start:start + length]
+    del old
+    compute_tokens(tokenizer, dataset, views, episodes=todo, out=tokens, batch_size=batch_size, progress=progress)
     meta = {"format": FORMAT, "tokenizer_hash": digest, "views": json.dumps(list(views)),
             "rows": str(tokens.shape[0]), "dataset_manifest": manifest_digest(dataset_cache),
-            "tokenizer_checkpoint": str(Path(tokenizer_checkpoint).resolve())}
+            "episodes": json.dumps(layout), "tokenizer_checkpoint": str(Path(tokenizer_checkpoint).resolve())}
     tmp = path.with_name(f".{path.name}.tmp")
     save_file({"q_hat": tokens}, str(tmp), metadata=meta)
     os.replace(tmp, path)
+    computed = sum(e["length"] for e in todo)
     return {"path": str(path), "tokenizer_hash": digest, "rows": tokens.shape[0], "views": list(views),
-            "token_dim": tokens.shape[-1], "computed": True}
+            "token_dim": tokens.shape[-1], "computed": True, "reused_rows": tokens.shape[0] - computed,
+            "computed_rows": computed}
 
 
 def read_token_cache(path: str | Path, dataset_cache: str | Path, *, expect_hash: str) -> tuple[torch.Tensor, dict]:
@@ -105,4 +164,5 @@ def read_token_cache(path: str | Path, dataset_cache: str | Path, *, expect_hash
     return tokens, info
 
 
-__all__ = ["cache_path", "write_token_cache", "read_token_cache", "compute_tokens", "TokenCacheError"]
+__all__ = ["cache_path", "write_token_cache", "read_token_cache", "compute_tokens", "episode_layout", "stale_rows",
+           "TokenCacheError"]

@@ -147,6 +147,8 @@ def test_wilson_interval_is_informative_at_the_extremes():
     assert 0.66 < low < 0.8 < high < 0.9
 
 
+# about 700 s alone; 1,801 s measured beside a training run, past the suite's 900 s limit
+@pytest.mark.timeout(2700)
 def test_dagger_aggregates_labelled_rollouts_and_fine_tunes(tiny_run, tmp_path, capfd):
     start = tiny_run / "stage2" / "model"
     out = tmp_path / "dagger"
