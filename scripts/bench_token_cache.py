@@ -94,12 +94,13 @@ def run(args) -> dict:
         results = {}
         for rep in tqdm(range(args.reps), desc="reps", disable=not args.progress):
             for variant in (("incremental", "full") if rep % 2 == 0 else ("full", "incremental")):
-                if variant == "incremental":
-                    shutil.copy2(stale, first["path"])
+                if variant == "incremental":  # a new inode: the tensors read before may map the old file
+                    shutil.copy2(stale, work / "stale.tmp")
+                    os.replace(work / "stale.tmp", first["path"])
                 start = time.perf_counter()
                 result = write_token_cache(tokenizer, cache, batch_size=args.batch_size, force=variant == "full")
                 times[variant].append(time.perf_counter() - start)
-                results[variant] = read_token_cache(result["path"], cache, expect_hash=result["tokenizer_hash"])[0]
+                results[variant] = read_token_cache(result["path"], cache, expect_hash=result["tokenizer_hash"])[0].clone()
                 results[variant + "_info"] = result
         inc, full = results["incremental_info"], results["full_info"]
         seconds = {k: round(statistics.median(v), 3) for k, v in times.items()}
