@@ -251,7 +251,10 @@ class StageModel:
     info: dict = field(default_factory=dict)
 
     def modules(self) -> torch.nn.ModuleDict:
-        return torch.nn.ModuleDict({"policy": self.policy, **({"tokenizer": self.tokenizer} if self.tokenizer is not None else {})})
+        parts = {"policy": self.policy}
+        if self.tokenizer is not None:
+            parts["tokenizer"] = self.tokenizer
+        return torch.nn.ModuleDict(parts)
 
 
 def weight_average(stage: StageModel, decay: float) -> AveragedModel:
