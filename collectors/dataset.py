@@ -7,6 +7,15 @@ episode boundaries, instructions). Rebuilding compares checksums, so a changed,
 added or removed file is detected; a build that fails leaves the previous cache
 and every source file untouched; a build that succeeds keeps the old build's
 token caches (stale by manifest digest, updated by ``write_token_cache``).
+
+A rebuild reads only the added and changed files: the rows of every episode whose
+file (name, SHA-256) is unchanged are taken from the previous build. Its manifest
+entry records what a full read would learn from the file beyond the rows
+(instruction, the step keys it holds, its own scene-label width), so episode ids,
+instruction ids, the common key set and the scene-label padding come out as a
+full rebuild's; a previous build in any doubt (another version, an unreadable
+storage, entries without these fields) is not used, and ``force=True`` reads
+every file.
 """
 
 from __future__ import annotations
@@ -32,10 +41,13 @@ STORAGE_DIR = "storage"
 CACHE_VERSION = 1
 # Token caches (nativemem_rl.token_cache) survive a rebuild: stale then, they are updated episode by episode.
 TOKEN_CACHES = "tokens_*.safetensors"
+SCENE_KEY = ("label", "scene")
 # What a learner reads per step; next-step images are the next row's images.
 STEP_KEYS = [("observation", "image"), ("observation", "wrist_image"), ("observation", "state"), "action",
-             ("expert", "action"), ("label", "scene"), ("next", "reward"), ("next", "done"), ("next", "terminated"),
+             ("expert", "action"), SCENE_KEY, ("next", "reward"), ("next", "done"), ("next", "terminated"),
              ("next", "truncated"), ("next", "success"), ("next", "fail"), ("next", "stage")]
+# What a manifest entry must hold for a rebuild to take the episode's rows instead of reading its file.
+REUSE_FIELDS = {"instruction", "keys", "scene_width"}
 
 
 def episode_files(src: str | Path) -> list[Path]:
@@ -102,6 +114,51 @@ class BuildResult:
     changed: list[str]
     removed: list[str]
     skipped: list[str]
+    read: int  # episodes read from their MCAP files
+    reused: int  # episodes whose rows were taken from the previous build
+
+
+def _key_name(key: str | tuple[str, ...]) -> str:
+    return key if isinstance(key, str) else ".".join(key)
+
+
+def _read_episode_file(path: Path) -> tuple[TensorDict, dict]:
+    """``read_episode`` plus what the manifest records to reuse the episode: the STEP_KEYS it holds and its
+    own scene-label width (a build pads to the widest episode)."""
+    td, meta = read_episode(path)
+    keys = td.keys(include_nested=True, leaves_only=True)
+    scene_width = td.get(SCENE_KEY).shape[-1] if SCENE_KEY in keys else None
+    return td, {**meta, "keys": [_key_name(k) for k in STEP_KEYS if k in keys], "scene_width": scene_width}
+
+
+def _previous_rows(out: Path, old: dict | None, sums: dict[str, str]) -> tuple[TensorDictBase | None, dict]:
+    """The rows of the previous build at ``out`` and, by file name, the manifest entries of its episodes whose
+    file is unchanged; nothing where anything about that build is in doubt (then every file is read)."""
+    if not old or old.get("version") != CACHE_VERSION:
+        return None, {}
+    entries = {e["name"]: e for e in old["files"] if sums.get(e["name"]) == e["sha256"]}
+    if not entries or any(not REUSE_FIELDS <= e.keys() for e in entries.values()):
+        return None, {}
+    try:
+        data = EpisodeDataset(out).data
+    except Exception:  # noqa: BLE001 - a missing or unreadable storage is rebuilt from the files
+        return None, {}
+    # The build stored only the keys all its episodes held: where a removed or changed episode was the only
+    # one without a key, the unchanged ones hold a key the next build keeps but the storage lacks.
+    stored = {_key_name(k) for k in data.keys(include_nested=True, leaves_only=True)}
+    if (not set.intersection(*(set(e["keys"]) for e in entries.values())) <= stored
+            or any(e["start"] + e["length"] > data.shape[0] for e in entries.values())):
+        return None, {}
+    return data, entries
+
+
+def _stored_rows(data: TensorDictBase, entry: dict) -> TensorDictBase:
+    """An episode's rows in the previous build, its scene labels cut to its own width (without that build's
+    padding). Indexing and ``exclude`` make new TensorDicts: nothing is written into the old storage."""
+    rows = data[entry["start"]:entry["start"] + entry["length"]]
+    if SCENE_KEY not in rows.keys(include_nested=True):
+        return rows
+    return rows.exclude(SCENE_KEY).set(SCENE_KEY, rows.get(SCENE_KEY)[..., :entry["scene_width"]])
 
 
 def _episode_rows(td: TensorDictBase, episode: int, instruction_id: int) -> TensorDict:
@@ -130,7 +187,15 @@ def _pad_scene_labels(rows: list[TensorDict]) -> list[TensorDict]:
     return rows
 
 
-def build_cache(src: str | Path, out: str | Path, *, skip_bad: bool = False) -> BuildResult:
+def _entry(path: Path, digest: str, meta: dict, start: int, length: int) -> dict:
+    """An episode's manifest entry; ``meta`` is its file's metadata or its entry in the previous manifest."""
+    return {"name": path.name, "sha256": digest, "task": meta["task"], "episode_index": meta.get("episode_index"),
+            "seed": meta.get("seed"), "length": length, "start": start, "success": bool(meta.get("success")),
+            "instruction": meta.get("instruction", ""), "keys": meta["keys"], "scene_width": meta["scene_width"]}
+
+
+def build_cache(src: str | Path, out: str | Path, *, skip_bad: bool = False, force: bool = False) -> BuildResult:
+    """Build or update the cache of ``src`` at ``out``; ``force``: read every file, even when up to date."""
     src, out = Path(src), Path(out)
     files = episode_files(src)
     sums = {p.name: sha256(p) for p in files}
@@ -140,13 +205,20 @@ def build_cache(src: str | Path, out: str | Path, *, skip_bad: bool = False) -> 
     removed = sorted(set(old_sums) - set(sums))
     changed = sorted(n for n in sums if n in old_sums and sums[n] != old_sums[n])
     old_skipped = set(old.get("skipped", [])) if old else set()
-    if old and not (added or removed or changed) and (skip_bad or not old_skipped):
-        return BuildResult(False, len(old["files"]), old["total_steps"], [], [], [], sorted(old_skipped))
+    if (old and not force and old.get("version") == CACHE_VERSION and not (added or removed or changed)
+            and (skip_bad or not old_skipped)):
+        return BuildResult(False, len(old["files"]), old["total_steps"], [], [], [], sorted(old_skipped),
+                           read=0, reused=len(old["files"]))
 
+    previous, reusable = (None, {}) if force else _previous_rows(out, old, sums)
     episodes, skipped = [], []
-    for path in files:  # read and validate everything before writing anything
+    for path in files:  # read and validate every new or changed file before writing anything
+        entry = reusable.get(path.name)
+        if entry is not None:
+            episodes.append((path, _stored_rows(previous, entry), entry))
+            continue
         try:
-            td, meta = read_episode(path)
+            td, meta = _read_episode_file(path)
         except EpisodeFileError as err:
             if not skip_bad:
                 raise
@@ -155,16 +227,15 @@ def build_cache(src: str | Path, out: str | Path, *, skip_bad: bool = False) -> 
         episodes.append((path, td, meta))
     if not episodes:
         raise ValueError(f"{src}: no readable episode files" + (f" (skipped {len(skipped)})" if skipped else ""))
-    common = set.intersection(*[set(td.keys(include_nested=True, leaves_only=True)) for _, td, _ in episodes])
+    common = [k for k in STEP_KEYS if all(_key_name(k) in meta["keys"] for _, _, meta in episodes)]
     instructions = sorted({meta.get("instruction", "") for _, _, meta in episodes})
     rows, entries, start = [], [], 0
     for episode, (path, td, meta) in enumerate(episodes):
-        td = td.select(*[k for k in td.keys(include_nested=True, leaves_only=True) if k in common])
+        td = td.select(*common)
         rows.append(_episode_rows(td, episode, instructions.index(meta.get("instruction", ""))))
-        entries.append({"name": path.name, "sha256": sums[path.name], "task": meta["task"],
-                        "episode_index": meta.get("episode_index"), "seed": meta.get("seed"),
-                        "length": td.shape[0], "start": start, "success": bool(meta.get("success"))})
+        entries.append(_entry(path, sums[path.name], meta, start, td.shape[0]))
         start += td.shape[0]
+    # torch.cat copies: the new build holds no view of the previous one, whose files are removed below
     data = torch.cat(_pad_scene_labels(rows))
     tmp = out.with_name(f".{out.name}.building")
     shutil.rmtree(tmp, ignore_errors=True)
@@ -181,7 +252,8 @@ def build_cache(src: str | Path, out: str | Path, *, skip_bad: bool = False) -> 
             os.replace(kept, tmp / kept.name)
         shutil.rmtree(out)
     tmp.rename(out)
-    return BuildResult(True, len(entries), int(data.shape[0]), added, changed, removed, skipped)
+    return BuildResult(True, len(entries), int(data.shape[0]), added, changed, removed, skipped,
+                       read=len(entries) - len(reusable), reused=len(reusable))
 
 
 class EpisodeDataset:

@@ -61,7 +61,10 @@ def collect_cmd(args) -> int:
 
 
 def dataset_cmd(args) -> int:
-    """Inspect an MCAP episode folder or build its TensorDict memmap cache."""
+    """Inspect an MCAP episode folder or build its TensorDict memmap cache (a rebuild reads only the added and
+    changed files)."""
+    from dataclasses import asdict
+
     from nativemem_rl.collectors.dataset import build_cache, dataset_info, format_info
 
     if args.action == "info":
@@ -70,11 +73,15 @@ def dataset_cmd(args) -> int:
         return 0
     if not args.out:
         raise SystemExit("dataset build needs --out CACHE")
-    result = build_cache(args.dir, args.out, skip_bad=args.skip_bad)
+    result = build_cache(args.dir, args.out, skip_bad=args.skip_bad, force=args.force)
+    if args.json:
+        print(json.dumps(asdict(result), indent=2))
+        return 0
     for bad in result.skipped:
         print(f"skipped bad file: {bad}")
     state = "rebuilt" if result.rebuilt else "up to date"
-    print(f"cache {args.out} {state}: {result.episodes} episodes, {result.steps} steps"
+    print(f"cache {args.out} {state}: {result.episodes} episodes ({result.read} read, {result.reused} reused), "
+          f"{result.steps} steps"
           + (f"; added {result.added}" if result.added else "") + (f"; changed {result.changed}" if result.changed
                                                                    else "")
           + (f"; removed {result.removed}" if result.removed else ""))
@@ -319,7 +326,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("dir", help="folder of episode_*.mcap files")
     p.add_argument("--out", help="cache folder (build)")
     p.add_argument("--skip-bad", action="store_true", help="list and skip unreadable files instead of failing")
-    p.add_argument("--json", action="store_true", help="info as JSON")
+    p.add_argument("--force", action="store_true",
+                   help="build: read every episode file again (by default only added and changed files are read)")
+    p.add_argument("--json", action="store_true", help="print the info or the build result as JSON")
     p.set_defaults(func=dataset_cmd)
     p = sub.add_parser("tasks", help=tasks.__doc__, description=tasks.__doc__)
     p.set_defaults(func=tasks)

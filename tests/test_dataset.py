@@ -1,9 +1,11 @@
-"""Dataset info/build over real MCAP files, bad files, rebuild detection, replay buffers."""
+"""Dataset info/build over real MCAP files, bad files, rebuild detection, incremental rebuilds, replay buffers."""
 
+import importlib.util
 import json
 import shutil
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 import torch
@@ -14,11 +16,13 @@ from mcap.writer import Writer
 from mcap_protobuf.schema import register_schema
 
 from nativemem_rl.collectors.collect import CollectConfig, collect
-from nativemem_rl.collectors.dataset import (EpisodeDataset, build_cache, dataset_info, history_indices, step_buffer,
-                                             window_buffer)
-from nativemem_rl.collectors.mcap_episodes import EpisodeFileError, read_episode
+from nativemem_rl.cli import main
+from nativemem_rl.collectors.dataset import (CACHE_VERSION, MANIFEST, SCENE_KEY, STORAGE_DIR, EpisodeDataset,
+                                             build_cache, dataset_info, history_indices, step_buffer, window_buffer)
+from nativemem_rl.collectors.mcap_episodes import EpisodeFileError, read_episode, write_episode
 
 TASK = "ClickButtons-v1"
+SCRIPTS = Path(__file__).resolve().parents[1] / "scripts"
 
 
 @pytest.fixture(scope="module")
@@ -96,6 +100,7 @@ def test_build_skip_bad_lists_and_skips_and_touches_nothing(demos, tmp_path):
     cli = subprocess.run([sys.executable, "-m", "nativemem_rl.cli", "dataset", "build", str(folder), "--out",
                           str(tmp_path / "cache2"), "--skip-bad"], capture_output=True, text=True, timeout=300)
     assert cli.returncode == 0 and cli.stdout.count("skipped bad file") == 5, cli.stdout + cli.stderr
+    assert "3 episodes (3 read, 0 reused)" in cli.stdout
 
 
 def test_info_reports_per_task_numbers(demos):
@@ -124,6 +129,132 @@ def test_cache_matches_the_files_and_rebuild_detects_changes(demos, tmp_path):
     shutil.copy(folder / "episode_000000.mcap", folder / "episode_000002.mcap")
     result = build_cache(folder, cache)
     assert result.rebuilt and result.changed == ["episode_000002.mcap"] and result.added == ["episode_000007.mcap"]
+
+
+def variant(src, dst, *, instruction=None, scene_width=None):
+    """Write ``src``'s episode again (the real writer) with another instruction or scene-label width
+    (columns repeated or cut; 0: no scene labels)."""
+    td, meta = read_episode(src)
+    if scene_width == 0:
+        td = td.exclude(SCENE_KEY)
+    elif scene_width:
+        td.set(SCENE_KEY, td.get(SCENE_KEY).repeat(1, 2)[:, :scene_width])
+    write_episode(dst, td, {**meta, "instruction": instruction or meta["instruction"]})
+
+
+def assert_same_cache(cache, reference):
+    """The manifest (byte for byte) and every row of every key (NaN padding included) are the reference's."""
+    assert (cache / MANIFEST).read_text() == (reference / MANIFEST).read_text()
+    data, expected = EpisodeDataset(cache).data, EpisodeDataset(reference).data
+    assert set(data.keys(True, True)) == set(expected.keys(True, True))
+    for key in expected.keys(True, True):
+        torch.testing.assert_close(data.get(key), expected.get(key), rtol=0, atol=0, equal_nan=True, msg=str(key))
+
+
+def test_an_incremental_rebuild_reads_only_the_added_files_and_equals_a_full_one(demos, tmp_path, capsys):
+    first, middle, last = sorted(demos.glob("episode_*.mcap"))
+    folder, cache = tmp_path / "demos", tmp_path / "cache"
+    folder.mkdir()
+    shutil.copy(first, folder / "episode_000000.mcap")
+    shutil.copy(last, folder / "episode_000004.mcap")
+    variant(first, folder / "episode_000005.mcap", scene_width=4)  # narrower: padded with NaN
+    build_cache(folder, cache)
+    shutil.copy(middle, folder / "episode_000001.mcap")  # sorts between kept episodes: their episode ids move
+    # a new instruction sorted first moves every instruction id; wider labels widen everyone's padding
+    variant(last, folder / "episode_000003.mcap", instruction="a new instruction", scene_width=8)
+    result = build_cache(folder, cache)
+    assert result.added == ["episode_000001.mcap", "episode_000003.mcap"] and (result.read, result.reused) == (2, 3)
+    assert (build_cache(folder, tmp_path / "full", force=True).read, EpisodeDataset(cache).instructions[0]) == (
+        5, "a new instruction")
+    assert_same_cache(cache, tmp_path / "full")
+    assert main(["dataset", "build", str(folder), "--out", str(cache), "--force", "--json"]) == 0
+    forced = json.loads(capsys.readouterr().out)
+    assert (forced["rebuilt"], forced["read"], forced["reused"]) == (True, 5, 0)
+    assert_same_cache(cache, tmp_path / "full")
+
+
+def test_a_changed_file_is_read_again(demos, tmp_path):
+    folder, cache = tmp_path / "demos", tmp_path / "cache"
+    shutil.copytree(demos, folder)
+    build_cache(folder, cache)
+    first = folder / "episode_000000.mcap"
+    variant(first, folder / "episode_000001.mcap", instruction="a changed instruction")
+    result = build_cache(folder, cache)
+    assert result.changed == ["episode_000001.mcap"] and (result.read, result.reused) == (1, 2)
+    build_cache(folder, tmp_path / "full")
+    assert_same_cache(cache, tmp_path / "full")
+    assert torch.equal(EpisodeDataset(cache).episode(1)["action"], read_episode(first)[0]["action"])
+    (folder / "episode_000009.mcap").write_bytes(first.read_bytes()[:1000])  # a bad added file
+    with pytest.raises(EpisodeFileError, match="episode_000009.mcap"):
+        build_cache(folder, cache)
+    assert_same_cache(cache, tmp_path / "full")  # the failed build left the previous cache as it was
+    result = build_cache(folder, cache, skip_bad=True)
+    assert len(result.skipped) == 1 and (result.read, result.reused) == (0, 3)
+
+
+@pytest.mark.parametrize("width,read", [(8, 0), (0, 3)], ids=["the widest", "the only one without scene labels"])
+def test_a_removed_file_is_dropped_and_the_others_are_as_if_it_had_never_been(demos, tmp_path, width, read):
+    """The widest episode: the others lose the padding to its width. The only one without scene labels: the
+    others' labels are in no stored row, so every file is read."""
+    folder, cache = tmp_path / "demos", tmp_path / "cache"
+    shutil.copytree(demos, folder)
+    variant(folder / "episode_000000.mcap", folder / "episode_000003.mcap", scene_width=width)
+    build_cache(folder, cache)
+    (folder / "episode_000003.mcap").unlink()
+    result = build_cache(folder, cache)
+    assert result.removed == ["episode_000003.mcap"] and (result.read, result.reused) == (read, 3 - read)
+    build_cache(folder, tmp_path / "full")
+    assert_same_cache(cache, tmp_path / "full")
+
+
+def manifest_without_reuse_fields(cache):
+    manifest = json.loads((cache / MANIFEST).read_text())
+    for entry in manifest["files"]:  # a manifest written before the entries recorded them
+        for field in ("instruction", "keys", "scene_width"):
+            del entry[field]
+    (cache / MANIFEST).write_text(json.dumps(manifest, indent=2))
+
+
+def another_version(cache):
+    manifest = json.loads((cache / MANIFEST).read_text())
+    (cache / MANIFEST).write_text(json.dumps({**manifest, "version": CACHE_VERSION + 1}))
+
+
+@pytest.mark.parametrize("doubt", [manifest_without_reuse_fields, another_version,
+                                   lambda cache: shutil.rmtree(cache / STORAGE_DIR)],
+                         ids=["manifest without the reuse fields", "another version", "no storage"])
+def test_a_previous_build_in_doubt_is_not_used(demos, tmp_path, doubt):
+    folder, cache = tmp_path / "demos", tmp_path / "cache"
+    shutil.copytree(demos, folder)
+    build_cache(folder, cache)
+    doubt(cache)
+    shutil.copy(folder / "episode_000000.mcap", folder / "episode_000003.mcap")
+    result = build_cache(folder, cache)
+    assert result.added == ["episode_000003.mcap"] and (result.read, result.reused) == (4, 0)
+    build_cache(folder, tmp_path / "full")
+    assert_same_cache(cache, tmp_path / "full")
+
+
+def test_a_cache_of_another_version_is_rebuilt_though_no_file_changed(demos, tmp_path):
+    build_cache(demos, tmp_path / "cache")
+    another_version(tmp_path / "cache")
+    result = build_cache(demos, tmp_path / "cache")
+    assert result.rebuilt and result.read == 3
+    assert EpisodeDataset(tmp_path / "cache").manifest["version"] == CACHE_VERSION
+
+
+def test_the_rebuild_benchmark_times_both_builds_and_finds_them_identical(demos, tmp_path):
+    spec = importlib.util.spec_from_file_location("bench_dataset_build", SCRIPTS / "bench_dataset_build.py")
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    out = tmp_path / "bench.json"
+    assert bench.main(["--demos", str(demos), "--add", "1", "--reps", "1", "--work", str(tmp_path),
+                       "--json", str(out), "--no-progress"]) == 0
+    result = json.loads(out.read_text())
+    assert (result["episodes"], result["read"], result["reused"], result["full_read"]) == (4, 1, 3, 4)
+    assert result["identical"] is True and result["seconds"]["incremental"] > 0 and result["seconds"]["full"] > 0
+    with pytest.raises(ValueError, match="--add 9"):
+        bench.main(["--demos", str(demos), "--add", "9", "--work", str(tmp_path), "--no-progress"])
 
 
 def test_step_buffer_history_and_window_buffer(demos, tmp_path):
