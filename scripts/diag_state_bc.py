@@ -21,8 +21,12 @@ If ``memory`` reaches the expert's success, 64 demonstrations and a per-step pol
 camera policy's failures are perception; if it does not, behaviour cloning of this expert is itself
 the bottleneck.
 
-Usage: python scripts/diag_state_bc.py --task PutBackBlock-v1 [--episodes 64] [--steps 3000]
-       [--eval-episodes 50] [--position-noise 0 5 10] [--json OUT]
+``--episodes 64 256 1024`` gives a learning curve: the largest number is collected once and each fit
+uses the first N of those episodes (so the smaller sets are nested in the larger); ``--plot PNG`` draws
+success and S1 against the number of demonstrations, one line per feature set.
+
+Usage: python scripts/diag_state_bc.py --task PutBackBlock-v1 [--episodes 64 [256 ...]] [--steps 3000]
+       [--eval-episodes 50] [--position-noise 0 5 10] [--json OUT] [--plot PNG]
 """
 import argparse
 import json
@@ -141,10 +145,38 @@ def describe(row: dict) -> str:
             f"failures {row['failures']}")
 
 
+def plot_learning_curve(report: dict, path: str) -> None:
+    """Held-out success (with its 95% interval) and S1 against the number of demonstrations."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5, 3.2))
+    for features in report["features"]:
+        rows = [r for r in report["rows"].values() if r["features"] == features and r["position_noise_mm"] == 0]
+        n = [r["demonstrations"] for r in rows]
+        success = [r["success_rate"] for r in rows]
+        err = [[r["success_rate"] - r["ci_low"] for r in rows], [r["ci_high"] - r["success_rate"] for r in rows]]
+        line = ax.errorbar(n, success, yerr=err, marker="o", capsize=3, label=f"{features}: success")
+        ax.plot(n, [r["stage_success"]["S1"] for r in rows], ls="--", marker=".", color=line[0].get_color(),
+                label=f"{features}: S1")
+    ax.set_xscale("log", base=2)
+    ax.set_xlabel("noisy-expert demonstrations")
+    ax.set_ylabel(f"held-out success ({report['eval_episodes']} episodes)")
+    ax.set_ylim(-0.02, 1.02)
+    ax.set_title(f"{report['task']}: behaviour cloning from privileged state", fontsize=9)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 def main(argv=None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--task", default="PutBackBlock-v1")
-    parser.add_argument("--episodes", type=int, default=64, help="training demonstrations (seed 0)")
+    parser.add_argument("--episodes", type=int, nargs="+", default=[64],
+                        help="training demonstrations (seed 0); several numbers: a learning curve on nested sets")
     parser.add_argument("--noise-std", type=float, default=0.05, help="DART noise of the demonstrations")
     parser.add_argument("--steps", type=int, default=3000, help="Adam steps per feature set")
     parser.add_argument("--eval-episodes", type=int, default=50, help="held-out episodes (seed 1000)")
@@ -152,33 +184,41 @@ def main(argv=None) -> dict:
     parser.add_argument("--position-noise", type=float, nargs="+", default=[0.0], metavar="MM",
                         help="evaluate each fit with this much noise (mm, std) on the object positions")
     parser.add_argument("--json", help="write the report here")
+    parser.add_argument("--plot", help="write the learning curve (success against demonstrations) here, a PNG")
     parser.add_argument("--no-progress", action="store_true")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
 
+    if min(args.episodes) < 1:
+        parser.error(f"--episodes {args.episodes}: every number of demonstrations must be at least 1")
+    sizes = sorted(set(args.episodes))
     began = time.perf_counter()
-    trajectories, demo_success = collect_demonstrations(args.task, args.episodes, args.noise_std,
-                                                        not args.no_progress)
-    report = {"task": args.task, "episodes": args.episodes, "noise_std": args.noise_std,
+    trajectories, demo_success = collect_demonstrations(args.task, sizes[-1], args.noise_std, not args.no_progress)
+    report = {"task": args.task, "episodes": sizes, "noise_std": args.noise_std,
               "demonstration_success": demo_success, "collect_s": round(time.perf_counter() - began, 1),
-              "steps": args.steps, "eval_episodes": args.eval_episodes, "eval_seed": HELDOUT_SEED, "rows": {}}
-    print(f"{args.episodes} demonstrations, {demo_success:.0%} successful, {report['collect_s']} s")
-    for features in args.features:
-        fields = feature_fields(args.task, features)
-        began = time.perf_counter()
-        policy, first, last, rows = fit(trajectories, fields, args.steps)
-        fit_s = time.perf_counter() - began
-        for noise_mm in args.position_noise:
-            policy.position_noise = noise_mm / 1000
-            row = {"fields": fields, "position_noise_mm": noise_mm, "rows": rows, "loss_first": first,
-                   "loss_last": last, "fit_s": round(fit_s, 1),
-                   **closed_loop(args.task, policy, args.eval_episodes, progress=not args.no_progress)}
-            name = features if noise_mm == 0 else f"{features}, position noise {noise_mm:g} mm"
-            report["rows"][name] = row
-            print(f"{name}: {describe(row)}; loss {first:.3f} -> {last:.4f} on {rows} rows")
+              "steps": args.steps, "eval_episodes": args.eval_episodes, "eval_seed": HELDOUT_SEED,
+              "features": args.features, "rows": {}}
+    print(f"{sizes[-1]} demonstrations, {demo_success:.0%} successful, {report['collect_s']} s")
+    for size in sizes:
+        for features in args.features:
+            fields = feature_fields(args.task, features)
+            began = time.perf_counter()
+            policy, first, last, rows = fit(trajectories[:size], fields, args.steps)
+            fit_s = time.perf_counter() - began
+            for noise_mm in args.position_noise:
+                policy.position_noise = noise_mm / 1000
+                row = {"features": features, "demonstrations": size, "fields": fields, "position_noise_mm": noise_mm,
+                       "rows": rows, "loss_first": first, "loss_last": last, "fit_s": round(fit_s, 1),
+                       **closed_loop(args.task, policy, args.eval_episodes, progress=not args.no_progress)}
+                name = features if noise_mm == 0 else f"{features}, position noise {noise_mm:g} mm"
+                name = name if len(sizes) == 1 else f"{name}, {size} demonstrations"
+                report["rows"][name] = row
+                print(f"{name}: {describe(row)}; loss {first:.3f} -> {last:.4f} on {rows} rows")
     if args.json:
         with open(args.json, "w") as f:
             json.dump(report, f, indent=1)
+    if args.plot:
+        plot_learning_curve(report, args.plot)
     return report
 
 

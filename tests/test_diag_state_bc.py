@@ -78,3 +78,18 @@ def test_the_report_runs_both_feature_sets_closed_loop(tmp_path):
     for row in report["rows"].values():
         assert set(row["stage_success"]) == {"S1", "S2", "S3"} and sum(row["failures"].values()) + \
             round(row["success_rate"]) == 1
+
+
+def test_a_learning_curve_fits_nested_prefixes_of_one_collection_and_plots_them(tmp_path, demonstrations):
+    plot = tmp_path / "curve.png"
+    report = diag.main(["--task", TASK, "--episodes", "2", "1", "--steps", "20", "--eval-episodes", "1",
+                        "--features", "memory", "--plot", str(plot), "--no-progress"])
+    assert report["episodes"] == [1, 2] and list(report["rows"]) == ["memory, 1 demonstrations",
+                                                                     "memory, 2 demonstrations"]
+    small, large = report["rows"].values()
+    trajectories, _ = demonstrations  # the same two seed-0 episodes, collected on their own
+    assert (small["rows"], large["rows"]) == (trajectories[0].shape[0], sum(t.shape[0] for t in trajectories))
+    assert (small["demonstrations"], large["demonstrations"]) == (1, 2)
+    assert plot.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    with pytest.raises(SystemExit):
+        diag.main(["--task", TASK, "--episodes", "0"])
