@@ -31,6 +31,7 @@ Usage: python scripts/diag_state_bc.py --task PutBackBlock-v1 [--episodes 64 [25
 import argparse
 import json
 import time
+from pathlib import Path
 
 import torch
 import torch.nn.functional as F
@@ -102,11 +103,32 @@ class StateBCPolicy(TensorDictModuleBase):
 
 def collect_demonstrations(task: str, episodes: int, noise_std: float, progress: bool):
     """-> (trajectories of the noisy expert with expert labels, their success rate)."""
+    trajectories, successes = _collect(task, episodes, noise_std, progress)
+    return trajectories, sum(successes) / len(successes)
+
+
+def _collect(task: str, episodes: int, noise_std: float, progress: bool) -> tuple[list, list[bool]]:
     behaviour = StepPolicy(make_policy("expert", task, None, seed=TRAIN_SEED, expert_labels=True,
                                        noise_std=noise_std))
     records, trajectories, _ = run_episodes(task, behaviour, episodes=episodes, num_envs=1, seed=TRAIN_SEED,
                                             obs_mode="state", keep=episodes, progress=progress)
-    return trajectories, sum(r["success"] for r in records) / len(records)
+    return trajectories, [r["success"] for r in records]
+
+
+def stored_demonstrations(path: str, task: str, episodes: int, noise_std: float, progress: bool):
+    """``collect_demonstrations``, kept in ``path`` (torch.save) for later fits: a file holding at least
+    ``episodes`` of the same task and noise is read instead (the first ``episodes`` of it; collection is
+    deterministic, so they are the episodes a fresh collection would give); anything else is collected anew."""
+    file = Path(path)
+    if file.is_file():
+        stored = torch.load(file, weights_only=False)
+        if (stored["task"], stored["noise_std"]) == (task, noise_std) and len(stored["trajectories"]) >= episodes:
+            return stored["trajectories"][:episodes], sum(stored["successes"][:episodes]) / episodes
+        print(f"{file} holds {len(stored['trajectories'])} episodes of {stored['task']} at noise "
+              f"{stored['noise_std']}: collecting {episodes} of {task} at noise {noise_std} instead")
+    trajectories, successes = _collect(task, episodes, noise_std, progress)
+    torch.save({"task": task, "noise_std": noise_std, "trajectories": trajectories, "successes": successes}, file)
+    return trajectories, sum(successes) / episodes
 
 
 def fit(trajectories, fields: list[str], steps: int, batch: int = 256, lr: float = 1e-3, seed: int = 0):
@@ -183,6 +205,8 @@ def main(argv=None) -> dict:
     parser.add_argument("--features", nargs="+", default=["memory", "memory-free"], choices=list(FEATURE_SETS))
     parser.add_argument("--position-noise", type=float, nargs="+", default=[0.0], metavar="MM",
                         help="evaluate each fit with this much noise (mm, std) on the object positions")
+    parser.add_argument("--demos", metavar="FILE", help="keep the collected demonstrations in FILE and, on a "
+                        "later run, read them from it (of the same task and noise, enough episodes)")
     parser.add_argument("--json", help="write the report here")
     parser.add_argument("--plot", help="write the learning curve (success against demonstrations) here, a PNG")
     parser.add_argument("--no-progress", action="store_true")
@@ -193,7 +217,12 @@ def main(argv=None) -> dict:
         parser.error(f"--episodes {args.episodes}: every number of demonstrations must be at least 1")
     sizes = sorted(set(args.episodes))
     began = time.perf_counter()
-    trajectories, demo_success = collect_demonstrations(args.task, sizes[-1], args.noise_std, not args.no_progress)
+    if args.demos:
+        trajectories, demo_success = stored_demonstrations(args.demos, args.task, sizes[-1], args.noise_std,
+                                                           not args.no_progress)
+    else:
+        trajectories, demo_success = collect_demonstrations(args.task, sizes[-1], args.noise_std,
+                                                            not args.no_progress)
     report = {"task": args.task, "episodes": sizes, "noise_std": args.noise_std,
               "demonstration_success": demo_success, "collect_s": round(time.perf_counter() - began, 1),
               "steps": args.steps, "eval_episodes": args.eval_episodes, "eval_seed": HELDOUT_SEED,

@@ -93,3 +93,24 @@ def test_a_learning_curve_fits_nested_prefixes_of_one_collection_and_plots_them(
     assert plot.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     with pytest.raises(SystemExit):
         diag.main(["--task", TASK, "--episodes", "0"])
+
+
+def test_stored_demonstrations_are_read_back_instead_of_collected_again(tmp_path, monkeypatch, demonstrations):
+    demos = tmp_path / "demos.pt"
+    args = ["--task", TASK, "--steps", "20", "--eval-episodes", "1", "--features", "memory", "--demos", str(demos),
+            "--no-progress"]
+    diag.main(args + ["--episodes", "2"])
+
+    class Collected(Exception):
+        pass
+
+    def collect_again(*_):
+        raise Collected
+
+    monkeypatch.setattr(diag, "_collect", collect_again)
+    report = diag.main(args + ["--episodes", "1"])  # fewer than stored: the first one, not collected again
+    trajectories, _ = demonstrations
+    assert report["rows"]["memory"]["rows"] == trajectories[0].shape[0] and report["demonstration_success"] == 1.0
+    for other in (["--episodes", "3"], ["--episodes", "1", "--noise-std", "0.1"]):  # more, or another noise
+        with pytest.raises(Collected):
+            diag.main(args + other)
