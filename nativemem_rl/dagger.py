@@ -8,6 +8,7 @@ Iteration i:
 2. add the episodes to the dataset: ``out/data`` holds hard links to the original episode
    files and to every iteration's rollouts (no copy, nothing rewritten), rebuilt into
    ``out/cache`` and, for stage 2, its q̂ token cache (the tokenizer stays frozen, so cached q̂ stay valid);
+   both read or tokenize only the new episodes and take the others' rows from the previous build;
 3. continue training from the current checkpoint on the aggregated data (``data.target=expert``): stage 2
    for a NativeMEM checkpoint, stage 0 for a memory-free one (the Table 1 baseline trained the same way);
 4. evaluate on the held-out episodes.
@@ -27,6 +28,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -156,7 +158,7 @@ def _chain(cfg: DaggerConfig, name: str, label: str, seed_offset: int, demos: Pa
     every = start["extra"]["train_config"]["data"]["memory_every"]
     image_size = start["model"]["image_size"]
     for i, beta in enumerate(cfg.betas):
-        it = root / f"iter_{i:02d}"
+        it, clock = root / f"iter_{i:02d}", _Stopwatch()
         seed = DAGGER_SEED + seed_offset + first - 1 + i  # a continued chain does not replay earlier seeds
         if label == "dagger":
             collect_cfg = CollectConfig(task=cfg.task, episodes=cfg.episodes_per_iter, out=str(it / "rollouts"),
@@ -170,15 +172,22 @@ def _chain(cfg: DaggerConfig, name: str, label: str, seed_offset: int, demos: Pa
                                         expert_labels=True, seed=seed, image_size=image_size, resume=True,
                                         progress=cfg.progress)
         collect(collect_cfg)
+        clock.lap("rollouts")
         _link_episodes(it / "rollouts", data, first + i)
-        build_cache(data, cache)
+        built = build_cache(data, cache)
+        clock.lap("dataset")
+        q_hat_rows = None
         if start.get("has_tokenizer"):  # stage 2 reads cached q̂; a memory-free stage 0 has none
-            write_token_cache(current, cache, progress=cfg.progress)
+            cached = write_token_cache(current, cache, progress=cfg.progress)
+            q_hat_rows = {"computed": cached["computed_rows"], "reused": cached["reused_rows"]}
+            clock.lap("q_hat")
         train_cfg, _ = _continue_config(current, cache, it / "train", cfg.steps_per_iter, cfg.overrides)
         if not completed_model(train_cfg.run.out):
             train(train_cfg)
+        clock.lap("train")
         current = str(it / "train" / "model")
         report = _evaluate_once(cfg, current, it / "eval")
+        clock.lap("eval")
         manifest = json.loads((cache / "manifest.json").read_text())
         # counted per iteration: on a rerun the cache already holds the later iterations' episodes too
         so_far = [f for f in manifest["files"] if _link_prefix(f["name"]) <= first + i]
@@ -186,10 +195,34 @@ def _chain(cfg: DaggerConfig, name: str, label: str, seed_offset: int, demos: Pa
         history.append({"chain": label, "iteration": i, "beta": beta, "model": current,
                         "rollouts": len(rollouts),
                         "rollout_successes": sum(bool(f.get("success")) for f in rollouts), "episodes": len(so_far),
-                        "expert_labels": sum(f["length"] for f in so_far), **_scores(report)})
+                        "expert_labels": sum(f["length"] for f in so_far), **_scores(report),
+                        "dataset_episodes": {"read": built.read, "reused": built.reused}, "q_hat_rows": q_hat_rows,
+                        "seconds_this_run": clock.seconds})
+        q_hat = f", q̂ {q_hat_rows['computed']} rows computed, {q_hat_rows['reused']} reused" if q_hat_rows else ""
         print(f"[dagger] {label} iteration {i}: beta {beta}, {history[-1]['expert_labels']} labels, "
-              f"success {report['success_rate']:.2f} [{report['ci_low']:.2f}, {report['ci_high']:.2f}]")
+              f"success {report['success_rate']:.2f} [{report['ci_low']:.2f}, {report['ci_high']:.2f}]; "
+              f"episodes {built.read} read, {built.reused} reused{q_hat}; "
+              + ", ".join(f"{phase} {s:.0f} s" for phase, s in clock.seconds.items()))
     return history
+
+
+def _minutes(row: dict) -> str:
+    """The iteration's wall time in this run (a reused iteration: the checks only); blank for the start row."""
+    return f"{sum(row['seconds_this_run'].values()) / 60:.1f}" if "seconds_this_run" in row else ""
+
+
+class _Stopwatch:
+    """Seconds per phase of an iteration, in the order the phases ran (the work this run did: a phase that
+    reused a finished result counts only the check)."""
+
+    def __init__(self):
+        self.seconds: dict[str, float] = {}
+        self._last = time.perf_counter()
+
+    def lap(self, phase: str) -> None:
+        now = time.perf_counter()
+        self.seconds[phase] = round(now - self._last, 1)
+        self._last = now
 
 
 def _scores(report: dict) -> dict:
@@ -214,11 +247,11 @@ def run_dagger(cfg: DaggerConfig) -> dict:
     lines = [f"# DAgger {cfg.task} from {cfg.policy}", "",
              f"{cfg.eval_episodes} held-out episodes per evaluation (seed {cfg.eval_seed}, {cfg.eval_sampling} chunks, "
              f"a query every {start['query_every']} control steps); rollouts with {cfg.rollout_sampling} chunks",
-             "", "| chain | iteration | beta | expert labels | success (95% CI) | cumulative stage success |",
-             "|---|---|---|---|---|---|"]
+             "", "| chain | iteration | beta | expert labels | success (95% CI) | cumulative stage success | minutes this run |",
+             "|---|---|---|---|---|---|---|"]
     lines += [f"| {r['chain']} | {r['iteration']} | {r['beta']} | {r['expert_labels']} | {r['success_rate']:.0%} "
               f"({r['ci_low']:.0%}-{r['ci_high']:.0%}) | "
-              + " / ".join(f"{k} {v:.0%}" for k, v in r["stage_success"].items()) + " |" for r in rows]
+              + " / ".join(f"{k} {v:.0%}" for k, v in r["stage_success"].items()) + f" | {_minutes(r)} |" for r in rows]
     (out / "dagger.md").write_text("\n".join(lines) + "\n")
     return report
 

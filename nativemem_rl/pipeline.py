@@ -156,14 +156,15 @@ def run_pipeline(task: str, preset: str, out: str | Path, *, progress: bool = Tr
            successes=result.successes)
     t0 = time.perf_counter()
     built = build_cache(out / "demos", out / "cache")
-    record("dataset", not built.rebuilt, t0, rows=built.steps)
+    record("dataset", not built.rebuilt, t0, rows=built.steps, read=built.read, reused=built.reused)
 
     for stage in (0, 1, 2):
         if stage == 2:
             t0 = time.perf_counter()
             cached = write_token_cache(root / "stage1" / "model", out / "cache", progress=progress)
             record("cache-tokens", not cached["computed"], t0, path=cached["path"],
-                   tokenizer_hash=cached["tokenizer_hash"])
+                   tokenizer_hash=cached["tokenizer_hash"], computed_rows=cached["computed_rows"],
+                   reused_rows=cached["reused_rows"])
         t0 = time.perf_counter()
         extra = []
         if stage == 1 and task.split("-v")[0] == "GroceryCheckout":

@@ -171,6 +171,9 @@ def test_dagger_aggregates_labelled_rollouts_and_fine_tunes(tiny_run, tmp_path, 
     assert all(torch.equal(before[k], after[k]) for k in before if k.startswith("tokenizer."))  # frozen
     assert (out / "dagger.png").stat().st_size > 0 and "| dagger | 0 | 0.5 |" in (out / "dagger.md").read_text()
     assert list(row["stage_success"]) == ["S1", "S2", "S3"]
+    assert row["dataset_episodes"] == {"read": 5, "reused": 0}  # a new cache: every file and row
+    assert row["q_hat_rows"] == {"computed": row["expert_labels"], "reused": 0}
+    assert set(row["seconds_this_run"]) == {"rollouts", "dataset", "q_hat", "train", "eval"}
     capfd.readouterr()
     # go on for one more iteration: iteration 0 is not collected, trained or evaluated again and its row
     # (counted before iteration 1's episodes joined the cache) stays the same
@@ -181,8 +184,18 @@ def test_dagger_aggregates_labelled_rollouts_and_fine_tunes(tiny_run, tmp_path, 
     assert capfd.readouterr().out.count("[dagger] reusing") == 2  # the start and iteration 0
     assert (out / "dagger" / "iter_00" / "eval" / "eval.json").stat().st_mtime_ns == eval_report
     rows = json.loads((out / "dagger.json").read_text())["rows"]
-    assert rows[:2] == report["rows"] and rows[2]["iteration"] == 1 and rows[2]["episodes"] == 7
-    assert rows[2]["expert_labels"] > row["expert_labels"]
+
+    def without_run_record(r):
+        return {k: v for k, v in r.items() if k not in ("seconds_this_run", "dataset_episodes", "q_hat_rows")}
+
+    assert [without_run_record(r) for r in rows[:2]] == [without_run_record(r) for r in report["rows"]]
+    assert rows[1]["dataset_episodes"] == {"read": 0, "reused": 5}  # nothing new
+    assert rows[1]["q_hat_rows"] == {"computed": 0, "reused": row["expert_labels"]}
+    assert rows[2]["iteration"] == 1 and rows[2]["episodes"] == 7 and rows[2]["expert_labels"] > row["expert_labels"]
+    # iteration 1 reads and tokenizes only its two rollouts (the previous build's rows and q̂ reused)
+    assert rows[2]["dataset_episodes"] == {"read": 2, "reused": 5}
+    assert rows[2]["q_hat_rows"] == {"computed": rows[2]["expert_labels"] - row["expert_labels"],
+                                     "reused": row["expert_labels"]}
     # a chain of its own from that model: the 7 aggregated episodes are its demonstrations (linked, names
     # kept), the new rollouts come after them (prefix 3, seed 2002), deterministic, evaluated every step
     more = tmp_path / "more"
