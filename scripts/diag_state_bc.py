@@ -11,7 +11,10 @@ Three feature sets can be fitted from the same episodes:
   original pad) and the steps since the last event (the expert waits at the neutral pose after each
   event), which a camera policy has to keep in memory;
 - ``timer``: the scene and the steps since the last event, without the recorded progress;
-- ``memory-free``: only what the current scene shows.
+- ``memory-free``: only what the current scene shows;
+- ``memory-ordered`` (ClickButtons): ``memory`` with the buttons' positions listed in the instructed order
+  instead of by colour plus the order, so the colour-to-button lookup is done for the learner and only
+  the indexing by the recorded progress is left to learn.
 
 ``--position-noise MM ...`` evaluates each fitted MLP again with Gaussian noise of that standard deviation
 (millimetres, drawn afresh every step) on every object position it reads: a stand-in for the
@@ -46,7 +49,20 @@ from nativemem_rl.evaluation import HELDOUT_SEED, StepPolicy, num_stages, run_ep
 #: privileged fields invisible in the current scene: the recorded progress, and the clock of the waits
 PROGRESS_FIELDS = ("stage", "original_pad")
 TIMER_FIELDS = ("steps_since_event", "delay_steps")
-FEATURE_SETS = {"memory": (), "timer": PROGRESS_FIELDS, "memory-free": PROGRESS_FIELDS + TIMER_FIELDS}
+FEATURE_SETS = {"memory": (), "timer": PROGRESS_FIELDS, "memory-free": PROGRESS_FIELDS + TIMER_FIELDS,
+                "memory-ordered": ()}
+
+
+def buttons_in_order(privileged: TensorDictBase) -> torch.Tensor:
+    """[*batch, 3, 2] button positions, the j-th the j-th to press (``order`` indexes ``button_xy``)."""
+    order = privileged.get("order").long()
+    return privileged.get("button_xy").gather(-2, order[..., None].expand(*order.shape, 2))
+
+
+#: fields computed from others: name -> (the privileged fields it reads, how)
+DERIVED = {"button_xy_in_order": (("button_xy", "order"), buttons_in_order)}
+#: feature sets whose fields replace some of the expert's by a derived one: set -> (replaced, derived)
+REPLACED = {"memory-ordered": (("button_xy", "order"), "button_xy_in_order")}
 #: object positions a camera policy has to localise
 POSITION_FIELDS = ("block_pos", "pad_xy", "centre_xy", "button_xy")
 #: integer fields read as categories (one-hot, this many classes)
@@ -57,7 +73,19 @@ TRAIN_SEED = 0
 def feature_fields(task: str, features: str) -> list[str]:
     if features not in FEATURE_SETS:
         raise ValueError(f"unknown feature set {features!r}; choose one of {list(FEATURE_SETS)}")
-    return [f for f in make_expert(task).fields if f not in FEATURE_SETS[features]]
+    fields = [f for f in make_expert(task).fields if f not in FEATURE_SETS[features]]
+    if features in REPLACED:
+        replaced, derived = REPLACED[features]
+        if not set(replaced) <= set(fields):
+            raise ValueError(f"feature set {features!r} needs the fields {list(replaced)}, which {task} has not")
+        fields = [f for f in fields if f not in replaced] + [derived]
+    return fields
+
+
+def source_fields(fields: list[str]) -> list[str]:
+    """The privileged fields that ``fields`` are read or computed from."""
+    sources = [f for name in fields for f in (DERIVED[name][0] if name in DERIVED else (name,))]
+    return list(dict.fromkeys(sources))
 
 
 def encode(privileged: TensorDictBase, fields: list[str]) -> torch.Tensor:
@@ -65,7 +93,7 @@ def encode(privileged: TensorDictBase, fields: list[str]) -> torch.Tensor:
     batch = privileged.batch_dims
     parts = []
     for name in fields:
-        value = privileged.get(name)
+        value = DERIVED[name][1](privileged) if name in DERIVED else privileged.get(name)
         if name in CATEGORIES:
             value = F.one_hot(value.long(), CATEGORIES[name])
         parts.append(value.float().flatten(batch))
@@ -80,7 +108,7 @@ class StateBCPolicy(TensorDictModuleBase):
         self.fields = fields
         self.position_noise = 0.0  # metres, on the POSITION_FIELDS read at each step
         self._generator = torch.Generator().manual_seed(0)
-        self.in_keys, self.out_keys = [("privileged", f) for f in fields], ["action"]
+        self.in_keys, self.out_keys = [("privileged", f) for f in source_fields(fields)], ["action"]
         self.register_buffer("mean", mean)
         self.register_buffer("std", std)
         self.net = MLP(in_features=mean.numel(), out_features=4, num_cells=[hidden, hidden, hidden],
@@ -92,9 +120,9 @@ class StateBCPolicy(TensorDictModuleBase):
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         privileged = tensordict.get("privileged")
         if self.position_noise > 0:
-            privileged = privileged.select(*self.fields).clone()
+            privileged = privileged.select(*source_fields(self.fields)).clone()
             for name in POSITION_FIELDS:
-                if name in self.fields:
+                if name in privileged.keys():
                     value = privileged.get(name)
                     privileged.set(name, value + self.position_noise * torch.randn(value.shape, generator=self._generator))
         features = encode(privileged, self.fields)

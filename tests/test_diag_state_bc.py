@@ -6,6 +6,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from tensordict import TensorDict
 
 from nativemem_rl.collectors.policies import LABEL_KEY
 
@@ -114,3 +115,17 @@ def test_stored_demonstrations_are_read_back_instead_of_collected_again(tmp_path
     for other in (["--episodes", "3"], ["--episodes", "1", "--noise-std", "0.1"]):  # more, or another noise
         with pytest.raises(Collected):
             diag.main(args + other)
+
+
+def test_ordered_buttons_are_the_buttons_the_expert_presses_in_turn():
+    fields = diag.feature_fields("ClickButtons-v1", "memory-ordered")
+    assert "button_xy_in_order" in fields and not {"button_xy", "order"} & set(fields) and "stage" in fields
+    assert diag.source_fields(fields).count("button_xy") == 1 and "order" in diag.source_fields(fields)
+    with pytest.raises(ValueError, match="'button_xy', 'order'"):
+        diag.feature_fields(TASK, "memory-ordered")
+    xy = torch.rand(5, 3, 2)
+    order = torch.stack([torch.randperm(3) for _ in range(5)])
+    ordered = diag.buttons_in_order(TensorDict({"button_xy": xy, "order": order}, batch_size=[5]))
+    rows = torch.arange(5)
+    for presses in range(3):  # the expert's target after `presses` correct presses: button order[presses]
+        assert torch.equal(ordered[:, presses], xy[rows, order[:, presses]])
