@@ -67,6 +67,19 @@ def report(result: dict, script: str, argv, print_table, json_path: str | None) 
     return 0
 
 
+def link_files(files, folder: Path, names=None) -> None:
+    """Hard-link ``files`` into ``folder`` (under ``names``, default their own), copying across file systems:
+    a bench script's scratch copy of a dataset that never touches the original."""
+    import shutil
+
+    folder.mkdir(parents=True, exist_ok=True)
+    for path, name in zip(files, names or [p.name for p in files]):
+        try:
+            os.link(path, folder / name)
+        except OSError:  # another file system
+            shutil.copy2(path, folder / name)
+
+
 # -- timing -----------------------------------------------------------------------------------------------
 def sync(device: str) -> None:
     if device.startswith("cuda"):

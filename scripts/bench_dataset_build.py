@@ -18,7 +18,6 @@ with the process's peak RSS during each (``bench.PeakMemory``). The two caches a
 from __future__ import annotations
 
 import argparse
-import os
 import shutil
 import statistics
 import sys
@@ -31,15 +30,6 @@ from tqdm import tqdm
 
 from nativemem_rl import bench
 from nativemem_rl.collectors.dataset import MANIFEST, EpisodeDataset, build_cache, episode_files
-
-
-def link(files, folder: Path, names=None) -> None:
-    folder.mkdir(parents=True, exist_ok=True)
-    for path, name in zip(files, names or [p.name for p in files]):
-        try:
-            os.link(path, folder / name)
-        except OSError:  # another file system
-            shutil.copy2(path, folder / name)
 
 
 def same_cache(cache: Path, reference: Path) -> bool:
@@ -64,9 +54,9 @@ def run(args) -> dict:
     with tempfile.TemporaryDirectory(dir=args.work) as tmp:
         work = Path(tmp)
         demos, before = work / "demos", work / "cache_before"
-        link(files, demos)
+        bench.link_files(files, demos)
         build_cache(demos, before)
-        link(files[:args.add], demos, [f"episode_added_{i:06d}.mcap" for i in range(args.add)])
+        bench.link_files(files[:args.add], demos, [f"episode_added_{i:06d}.mcap" for i in range(args.add)])
         times, peaks, extras = ({"incremental": [], "full": []} for _ in range(3))
         results = {}
         for rep in tqdm(range(args.reps), desc="reps", disable=not args.progress):

@@ -49,15 +49,6 @@ def source_episodes(args, work: Path) -> list[Path]:
     return episode_files(work / "episodes")
 
 
-def link(files, folder: Path) -> None:
-    folder.mkdir(parents=True, exist_ok=True)
-    for path in files:
-        try:
-            os.link(path, folder / path.name)
-        except OSError:  # another file system
-            shutil.copy2(path, folder / path.name)
-
-
 def untrained_stage1(cache: Path, out: Path) -> Path:
     """The cpu-small model at the dataset's image size, with a fresh memory tokenizer."""
     from nativemem_rl.checkpoint import save_checkpoint
@@ -82,13 +73,13 @@ def run(args) -> dict:
         if not 1 <= args.add < len(files):
             raise ValueError(f"--add {args.add}: needs 1 <= add < the {len(files)} episodes")
         demos, cache = work / "demos", work / "cache"
-        link(files[:-args.add], demos)
+        bench.link_files(files[:-args.add], demos)
         build_cache(demos, cache)
         tokenizer = args.tokenizer or untrained_stage1(cache, work)
         first = write_token_cache(tokenizer, cache, batch_size=args.batch_size)
         stale = work / "stale.safetensors"
         shutil.copy2(first["path"], stale)
-        link(files[-args.add:], demos)
+        bench.link_files(files[-args.add:], demos)
         build_cache(demos, cache)
         times = {"incremental": [], "full": []}
         results = {}
