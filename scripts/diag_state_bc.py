@@ -59,10 +59,8 @@ def buttons_in_order(privileged: TensorDictBase) -> torch.Tensor:
     return privileged.get("button_xy").gather(-2, order[..., None].expand(*order.shape, 2))
 
 
-#: fields computed from others: name -> (the privileged fields it reads, how)
-DERIVED = {"button_xy_in_order": (("button_xy", "order"), buttons_in_order)}
-#: feature sets whose fields replace some of the expert's by a derived one: set -> (replaced, derived)
-REPLACED = {"memory-ordered": (("button_xy", "order"), "button_xy_in_order")}
+#: memory-ordered's field in place of these two, computed from them by buttons_in_order
+ORDERED, ORDERED_FROM = "button_xy_in_order", ("button_xy", "order")
 #: object positions a camera policy has to localise
 POSITION_FIELDS = ("block_pos", "pad_xy", "centre_xy", "button_xy")
 #: integer fields read as categories (one-hot, this many classes)
@@ -74,18 +72,16 @@ def feature_fields(task: str, features: str) -> list[str]:
     if features not in FEATURE_SETS:
         raise ValueError(f"unknown feature set {features!r}; choose one of {list(FEATURE_SETS)}")
     fields = [f for f in make_expert(task).fields if f not in FEATURE_SETS[features]]
-    if features in REPLACED:
-        replaced, derived = REPLACED[features]
-        if not set(replaced) <= set(fields):
-            raise ValueError(f"feature set {features!r} needs the fields {list(replaced)}, which {task} has not")
-        fields = [f for f in fields if f not in replaced] + [derived]
+    if features == "memory-ordered":
+        if not set(ORDERED_FROM) <= set(fields):
+            raise ValueError(f"feature set {features!r} needs the fields {list(ORDERED_FROM)}, which {task} has not")
+        fields = [f for f in fields if f not in ORDERED_FROM] + [ORDERED]
     return fields
 
 
 def source_fields(fields: list[str]) -> list[str]:
     """The privileged fields that ``fields`` are read or computed from."""
-    sources = [f for name in fields for f in (DERIVED[name][0] if name in DERIVED else (name,))]
-    return list(dict.fromkeys(sources))
+    return [f for name in fields for f in (ORDERED_FROM if name == ORDERED else (name,))]
 
 
 def encode(privileged: TensorDictBase, fields: list[str]) -> torch.Tensor:
@@ -93,7 +89,7 @@ def encode(privileged: TensorDictBase, fields: list[str]) -> torch.Tensor:
     batch = privileged.batch_dims
     parts = []
     for name in fields:
-        value = DERIVED[name][1](privileged) if name in DERIVED else privileged.get(name)
+        value = buttons_in_order(privileged) if name == ORDERED else privileged.get(name)
         if name in CATEGORIES:
             value = F.one_hot(value.long(), CATEGORIES[name])
         parts.append(value.float().flatten(batch))
