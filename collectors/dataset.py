@@ -1,8 +1,8 @@
 """MCAP episode folders -> a TensorDict memmap cache -> replay buffers over episodes.
 
 ``build_cache(src, out)`` reads every ``episode_*.mcap`` of ``src`` and writes one
-flat, time-major TensorDict to a ``LazyMemmapStorage`` in ``out`` with the
-episode id and step of every row, plus ``manifest.json`` (per-file SHA-256,
+flat, time-major TensorDict as memory-mapped files in ``out`` (read in place by
+``EpisodeDataset``, no copy) with the episode id and step of every row, plus ``manifest.json`` (per-file SHA-256,
 episode boundaries, instructions). Rebuilding compares checksums, so a changed,
 added or removed file is detected; a build that fails leaves the previous cache
 and every source file untouched; a build that succeeds keeps the old build's
@@ -30,7 +30,7 @@ from pathlib import Path
 
 import torch
 from tensordict import TensorDict, TensorDictBase
-from torchrl.data import LazyMemmapStorage, SliceSampler, TensorDictReplayBuffer
+from torchrl.data import SliceSampler, TensorDictReplayBuffer, TensorStorage
 from torchrl.data.replay_buffers.samplers import RandomSampler
 from torchrl.envs import Transform
 
@@ -38,7 +38,7 @@ from .mcap_episodes import EpisodeFileError, read_episode, read_metadata
 
 MANIFEST = "manifest.json"
 STORAGE_DIR = "storage"
-CACHE_VERSION = 1
+CACHE_VERSION = 2  # 2: the rows memory-mapped once (1: a replay buffer's dump, loaded by copying it)
 # Token caches (nativemem_rl.token_cache) survive a rebuild: stale then, they are updated episode by episode.
 TOKEN_CACHES = "tokens_*.safetensors"
 SCENE_KEY = ("label", "scene")
@@ -240,10 +240,7 @@ def build_cache(src: str | Path, out: str | Path, *, skip_bad: bool = False, for
     tmp = out.with_name(f".{out.name}.building")
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
-    storage = LazyMemmapStorage(data.shape[0], scratch_dir=tmp / STORAGE_DIR, existsok=True)
-    buffer = TensorDictReplayBuffer(storage=storage, batch_size=1)
-    buffer.extend(data)
-    buffer.dumps(tmp / STORAGE_DIR)
+    data.memmap(tmp / STORAGE_DIR)
     manifest = {"version": CACHE_VERSION, "source": str(src.resolve()), "files": entries,
                 "instructions": instructions, "total_steps": int(data.shape[0]), "skipped": skipped}
     (tmp / MANIFEST).write_text(json.dumps(manifest, indent=2))
@@ -268,11 +265,12 @@ class EpisodeDataset:
         self.manifest = json.loads(manifest_path.read_text())
         if self.manifest.get("version") != CACHE_VERSION:
             raise ValueError(f"{manifest_path}: cache version {self.manifest.get('version')} != {CACHE_VERSION}; rebuild")
-        total = self.manifest["total_steps"]
-        self.storage = LazyMemmapStorage(total)
-        buffer = TensorDictReplayBuffer(storage=self.storage, batch_size=1)
-        buffer.loads(self.path / STORAGE_DIR)
-        self.data: TensorDictBase = self.storage[:total]
+        # memory-mapped in place: a load copies nothing, and the pages are read as they are sampled
+        self.data: TensorDictBase = TensorDict.load_memmap(self.path / STORAGE_DIR)
+        if self.data.shape[0] != self.manifest["total_steps"]:
+            raise ValueError(f"{self.path / STORAGE_DIR}: {self.data.shape[0]} rows, but {manifest_path} says "
+                             f"{self.manifest['total_steps']}; rebuild")
+        self.storage = TensorStorage(self.data)
         self.starts = torch.tensor([f["start"] for f in self.manifest["files"]])
         self.lengths = torch.tensor([f["length"] for f in self.manifest["files"]])
         self.instructions = self.manifest["instructions"]

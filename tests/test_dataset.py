@@ -131,6 +131,26 @@ def test_cache_matches_the_files_and_rebuild_detects_changes(demos, tmp_path):
     assert result.rebuilt and result.changed == ["episode_000002.mcap"] and result.added == ["episode_000007.mcap"]
 
 
+def test_the_cache_holds_its_rows_once_and_is_read_in_place(demos, tmp_path):
+    cache = tmp_path / "cache"
+    build_cache(demos, cache)
+    ds = EpisodeDataset(cache)
+    files = sorted((cache / STORAGE_DIR).rglob("*.memmap"))
+    leaves = ds.data.keys(include_nested=True, leaves_only=True)
+    assert len(files) == len(list(leaves))  # one file per key: no second copy of the rows
+    assert sum(f.stat().st_size for f in files) == sum(ds.data.get(k).numel() * ds.data.get(k).element_size()
+                                                       for k in leaves)
+    for key in leaves:  # every tensor maps its file inside the cache: a load copies nothing
+        assert Path(ds.data.get(key).filename).parent.resolve().is_relative_to((cache / STORAGE_DIR).resolve())
+    rows = step_buffer(ds, batch_size=16).sample()
+    assert torch.equal(rows["action"], ds.data["action"][rows["index"]])
+    # a storage that does not match its manifest is an error naming both
+    manifest = json.loads((cache / MANIFEST).read_text())
+    (cache / MANIFEST).write_text(json.dumps({**manifest, "total_steps": manifest["total_steps"] + 1}))
+    with pytest.raises(ValueError, match=rf"{STORAGE_DIR}: {manifest['total_steps']} rows.*{MANIFEST}.*rebuild"):
+        EpisodeDataset(cache)
+
+
 def variant(src, dst, *, instruction=None, scene_width=None):
     """Write ``src``'s episode again (the real writer) with another instruction or scene-label width
     (columns repeated or cut; 0: no scene labels)."""
