@@ -59,6 +59,9 @@ PRESETS = {
     },
     "full": {  # for a GPU machine (run.device=auto picks CUDA); not run on this CPU-only machine
         "collect": {"episodes": 200, "image_size": 64, "workers": 8, "noise_std": 0.05, "expert_labels": True},
+        # tasks that need more demonstrations than the preset's: ClickButtons' binding of the instructed colours
+        # to the buttons took 1,024 even from privileged state (docs/RESULTS.md, "ClickButtons without vision")
+        "task_episodes": {"ClickButtons-v1": 1024},
         "common": ["data.batch_size=128", "run.log_every=50", "run.checkpoint_every=1000", "data.memory_every=4",
                    "run.threads=4", "data.target=expert"],
         "stages": {0: ["model.image_size=64", "model.patch_size=8", "optim.steps=30000"],
@@ -104,11 +107,16 @@ def stage_config(stage: int, preset: str, out: Path, overrides=(), variant: str 
     return cfg, raw
 
 
-def collect_settings(preset: str, out: Path, overrides=(), episodes: int | None = None) -> dict:
-    """The preset's collection, rendered at the stage 0 model's image size (``model.image_size=...`` sets both);
-    ``episodes`` replaces the preset's number of demonstrations (``CollectConfig`` validates it)."""
-    settings = {**PRESETS[preset]["collect"], "image_size": stage_config(0, preset, out, overrides)[0].model.image_size}
-    return settings if episodes is None else {**settings, "episodes": episodes}
+def collect_settings(preset: str, out: Path, overrides=(), episodes: int | None = None,
+                     task: str | None = None) -> dict:
+    """The preset's collection for ``task``, rendered at the stage 0 model's image size (``model.image_size=...``
+    sets both); the number of demonstrations is ``episodes`` if given (``CollectConfig`` validates it), else the
+    preset's for that task (``task_episodes``), else the preset's."""
+    p = PRESETS[preset]
+    settings = {**p["collect"], "image_size": stage_config(0, preset, out, overrides)[0].model.image_size}
+    if episodes is None:
+        episodes = p.get("task_episodes", {}).get(task, settings["episodes"])
+    return {**settings, "episodes": episodes}
 
 
 def write_untrained_stage1(cfg) -> Path:
@@ -149,7 +157,7 @@ def run_pipeline(task: str, preset: str, out: str | Path, *, progress: bool = Tr
         print(f"[pipeline] {name}: {'already done' if skipped else 'done'} in {steps[-1]['seconds']:.1f} s")
 
     t0 = time.perf_counter()
-    c = collect_settings(preset, out, overrides, episodes)
+    c = collect_settings(preset, out, overrides, episodes, task)
     result = collect(CollectConfig(task=task, out=str(out / "demos"), obs_mode="rgb", resume=True, progress=progress,
                                    **c))
     record("collect", not result.written, t0, episodes=c["episodes"], written=len(result.written),

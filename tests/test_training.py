@@ -207,6 +207,11 @@ def test_the_pipeline_renders_demonstrations_at_the_stage0_image_size(tmp_path):
     assert collect_settings("tiny", tmp_path, [])["image_size"] == 32
     assert collect_settings("cpu-small", tmp_path, [], episodes=256) == {**PRESETS["cpu-small"]["collect"],
                                                                           "episodes": 256}
+    # the full preset collects more where a task needs them; an explicit count still wins
+    assert collect_settings("full", tmp_path, [], task="ClickButtons-v1")["episodes"] == 1024
+    assert collect_settings("full", tmp_path, [], task="PutBackBlock-v1")["episodes"] == PRESETS["full"]["collect"][
+        "episodes"]
+    assert collect_settings("full", tmp_path, [], episodes=8, task="ClickButtons-v1")["episodes"] == 8
     with pytest.raises(ValueError, match=r"episodes=0 \(must be >= 1\)"):
         run_pipeline("PutBackBlock-v1", "tiny", tmp_path / "run", progress=False, episodes=0)
     assert not (tmp_path / "run" / "demos").exists()
