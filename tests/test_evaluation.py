@@ -18,6 +18,10 @@ from nativemem_rl.evaluation import (ChunkPolicy, EvalConfig, StepPolicy, compar
                                      stuck_since, wilson_interval)
 
 TASK = "PutBackBlock-v1"
+# DAgger's rollouts and evaluations in this process: each env worker process pays lavapipe's first picture
+# (about 12 s, once per process), which made up nearly half of a DAgger run here; the worker paths are covered
+# by the eval CLI and expert/random tests (ParallelEnv) and by tests/test_collect.py (two collector workers).
+ONE_WORKER = ["--workers", "1"]
 
 
 def test_eval_cli_reports_heldout_episodes_stages_latency_and_files(tiny_run, tmp_path, capfd):
@@ -154,7 +158,7 @@ def test_dagger_aggregates_labelled_rollouts_and_fine_tunes(tiny_run, tmp_path, 
     out = tmp_path / "dagger"
     assert main(["dagger", "--policy", str(start), "--task", TASK, "--out", str(out), "--iters", "1",
                  "--episodes-per-iter", "2", "--steps-per-iter", "4", "--eval-episodes", "2", "--beta", "0.5",
-                 "--no-progress"]) == 0
+                 "--no-progress", *ONE_WORKER]) == 0
     report = json.loads((out / "dagger.json").read_text())
     start_row, row = report["rows"]
     data = sorted((out / "dagger" / "data").glob("episode_*.mcap"))
@@ -180,7 +184,7 @@ def test_dagger_aggregates_labelled_rollouts_and_fine_tunes(tiny_run, tmp_path, 
     eval_report = (out / "dagger" / "iter_00" / "eval" / "eval.json").stat().st_mtime_ns
     assert main(["dagger", "--policy", str(start), "--task", TASK, "--out", str(out), "--iters", "2",
                  "--episodes-per-iter", "2", "--steps-per-iter", "4", "--eval-episodes", "2", "--beta", "0.5",
-                 "--no-progress"]) == 0
+                 "--no-progress", *ONE_WORKER]) == 0
     assert capfd.readouterr().out.count("[dagger] reusing") == 2  # the start and iteration 0
     assert (out / "dagger" / "iter_00" / "eval" / "eval.json").stat().st_mtime_ns == eval_report
     rows = json.loads((out / "dagger.json").read_text())["rows"]
@@ -201,7 +205,7 @@ def test_dagger_aggregates_labelled_rollouts_and_fine_tunes(tiny_run, tmp_path, 
     more = tmp_path / "more"
     more_args = ["dagger", "--policy", rows[2]["model"], "--task", TASK, "--out", str(more), "--iters", "1",
                  "--episodes-per-iter", "2", "--steps-per-iter", "4", "--eval-episodes", "2", "--beta", "0",
-                 "--rollout-sampling", "deterministic", "--no-progress"]
+                 "--rollout-sampling", "deterministic", "--no-progress", *ONE_WORKER]
     assert main(more_args + ["--eval-query-every", "1"]) == 0
     more_report = json.loads((more / "dagger.json").read_text())
     more_start, more_row = more_report["rows"]
@@ -229,7 +233,7 @@ def test_dagger_aggregates_labelled_rollouts_and_fine_tunes(tiny_run, tmp_path, 
     bc_out = tmp_path / "bc"
     assert main(["dagger", "--policy", str(start), "--task", TASK, "--out", str(bc_out), "--iters", "1",
                  "--episodes-per-iter", "2", "--steps-per-iter", "4", "--eval-episodes", "2", "--bc-only",
-                 "--no-progress"]) == 0
+                 "--no-progress", *ONE_WORKER]) == 0
     bc_rows = json.loads((bc_out / "dagger.json").read_text())["rows"]
     assert [r["chain"] for r in bc_rows] == ["bc", "bc"] and not (bc_out / "dagger").exists()
     assert bc_rows[1]["rollouts"] == 2 and bc_rows[1]["expert_labels"] > bc_rows[0]["expert_labels"]
@@ -245,7 +249,7 @@ def test_dagger_continues_a_memory_free_stage0_policy_by_stage0(tiny_run, tmp_pa
     out = tmp_path / "memory_free"
     assert main(["dagger", "--policy", str(start), "--task", TASK, "--out", str(out), "--iters", "1",
                  "--episodes-per-iter", "2", "--steps-per-iter", "4", "--eval-episodes", "2", "--beta", "0.5",
-                 "--no-progress"]) == 0
+                 "--no-progress", *ONE_WORKER]) == 0
     row = json.loads((out / "dagger.json").read_text())["rows"][1]
     assert row["rollouts"] == 2 and row["episodes"] == 5
     meta = read_meta(row["model"])
