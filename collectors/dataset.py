@@ -1,9 +1,9 @@
 """MCAP episode folders -> a TensorDict memmap cache -> replay buffers over episodes.
 
 ``build_cache(src, out)`` reads every ``episode_*.mcap`` of ``src`` and writes one
-flat, time-major TensorDict as memory-mapped files in ``out`` (read in place by
-``EpisodeDataset``, no copy) with the episode id and step of every row, plus ``manifest.json`` (per-file SHA-256,
-episode boundaries, instructions). Rebuilding compares checksums, so a changed,
+flat, time-major TensorDict as memory-mapped files in ``out`` (one per key, read in
+place by ``EpisodeDataset``: a load copies nothing) with the episode id and step of
+every row, plus ``manifest.json`` (per-file SHA-256, episode boundaries, instructions). Rebuilding compares checksums, so a changed,
 added or removed file is detected; a build that fails leaves the previous cache
 and every source file untouched; a build that succeeds keeps the old build's
 token caches (stale by manifest digest, updated by ``write_token_cache``).
