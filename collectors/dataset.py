@@ -3,10 +3,11 @@
 ``build_cache(src, out)`` reads every ``episode_*.mcap`` of ``src`` and writes one
 flat, time-major TensorDict as memory-mapped files in ``out`` (one per key, read in
 place by ``EpisodeDataset``: a load copies nothing) with the episode id and step of
-every row, plus ``manifest.json`` (per-file SHA-256, episode boundaries, instructions). Rebuilding compares checksums, so a changed,
-added or removed file is detected; a build that fails leaves the previous cache
-and every source file untouched; a build that succeeds keeps the old build's
-token caches (stale by manifest digest, updated by ``write_token_cache``).
+every row, plus ``manifest.json`` (per-file SHA-256, episode boundaries, instructions).
+Rebuilding compares checksums, so a changed, added or removed file is detected; a
+build that fails leaves the previous cache and every source file untouched; a build
+that succeeds keeps the old build's token caches (stale by manifest digest, updated
+by ``write_token_cache``).
 
 A rebuild reads only the added and changed files: the rows of every episode whose
 file (name, SHA-256) is unchanged are taken from the previous build. Its manifest

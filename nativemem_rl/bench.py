@@ -23,6 +23,7 @@ import math
 import os
 import platform
 import re
+import shutil
 import statistics
 import subprocess
 import sys
@@ -70,8 +71,6 @@ def report(result: dict, script: str, argv, print_table, json_path: str | None) 
 def link_files(files, folder: Path, names=None) -> None:
     """Hard-link ``files`` into ``folder`` (under ``names``, default their own), copying across file systems:
     a bench script's scratch copy of a dataset that never touches the original."""
-    import shutil
-
     folder.mkdir(parents=True, exist_ok=True)
     for path, name in zip(files, names or [p.name for p in files]):
         try:
