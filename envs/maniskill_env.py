@@ -16,7 +16,8 @@ from torchrl.data import Binary, Bounded, Composite, NonTensor, Unbounded
 from torchrl.envs import EnvBase
 
 from . import tasks as _tasks  # registers the memory tasks with ManiSkill
-from .rendering import resolve_render_backend, resolve_sim_backend
+from .camera_shader import lut_free_shader_config
+from .rendering import LUT_FREE_SHADER_ENV, resolve_render_backend, resolve_sim_backend, use_lut_free_shader
 from .tasks.standard import INSTRUCTIONS, STANDARD_TASKS, standard_task_kwargs
 
 # Our view names -> ManiSkill sensor uid, and the TensorDict key each is written to.
@@ -133,13 +134,21 @@ class ManiSkillEnv(EnvBase):
         if task in STANDARD_TASKS:
             task_kwargs = {**standard_task_kwargs(task), **task_kwargs}
         sim = resolve_sim_backend(sim_backend)
+        render = resolve_render_backend(render_backend, obs_mode)
+        sensor_configs = dict(width=image_size, height=image_size)
+        lut_free = use_lut_free_shader(render)
+        if lut_free:
+            sensor_configs["shader_config"] = lut_free_shader_config()
         self._gym_env = gym.make(
             # Cameras are read by _render_views, only on the steps that need a frame.
             task, num_envs=num_envs, obs_mode="state",
             control_mode="pd_ee_delta_pos", reward_mode="sparse", sim_backend=sim,
-            render_backend=resolve_render_backend(render_backend, obs_mode),
-            sensor_configs=dict(width=image_size, height=image_size), **task_kwargs)
+            render_backend=render, sensor_configs=sensor_configs, **task_kwargs)
         self.base = self._gym_env.unwrapped
+        if lut_free and any(s.render_system.cubemap is not None for s in self.base.scene.sub_scenes):
+            self.base.close()
+            raise RuntimeError(f"task {task!r} sets an environment map, which the camera shader without the "
+                               f"BRDF look-up table would light wrongly: run with {LUT_FREE_SHADER_ENV}=0")
         self.max_episode_steps = int(max_episode_steps or getattr(self.base, "episode_steps", None)
                                      or STANDARD_TASKS.get(task) or registered_max_steps(task))
         sensors = set(getattr(self.base, "_sensors", {}))
@@ -346,10 +355,6 @@ class ManiSkillEnv(EnvBase):
 
     def _set_seed(self, seed: int | None) -> None:
         self._pending_seed = seed
-
-    def render_frame(self):
-        """An RGB frame from ManiSkill's human render camera (for videos)."""
-        return self.base.render()
 
     def close(self, *, raise_if_closed: bool = True):
         self._gym_env.close()

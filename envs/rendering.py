@@ -9,6 +9,8 @@ import torch
 from . import lite_meshes  # noqa: F401  panda_wristcam that asks use_lite_meshes() below
 
 LITE_MESHES_ENV = "NATIVEMEM_LITE_MESHES"
+LUT_FREE_SHADER_ENV = "NATIVEMEM_LUT_FREE_SHADER"
+SOFTWARE_RENDER_BACKENDS = ("cpu", "sapien_cpu")
 
 RENDERER_HINT = (
     "install Mesa's Vulkan software renderer, lavapipe >= 24.3 (Debian: apt-get install "
@@ -54,6 +56,17 @@ def use_lite_meshes(render_device) -> bool:
     if os.environ.get(LITE_MESHES_ENV, "1") == "0":
         return False
     return render_device is not None and render_device.is_cpu()
+
+
+def use_lut_free_shader(render_backend: str) -> bool:
+    """Whether cameras use ``camera_shader``'s minimal pack without the BRDF look-up table:
+    on the software renderer only, where SAPIEN spends seconds rendering that table in
+    every process. Same pixels while no environment map is set. ``NATIVEMEM_LUT_FREE_SHADER=0``
+    turns it off. This is the one place that choice is made.
+    """
+    if os.environ.get(LUT_FREE_SHADER_ENV, "1") == "0":
+        return False
+    return render_backend in SOFTWARE_RENDER_BACKENDS
 
 
 def check_vulkan_device() -> None:
