@@ -236,12 +236,14 @@ def build_cache(src: str | Path, out: str | Path, *, skip_bad: bool = False, for
         rows.append(_episode_rows(td, episode, instructions.index(meta.get("instruction", ""))))
         entries.append(_entry(path, sums[path.name], meta, start, td.shape[0]))
         start += td.shape[0]
-    # torch.cat copies: the new build holds no view of the previous one, whose files are removed below
-    data = torch.cat(_pad_scene_labels(rows))
+    rows = _pad_scene_labels(rows)
     tmp = out.with_name(f".{out.name}.building")
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
-    data.memmap(tmp / STORAGE_DIR)
+    # tensordict's cat into the new files (out=): each key is copied once, straight to disk, with no concatenated
+    # copy of all episodes in memory, and the new build holds no view of the previous one, removed below.
+    data = rows[0][:1].expand(sum(e["length"] for e in entries)).memmap_like(tmp / STORAGE_DIR)
+    torch.cat(rows, 0, out=data)
     manifest = {"version": CACHE_VERSION, "source": str(src.resolve()), "files": entries,
                 "instructions": instructions, "total_steps": int(data.shape[0]), "skipped": skipped}
     (tmp / MANIFEST).write_text(json.dumps(manifest, indent=2))
