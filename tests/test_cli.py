@@ -8,6 +8,7 @@ import pytest
 
 from PIL import Image
 
+from nativemem_rl.cli import main
 from nativemem_rl.collectors.mcap_episodes import read_episode
 
 
@@ -33,8 +34,6 @@ def test_help_lists_subcommands(capsys):
              "experiment", "sb3-baseline", "bench")
     for verb in verbs:
         assert verb in out.stdout
-    from nativemem_rl.cli import main
-
     for verb in verbs:  # every verb's --help renders (argparse chokes on a stray % in a help text)
         with pytest.raises(SystemExit) as exit_:
             main([verb, "--help"])
@@ -46,18 +45,23 @@ def run_cli(*args):
                           timeout=120)
 
 
-def test_collect_config_errors_name_the_key_and_the_allowed_values(tmp_path):
+def test_collect_config_errors_name_the_key_and_the_allowed_values(tmp_path, capsys):
     bad = tmp_path / "bad.yaml"
     bad.write_text("task: PutBackBlock-v1\nepsiodes: 3\nout: x\n")
-    out = run_cli("collect", "--config", str(bad))
+    out = run_cli("collect", "--config", str(bad))  # the installed entry point's exit status, once
     assert out.returncode == 2 and "unknown key(s) ['epsiodes']" in out.stderr and "'episodes'" in out.stderr
+
+    def error(*args) -> str:  # the rest in this process: each run_cli is a fresh Python, about 8 s here
+        assert main(list(args)) == 2
+        return capsys.readouterr().err
+
     bad.write_text("task: PutBackBlock-v1\nepisodes: many\nout: x\n")
-    out = run_cli("collect", "--config", str(bad))
-    assert out.returncode == 2 and "episodes: expected an integer, got str 'many'" in out.stderr
-    out = run_cli("collect", "--config", "configs/collect/putback_block.yaml", "--episodes", "0")
-    assert out.returncode == 2 and "episodes=0 (must be >= 1)" in out.stderr
-    out = run_cli("collect", "--task", "NoSuchTask-v0", "--episodes", "1", "--out", str(tmp_path / "o"))
-    assert out.returncode == 2 and "unknown task id 'NoSuchTask-v0'" in out.stderr and "PutBackBlock-v1" in out.stderr
-    out = run_cli("collect", "--task", "PutBackBlock-v1", "--episodes", "1", "--out", str(tmp_path / "o"),
-                  "--policy", "ppo")
-    assert out.returncode == 2 and "policy='ppo' (must be one of ['expert', 'memory-free', 'random'] or a checkpoint" in out.stderr
+    assert "episodes: expected an integer, got str 'many'" in error("collect", "--config", str(bad))
+    assert "episodes=0 (must be >= 1)" in error("collect", "--config", "configs/collect/putback_block.yaml",
+                                                "--episodes", "0")
+    err = error("collect", "--task", "NoSuchTask-v0", "--episodes", "1", "--out", str(tmp_path / "o"))
+    assert "unknown task id 'NoSuchTask-v0'" in err and "PutBackBlock-v1" in err
+    err = error("collect", "--task", "PutBackBlock-v1", "--episodes", "1", "--out", str(tmp_path / "o"),
+                "--policy", "ppo")
+    assert "policy='ppo' (must be one of ['expert', 'memory-free', 'random'] or a checkpoint" in err
+    assert not (tmp_path / "o").exists()  # nothing collected for a bad command

@@ -18,9 +18,9 @@ from nativemem_rl.evaluation import (ChunkPolicy, EvalConfig, StepPolicy, compar
                                      stuck_since, wilson_interval)
 
 TASK = "PutBackBlock-v1"
-# DAgger's rollouts and evaluations in this process: each env worker process pays lavapipe's first picture
-# (about 12 s, once per process), which made up nearly half of a DAgger run here; the worker paths are covered
-# by the eval CLI and expert/random tests (ParallelEnv) and by tests/test_collect.py (two collector workers).
+# DAgger's rollouts and evaluations in this process: each env worker is a fresh Python that imports torch and
+# ManiSkill and builds its env (about 6 s here) before its first step; the worker paths are covered by the eval
+# CLI and expert/random tests (ParallelEnv) and by tests/test_collect.py (two collector workers).
 ONE_WORKER = ["--workers", "1"]
 
 
@@ -123,9 +123,11 @@ def test_deterministic_sampling_repeats_an_episode_and_random_sampling_does_not(
     chunked = ChunkPolicy(policy.eval(), query_every=4)
 
     def first_chunks(sampling):
+        # five chunks of 4 steps are compared: a 20-step time limit plays no step more
         _, kept, _ = run_episodes(TASK, chunked, episodes=1, num_envs=1, image_size=32, progress=False, keep=1,
-                                  sampling=sampling)
-        return kept[0]["action_chunk"][:5]
+                                  sampling=sampling, task_kwargs={"max_episode_steps": 20})
+        assert kept[0]["action_chunk"].shape[0] == 5
+        return kept[0]["action_chunk"]
 
     deterministic = first_chunks("deterministic")
     assert torch.equal(deterministic, first_chunks("deterministic"))  # same scene, zero noise: same actions
