@@ -151,6 +151,8 @@ def completed_indices(out: Path, cfg: CollectConfig) -> set[int]:
                                          f"not task {cfg.task!r} seed {cfg.seed}: use another --out")
         differs = {key: (meta[key], wanted) for key, wanted in behaviour.items()
                    if key in meta and not _same_setting(meta[key], wanted)}
+        if "env_kwargs" in meta and meta["env_kwargs"] != _env_kwargs(cfg):  # e.g. another time limit
+            differs["env_kwargs"] = (meta["env_kwargs"], _env_kwargs(cfg))
         if differs:  # a resumed set must come from one behaviour policy (e.g. one DAgger beta)
             found = ", ".join(f"{key}={was!r} (this run: {now!r})" for key, (was, now) in differs.items())
             raise EpisodeFileError(path, f"was collected with {found}: use another --out, or the same settings")
@@ -162,6 +164,11 @@ def _behaviour(cfg: CollectConfig) -> dict:
     """What decides the recorded actions and labels; every episode of one folder must share it."""
     return {"policy": cfg.policy, "expert_labels": cfg.expert_labels, "noise_std": cfg.noise_std, "beta": cfg.beta,
             **({"sampling": cfg.sampling} if is_checkpoint(cfg.policy) else {})}
+
+
+def _env_kwargs(cfg: CollectConfig) -> dict:
+    """The env's settings as an episode file records them (a JSON round trip, so a resume compares like with like)."""
+    return json.loads(json.dumps({"obs_mode": cfg.obs_mode, "image_size": cfg.image_size, **cfg.task_kwargs}))
 
 
 def _same_setting(recorded, wanted) -> bool:
@@ -237,7 +244,7 @@ def _collect_pass(cfg: CollectConfig, out: Path, todo: list[int], result: Collec
             write_episode(episode_path(out, index), episode, {
                 "task": cfg.task, "episode_index": index, "seed": episode_seed(index, cfg.seed),
                 "collection_seed": cfg.seed, **_behaviour(cfg),  # what a resume checks again
-                "env_kwargs": {"obs_mode": cfg.obs_mode, "image_size": cfg.image_size, **cfg.task_kwargs},
+                "env_kwargs": _env_kwargs(cfg),
                 "controller": "pd_ee_delta_pos", "control_freq": CONTROL_FREQ,
                 "instruction": episode["language_instruction"][0], "success": success,
             }, image_format=cfg.image_format, jpeg_quality=cfg.jpeg_quality)

@@ -161,13 +161,26 @@ def eval_cmd(args) -> int:
     cfg = EvalConfig(task=args.task, policy=args.policy, episodes=args.episodes, num_envs=args.num_envs,
                      seed=args.seed, query_every=args.query_every, memory_capacity=args.memory_capacity,
                      memory_every=args.memory_every, use_memory=not args.no_memory, sampling=args.sampling, out=out,
-                     check_heldout=not args.no_heldout_check, progress=not args.no_progress)
+                     check_heldout=not args.no_heldout_check, progress=not args.no_progress,
+                     task_kwargs=time_limit(args.max_episode_steps))
     report = evaluate(cfg)
     print(Path(out, "eval.md").read_text().split("\n| episode")[0])
     print(f"written: {out}/eval.json, eval.md, eval.png, episodes.png")
     report.pop("episode_records")
     print(json.dumps(report))
     return 0
+
+
+def time_limit(max_episode_steps: int) -> dict:
+    """--max-episode-steps N -> the env's task options (0: the task's own time limit)."""
+    if max_episode_steps < 0:
+        raise ValueError(f"--max-episode-steps {max_episode_steps} (must be >= 0; 0: the task's own time limit)")
+    return {"max_episode_steps": max_episode_steps} if max_episode_steps else {}
+
+
+def add_max_episode_steps(p) -> None:
+    p.add_argument("--max-episode-steps", type=int, default=0,
+                   help="time limit in control steps (default 0: the task's own); shorter episodes for a quick run")
 
 
 def add_eval_verbs(sub) -> None:
@@ -187,6 +200,7 @@ def add_eval_verbs(sub) -> None:
     p.add_argument("--no-memory", action="store_true", help="run a memory checkpoint without its memory")
     p.add_argument("--sampling", choices=["deterministic", "random"], default="deterministic",
                    help="chunk sampling: deterministic (flow from zero noise, default) or random (from Gaussian noise)")
+    add_max_episode_steps(p)
     p.add_argument("--no-heldout-check", action="store_true", help="skip the training-seed overlap check")
     p.add_argument("--out", help="report folder (default <policy>/eval_<task>)")
     p.add_argument("--no-progress", action="store_true")
@@ -209,6 +223,7 @@ def add_eval_verbs(sub) -> None:
     p.add_argument("--rollout-sampling", choices=["random", "deterministic"], default="random",
                    help="chunk sampling of the policy in the rollouts: from Gaussian noise (random, default) or "
                         "zero noise (deterministic, as the evaluations run it)")
+    add_max_episode_steps(p)
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--bc-baseline", action="store_true",
                    help="also run behaviour cloning with as many new (noisy-expert) labels, for the comparison plot")
@@ -226,6 +241,7 @@ def add_eval_verbs(sub) -> None:
     p.add_argument("--episodes", type=int, default=50, help="held-out episodes per cell")
     p.add_argument("--num-envs", type=int, default=2)
     p.add_argument("--scripted", action="store_true", help="add the expert and memory-free expert reference rows")
+    add_max_episode_steps(p)
     p.add_argument("--no-train", action="store_true", help="only evaluate the models already there")
     p.add_argument("--results", help="also put the Markdown table in this file, between "
                    "<!-- nativemem experiment SUITE --> markers: the rest of the file is kept")
@@ -241,7 +257,7 @@ def dagger_cmd(args) -> int:
                        episodes_per_iter=args.episodes_per_iter, beta=args.beta, steps_per_iter=args.steps_per_iter,
                        eval_episodes=args.eval_episodes, eval_sampling=args.eval_sampling,
                        eval_query_every=args.eval_query_every, rollout_sampling=args.rollout_sampling, workers=args.workers,
-                       bc_baseline=args.bc_baseline, bc_only=args.bc_only,
+                       bc_baseline=args.bc_baseline, bc_only=args.bc_only, max_episode_steps=args.max_episode_steps,
                        progress=not args.no_progress, overrides=args.overrides)
     report = run_dagger(cfg)
     print(Path(args.out, "dagger.md").read_text())
@@ -255,7 +271,8 @@ def experiment_cmd(args) -> int:
 
     table = run_experiment(args.suite, args.tasks, args.preset, args.out, episodes=args.episodes,
                            num_envs=args.num_envs, scripted=args.scripted, train=not args.no_train,
-                           results=args.results, progress=not args.no_progress)
+                           results=args.results, progress=not args.no_progress,
+                           max_episode_steps=args.max_episode_steps)
     print(Path(args.out, f"results_{args.suite}.md").read_text())
     print(json.dumps({k: v for k, v in table.items() if k != "rows"}))
     return 0

@@ -77,13 +77,15 @@ class DaggerConfig:
     bc_baseline: bool = False
     bc_only: bool = False        # only the behaviour-cloning chain (e.g. beside a DAgger run in another folder)
     noise_std: float = 0.3       # BC baseline's noisy expert
+    max_episode_steps: int = 0   # time limit of the rollouts and evaluations (0: the task's own)
     progress: bool = True
     overrides: list = field(default_factory=list)
 
     def __post_init__(self):
         bad = [f"{k}={getattr(self, k)!r} (must be >= 1)" for k in ("iters", "episodes_per_iter", "steps_per_iter",
                                                                      "eval_episodes", "workers") if getattr(self, k) < 1]
-        bad += [f"eval_query_every={self.eval_query_every!r} (must be >= 0)"] if self.eval_query_every < 0 else []
+        bad += [f"{k}={getattr(self, k)!r} (must be >= 0)" for k in ("eval_query_every", "max_episode_steps")
+                if getattr(self, k) < 0]
         bad += ([f"rollout_sampling={self.rollout_sampling!r} (must be one of {list(SAMPLING)})"]
                 if self.rollout_sampling not in SAMPLING else [])
         if bad:
@@ -95,6 +97,7 @@ class DaggerConfig:
                              f"or a memory-free stage 0 one (got stage {stage}, tokenizer "
                              f"{bool(meta.get('has_tokenizer'))})")
         self.betas = parse_beta(self.beta, self.iters)
+        self.task_kwargs = {"max_episode_steps": self.max_episode_steps} if self.max_episode_steps else {}
 
 
 def _link_episodes(src: Path, data: Path, prefix: int) -> None:
@@ -131,12 +134,13 @@ def _evaluate_once(cfg: DaggerConfig, policy: str, out: Path) -> dict:
     """``out/eval.json`` when it scored the same policy on the same held-out episodes, else a new evaluation."""
     eval_cfg = EvalConfig(task=cfg.task, policy=policy, episodes=cfg.eval_episodes, num_envs=cfg.workers,
                           seed=cfg.eval_seed, query_every=cfg.eval_query_every, sampling=cfg.eval_sampling,
-                          out=str(out), progress=cfg.progress)
+                          out=str(out), progress=cfg.progress, task_kwargs=cfg.task_kwargs)
     report_path = out / "eval.json"
     if report_path.exists():
         report = json.loads(report_path.read_text())
         report.setdefault("sampling", "random")  # reports written before the option sampled from noise
-        wanted = {k: getattr(eval_cfg, k) for k in ("task", "policy", "seed", "episodes", "sampling")}
+        report.setdefault("task_kwargs", {})  # and ran the task's own time limit
+        wanted = {k: getattr(eval_cfg, k) for k in ("task", "policy", "seed", "episodes", "sampling", "task_kwargs")}
         wanted["query_every"] = cfg.eval_query_every or default_query_every(read_meta(policy)["model"]["chunk_size"])
         if all(report.get(k) == v for k, v in wanted.items()):
             print(f"[dagger] reusing {report_path}")
@@ -165,12 +169,12 @@ def _chain(cfg: DaggerConfig, name: str, label: str, seed_offset: int, demos: Pa
                                         workers=cfg.workers, policy=current, beta=beta, expert_labels=True,
                                         sampling=cfg.rollout_sampling,
                                         seed=seed, image_size=image_size, resume=True, progress=cfg.progress,
-                                        memory_capacity=capacity, memory_every=every)
+                                        memory_capacity=capacity, memory_every=every, task_kwargs=cfg.task_kwargs)
         else:
             collect_cfg = CollectConfig(task=cfg.task, episodes=cfg.episodes_per_iter, out=str(it / "rollouts"),
                                         workers=cfg.workers, policy="expert", noise_std=cfg.noise_std,
                                         expert_labels=True, seed=seed, image_size=image_size, resume=True,
-                                        progress=cfg.progress)
+                                        progress=cfg.progress, task_kwargs=cfg.task_kwargs)
         collect(collect_cfg)
         clock.lap("rollouts")
         _link_episodes(it / "rollouts", data, first + i)
@@ -241,12 +245,14 @@ def run_dagger(cfg: DaggerConfig) -> dict:
     if cfg.bc_baseline or cfg.bc_only:
         rows += [{"chain": "bc", **first}] + _chain(cfg, "bc", "bc", 500, demos)
     report = {"task": cfg.task, "start": cfg.policy, "betas": cfg.betas, "eval_sampling": cfg.eval_sampling,
-              "eval_query_every": start["query_every"], "rollout_sampling": cfg.rollout_sampling, "rows": rows}
+              "eval_query_every": start["query_every"], "rollout_sampling": cfg.rollout_sampling,
+              "max_episode_steps": cfg.max_episode_steps, "rows": rows}
     (out / "dagger.json").write_text(json.dumps(report, indent=2))
     plot_dagger(rows, out / "dagger.png", cfg.task)
     lines = [f"# DAgger {cfg.task} from {cfg.policy}", "",
              f"{cfg.eval_episodes} held-out episodes per evaluation (seed {cfg.eval_seed}, {cfg.eval_sampling} chunks, "
-             f"a query every {start['query_every']} control steps); rollouts with {cfg.rollout_sampling} chunks",
+             f"a query every {start['query_every']} control steps); rollouts with {cfg.rollout_sampling} chunks"
+             + (f"; time limit {cfg.max_episode_steps} control steps" if cfg.max_episode_steps else ""),
              "", "| chain | iteration | beta | expert labels | success (95% CI) | cumulative stage success | minutes this run |",
              "|---|---|---|---|---|---|---|"]
     lines += [f"| {r['chain']} | {r['iteration']} | {r['beta']} | {r['expert_labels']} | {r['success_rate']:.0%} "

@@ -360,7 +360,7 @@ def evaluate(cfg: EvalConfig) -> dict:
         memory=memory, progress=cfg.progress, keep=cfg.sheet_episodes,
         task_kwargs=cfg.task_kwargs, sampling=cfg.sampling)
     report = {"task": cfg.task, "policy": cfg.policy, "seed": cfg.seed, "num_envs": cfg.num_envs, **how,
-              "sampling": cfg.sampling,
+              "sampling": cfg.sampling, "task_kwargs": cfg.task_kwargs,
               "heldout": heldout, "env_steps_per_s": round(steps_per_s, 2),
               **summarize(records, num_stages(cfg.task), policy.latencies), "episode_records": records}
     if cfg.out:
@@ -375,7 +375,8 @@ def markdown(report: dict) -> str:
     lines = [f"# eval {r['task']}: {r['policy']}", "",
              f"- success **{r['success_rate']:.1%}** (95% Wilson CI {r['ci_low']:.1%} - {r['ci_high']:.1%}) over "
              f"{r['episodes']} held-out episodes (seed {r['seed']}, episodes 0-{r['episodes'] - 1})",
-             f"- cumulative stage success: {stages}", f"- mean episode length {r['mean_length']:.1f} control steps",
+             f"- cumulative stage success: {stages}", f"- mean episode length {r['mean_length']:.1f} control steps"
+             + (f" (task options {r['task_kwargs']})" if r.get("task_kwargs") else ""),
              f"- failures: {r['failures'] or 'none'}",
              f"- arm stuck (still >= {STUCK_STEPS} steps while commanded to move): "
              f"{r['stuck_share_of_steps']:.0%} of all steps",

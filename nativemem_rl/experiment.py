@@ -45,25 +45,29 @@ def row_policy(out: Path, key: str) -> str:
     return str((out if stage == 0 else stage_root(out, variant)) / f"stage{stage}" / "model")
 
 
-def _cached_eval(path: Path, episodes: int, seed: int, policy: str) -> dict | None:
-    """The report in ``path`` if it is of the same episodes, seed and policy, sampled the way ``evaluate``
-    samples by default (a report from before the ``sampling`` key sampled chunks at random)."""
+def _cached_eval(path: Path, episodes: int, seed: int, policy: str, task_kwargs: dict) -> dict | None:
+    """The report in ``path`` if it is of the same episodes, seed, policy and task options (the time limit),
+    sampled the way ``evaluate`` samples by default (a report from before the ``sampling`` key sampled chunks
+    at random, one from before ``task_kwargs`` ran the task's own options)."""
     if not path.is_file():
         return None
     report = json.loads(path.read_text())
     same = (report.get("episodes") == episodes and report.get("seed") == seed
             and report.get("sampling", "random") == EvalConfig.sampling
+            and report.get("task_kwargs", {}) == task_kwargs
             and Path(report.get("policy", "")).resolve() == Path(policy).resolve())
     return report if same else None
 
 
 def run_experiment(suite: str, tasks: list[str], preset: str, out: str | Path, *, episodes: int = 50,
                    num_envs: int = 2, seed: int = HELDOUT_SEED, scripted: bool = False, train: bool = True,
-                   results: str | Path | None = None, progress: bool = True) -> dict:
+                   results: str | Path | None = None, progress: bool = True, max_episode_steps: int = 0) -> dict:
     if suite not in SUITES:
         raise ValueError(f"--suite must be one of {sorted(SUITES)}, got {suite!r}")
     keys = SUITES[suite] + (["expert", "memory-free-expert"] if scripted else [])
     out = Path(out)
+    task_kwargs = {"max_episode_steps": max_episode_steps} if max_episode_steps else {}
+    limit = f" --max-episode-steps {max_episode_steps}" if max_episode_steps else ""
     cells: dict[str, dict[str, dict]] = {k: {} for k in keys}
     for task in tasks:
         task_out = out / task
@@ -76,15 +80,16 @@ def run_experiment(suite: str, tasks: list[str], preset: str, out: str | Path, *
                 print(f"[experiment] {task} {key}: no model at {policy} (run without --no-train)")
                 continue
             eval_dir = task_out / "evals" / key
-            report = _cached_eval(eval_dir / "eval.json", episodes, seed, policy) or evaluate(EvalConfig(
-                task=task, policy=policy, episodes=episodes, num_envs=num_envs, seed=seed, out=str(eval_dir),
-                progress=progress))
+            report = _cached_eval(eval_dir / "eval.json", episodes, seed, policy, task_kwargs) or evaluate(
+                EvalConfig(task=task, policy=policy, episodes=episodes, num_envs=num_envs, seed=seed,
+                           out=str(eval_dir), progress=progress, task_kwargs=task_kwargs))
             report["command"] = (f"nativemem eval --policy {policy} --task {task} --episodes {episodes} "
-                                 f"--num-envs {num_envs} --seed {seed}")
+                                 f"--num-envs {num_envs} --seed {seed}{limit}")
             cells[key][task] = report
             print(f"[experiment] {task} {key}: success {report['success_rate']:.2f} "
                   f"[{report['ci_low']:.2f}, {report['ci_high']:.2f}]")
     table = {"suite": suite, "preset": preset, "tasks": tasks, "episodes": episodes, "seed": seed,
+             "max_episode_steps": max_episode_steps,
              "machine": f"{platform.machine()}, {os.cpu_count()} CPU cores, {platform.platform()}",
              "command": "nativemem " + " ".join(sys.argv[1:]) if sys.argv and "experiment" in sys.argv else None,
              "rows": [], "paired": {}}
@@ -136,7 +141,9 @@ def write_marked_section(path: Path, name: str, text: str) -> None:
 def markdown(table: dict) -> str:
     tasks = table["tasks"]
     lines = [f"## {table['suite']}: {table['preset']} preset, {table['episodes']} held-out episodes per cell "
-             f"(seed {table['seed']})", "", f"Machine: {table['machine']}.", ""]
+             f"(seed {table['seed']}"
+             + (f", time limit {table['max_episode_steps']} control steps" if table.get("max_episode_steps") else "")
+             + ")", "", f"Machine: {table['machine']}.", ""]
     if table.get("command"):
         lines += [f"Command: `{table['command']}`", ""]
     lines += ["| method | " + " | ".join(tasks) + " | average |", "|---|" + "---|" * (len(tasks) + 1)]

@@ -93,6 +93,10 @@ def test_existing_folder_needs_resume(tmp_path):
     with pytest.raises(ValueError, match=r"episode_000000.mcap.*noise_std=0.0 \(this run: 0.1\)"):
         collect(CollectConfig(task=TASK, episodes=2, out=str(tmp_path), obs_mode="state", noise_std=0.1,
                               expert_labels=True, resume=True, progress=False))
+    # and from one env setting: another time limit is refused too
+    with pytest.raises(ValueError, match=r"episode_000000.mcap.*env_kwargs=.*'max_episode_steps': 30"):
+        collect(CollectConfig(task=TASK, episodes=2, out=str(tmp_path), obs_mode="state", resume=True,
+                              task_kwargs={"max_episode_steps": 30}, progress=False))
     assert (tmp_path / "episode_000000.mcap").read_bytes() == first  # nothing already written is lost
     again = collect(CollectConfig(task=TASK, episodes=2, out=str(tmp_path), obs_mode="state", resume=True,
                                   progress=False))

@@ -22,14 +22,19 @@ TASK = "PutBackBlock-v1"
 # ManiSkill and builds its env (about 6 s here) before its first step; the worker paths are covered by the eval
 # CLI and expert/random tests (ParallelEnv) and by tests/test_collect.py (two collector workers).
 ONE_WORKER = ["--workers", "1"]
+# and their episodes end after 40 control steps instead of the task's 280: the smoke-size policy never
+# finishes one, so every rollout and evaluation episode would otherwise play all 280
+LIMIT = 40
+SHORT = ["--max-episode-steps", str(LIMIT)]
 
 
 def test_eval_cli_reports_heldout_episodes_stages_latency_and_files(tiny_run, tmp_path, capfd):
     out = tmp_path / "eval"
     assert main(["eval", "--policy", str(tiny_run / "stage2" / "model"), "--task", TASK, "--episodes", "3",
-                 "--num-envs", "2", "--out", str(out), "--no-progress"]) == 0
+                 "--num-envs", "2", "--out", str(out), "--no-progress", "--max-episode-steps", "60"]) == 0
     report = json.loads((out / "eval.json").read_text())
     assert [e["episode_index"] for e in report["episode_records"]] == [0, 1, 2]
+    assert report["task_kwargs"] == {"max_episode_steps": 60} and all(e["length"] <= 60 for e in report["episode_records"])
     assert [e["seed"] for e in report["episode_records"]] == [episode_seed(i, 1000) for i in range(3)]
     assert report["heldout"]["checked"] and report["heldout"]["training_episodes"] == 3
     assert report["memory"] and report["memory_capacity"] == 6 and report["memory_every"] == 4
@@ -42,7 +47,8 @@ def test_eval_cli_reports_heldout_episodes_stages_latency_and_files(tiny_run, tm
         assert (e["failure"] is None) == e["success"]
     for name in ("eval.md", "eval.png", "episodes.png"):
         assert (out / name).stat().st_size > 0
-    assert "held out: checked against 3 training episodes" in (out / "eval.md").read_text()
+    md = (out / "eval.md").read_text()
+    assert "held out: checked against 3 training episodes" in md and "(task options {'max_episode_steps': 60})" in md
 
 
 def test_eval_refuses_episodes_that_were_trained_on(tiny_run):
@@ -160,7 +166,7 @@ def test_dagger_aggregates_labelled_rollouts_and_fine_tunes(tiny_run, tmp_path, 
     out = tmp_path / "dagger"
     assert main(["dagger", "--policy", str(start), "--task", TASK, "--out", str(out), "--iters", "1",
                  "--episodes-per-iter", "2", "--steps-per-iter", "4", "--eval-episodes", "2", "--beta", "0.5",
-                 "--no-progress", *ONE_WORKER]) == 0
+                 "--no-progress", *ONE_WORKER, *SHORT]) == 0
     report = json.loads((out / "dagger.json").read_text())
     start_row, row = report["rows"]
     data = sorted((out / "dagger" / "data").glob("episode_*.mcap"))
@@ -170,6 +176,9 @@ def test_dagger_aggregates_labelled_rollouts_and_fine_tunes(tiny_run, tmp_path, 
     manifest = json.loads((out / "dagger" / "cache" / "manifest.json").read_text())
     rollouts = [f for f in manifest["files"] if f["name"].startswith("episode_1")]
     assert len(rollouts) == 2 and row["expert_labels"] == start_row["expert_labels"] + sum(f["length"] for f in rollouts)
+    assert all(f["length"] <= LIMIT for f in rollouts) and report["max_episode_steps"] == LIMIT
+    evaluated = json.loads((out / "dagger" / "iter_00" / "eval" / "eval.json").read_text())
+    assert evaluated["task_kwargs"] == {"max_episode_steps": LIMIT} and evaluated["mean_length"] <= LIMIT
     assert row["rollouts"] == 2 and row["rollout_successes"] == sum(f["success"] for f in rollouts)
     before = load_file(str(start / "model.safetensors"))
     after = load_file(row["model"] + "/model.safetensors")
@@ -186,7 +195,7 @@ def test_dagger_aggregates_labelled_rollouts_and_fine_tunes(tiny_run, tmp_path, 
     eval_report = (out / "dagger" / "iter_00" / "eval" / "eval.json").stat().st_mtime_ns
     assert main(["dagger", "--policy", str(start), "--task", TASK, "--out", str(out), "--iters", "2",
                  "--episodes-per-iter", "2", "--steps-per-iter", "4", "--eval-episodes", "2", "--beta", "0.5",
-                 "--no-progress", *ONE_WORKER]) == 0
+                 "--no-progress", *ONE_WORKER, *SHORT]) == 0
     assert capfd.readouterr().out.count("[dagger] reusing") == 2  # the start and iteration 0
     assert (out / "dagger" / "iter_00" / "eval" / "eval.json").stat().st_mtime_ns == eval_report
     rows = json.loads((out / "dagger.json").read_text())["rows"]
@@ -207,7 +216,7 @@ def test_dagger_aggregates_labelled_rollouts_and_fine_tunes(tiny_run, tmp_path, 
     more = tmp_path / "more"
     more_args = ["dagger", "--policy", rows[2]["model"], "--task", TASK, "--out", str(more), "--iters", "1",
                  "--episodes-per-iter", "2", "--steps-per-iter", "4", "--eval-episodes", "2", "--beta", "0",
-                 "--rollout-sampling", "deterministic", "--no-progress", *ONE_WORKER]
+                 "--rollout-sampling", "deterministic", "--no-progress", *ONE_WORKER, *SHORT]
     assert main(more_args + ["--eval-query-every", "1"]) == 0
     more_report = json.loads((more / "dagger.json").read_text())
     more_start, more_row = more_report["rows"]
@@ -231,11 +240,18 @@ def test_dagger_aggregates_labelled_rollouts_and_fine_tunes(tiny_run, tmp_path, 
     assert json.loads((more / "dagger" / "iter_00" / "eval" / "eval.json").read_text())["query_every"] == chunk // 2
     assert main(more_args) == 0
     assert capfd.readouterr().out.count("[dagger] reusing") == 2
+    # another time limit: the start is evaluated again, and the rollout folder it began is refused, untouched
+    rollout_files = sorted((more / "dagger" / "iter_00" / "rollouts").glob("episode_*.mcap"))
+    assert main(more_args[:-2] + ["--max-episode-steps", "30"]) == 2
+    captured = capfd.readouterr()
+    assert captured.out.count("[dagger] reusing") == 0
+    assert "rollouts/episode_000000.mcap" in captured.err and "'max_episode_steps': 30" in captured.err
+    assert sorted((more / "dagger" / "iter_00" / "rollouts").glob("episode_*.mcap")) == rollout_files
     # the behaviour-cloning chain alone, in its own folder: no DAgger chain, the noisy expert's labels added
     bc_out = tmp_path / "bc"
     assert main(["dagger", "--policy", str(start), "--task", TASK, "--out", str(bc_out), "--iters", "1",
                  "--episodes-per-iter", "2", "--steps-per-iter", "4", "--eval-episodes", "2", "--bc-only",
-                 "--no-progress", *ONE_WORKER]) == 0
+                 "--no-progress", *ONE_WORKER, *SHORT]) == 0
     bc_rows = json.loads((bc_out / "dagger.json").read_text())["rows"]
     assert [r["chain"] for r in bc_rows] == ["bc", "bc"] and not (bc_out / "dagger").exists()
     assert bc_rows[1]["rollouts"] == 2 and bc_rows[1]["expert_labels"] > bc_rows[0]["expert_labels"]
@@ -251,7 +267,7 @@ def test_dagger_continues_a_memory_free_stage0_policy_by_stage0(tiny_run, tmp_pa
     out = tmp_path / "memory_free"
     assert main(["dagger", "--policy", str(start), "--task", TASK, "--out", str(out), "--iters", "1",
                  "--episodes-per-iter", "2", "--steps-per-iter", "4", "--eval-episodes", "2", "--beta", "0.5",
-                 "--no-progress", *ONE_WORKER]) == 0
+                 "--no-progress", *ONE_WORKER, *SHORT]) == 0
     row = json.loads((out / "dagger.json").read_text())["rows"][1]
     assert row["rollouts"] == 2 and row["episodes"] == 5
     meta = read_meta(row["model"])
@@ -267,7 +283,7 @@ def test_dagger_continues_a_memory_free_stage0_policy_by_stage0(tiny_run, tmp_pa
                                               str(tiny_run / "cache" / "manifest.json")]
 
 
-def test_experiment_reuses_only_a_report_of_the_same_policy_episodes_seed_and_sampling(tmp_path):
+def test_experiment_reuses_only_a_report_of_the_same_policy_episodes_seed_sampling_and_time_limit(tmp_path):
     from nativemem_rl.experiment import _cached_eval
 
     run = tmp_path / "run"
@@ -277,19 +293,22 @@ def test_experiment_reuses_only_a_report_of_the_same_policy_episodes_seed_and_sa
     policy = str(tmp_path / "experiment" / TASK / "stage2" / "model")
     path = tmp_path / "eval.json"
 
-    def cached(**report):
+    def cached(limit=None, **report):
         path.write_text(json.dumps({"episodes": 50, "seed": 1000, "policy": str(run / "stage2" / "model"),
                                     "sampling": "deterministic", **report}))
-        return _cached_eval(path, 50, 1000, policy)
+        return _cached_eval(path, 50, 1000, policy, limit or {})
 
     assert cached()["episodes"] == 50                       # the same checkpoint through the link
     assert cached(sampling="random") is None
     assert cached(sampling=None) is None
     path.write_text(json.dumps({"episodes": 50, "seed": 1000, "policy": policy}))  # before the sampling key
-    assert _cached_eval(path, 50, 1000, policy) is None
+    assert _cached_eval(path, 50, 1000, policy, {}) is None
+    # a report without task options ran the task's own time limit
+    assert cached(task_kwargs={"max_episode_steps": 40}) is None and cached({"max_episode_steps": 40}) is None
+    assert cached({"max_episode_steps": 40}, task_kwargs={"max_episode_steps": 40})["episodes"] == 50
     assert cached(episodes=20) is None and cached(seed=0) is None
     assert cached(policy=str(run / "stage0" / "model")) is None
-    assert _cached_eval(tmp_path / "missing.json", 50, 1000, policy) is None
+    assert _cached_eval(tmp_path / "missing.json", 50, 1000, policy, {}) is None
 
 
 def test_the_results_file_keeps_its_hand_written_text_around_the_generated_table(tmp_path):
@@ -323,8 +342,12 @@ def test_table4_experiment_trains_each_ablation_and_writes_the_table(tiny_run, t
     results = tmp_path / "RESULTS.md"
     results.write_text("# Results\n\nHand-written notes that must survive.\n")
     assert main(["experiment", "--suite", "table4", "--tasks", TASK, "--preset", "tiny", "--out", str(out),
-                 "--episodes", "1", "--num-envs", "1", "--results", str(results), "--no-progress"]) == 0
+                 "--episodes", "1", "--num-envs", "1", "--results", str(results), "--no-progress",
+                 *SHORT]) == 0
     table = json.loads((out / "results_table4.json").read_text())
+    assert table["max_episode_steps"] == LIMIT
+    assert all(r["cells"][TASK]["mean_length"] <= LIMIT and r["cells"][TASK]["command"].endswith(" ".join(SHORT))
+               for r in table["rows"])
     assert [r["key"] for r in table["rows"]] == ["nativemem", "no-stage1", "unfrozen-vla", "sparse-0.5hz",
                                                  "short-2s", "short-4s", "short-6s", "memory-free-vla"]
     assert all(TASK in r["cells"] and r["average"] is not None for r in table["rows"])
@@ -349,6 +372,7 @@ def test_table4_experiment_trains_each_ablation_and_writes_the_table(tiny_run, t
     text = results.read_text()
     assert text.startswith("# Results\n\nHand-written notes that must survive.\n")
     assert "w/o stage 1 (mean-pooled encoder features)" in text and "NativeMEM - memory-free VLA" in text
+    assert f"(seed 1000, time limit {LIMIT} control steps)" in text
     assert (out / "results_table4.png").stat().st_size > 0
 
 
