@@ -132,7 +132,7 @@ class CollectResult:
 
 def completed_indices(out: Path, cfg: CollectConfig) -> set[int]:
     """Episodes already on disk; stray temporary files of an interrupted run are removed."""
-    done, behaviour = set(), _behaviour(cfg)
+    done, behaviour, env_kwargs = set(), _behaviour(cfg), _env_kwargs(cfg)
     for tmp in [*out.glob(".episode_*.mcap.tmp"), *out.glob(".episode_*.invalid.json.tmp")]:
         tmp.unlink()
     for path in sorted([*out.glob("episode_*.mcap"), *out.glob("episode_*.invalid.json")]):
@@ -151,8 +151,8 @@ def completed_indices(out: Path, cfg: CollectConfig) -> set[int]:
                                          f"not task {cfg.task!r} seed {cfg.seed}: use another --out")
         differs = {key: (meta[key], wanted) for key, wanted in behaviour.items()
                    if key in meta and not _same_setting(meta[key], wanted)}
-        if "env_kwargs" in meta and meta["env_kwargs"] != _env_kwargs(cfg):  # e.g. another time limit
-            differs["env_kwargs"] = (meta["env_kwargs"], _env_kwargs(cfg))
+        if "env_kwargs" in meta and meta["env_kwargs"] != env_kwargs:  # e.g. another time limit
+            differs["env_kwargs"] = (meta["env_kwargs"], env_kwargs)
         if differs:  # a resumed set must come from one behaviour policy (e.g. one DAgger beta)
             found = ", ".join(f"{key}={was!r} (this run: {now!r})" for key, (was, now) in differs.items())
             raise EpisodeFileError(path, f"was collected with {found}: use another --out, or the same settings")

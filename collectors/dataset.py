@@ -242,7 +242,7 @@ def build_cache(src: str | Path, out: str | Path, *, skip_bad: bool = False, for
     tmp.mkdir(parents=True)
     # tensordict's cat into the new files (out=): each key is copied once, straight to disk, with no concatenated
     # copy of all episodes in memory, and the new build holds no view of the previous one, removed below.
-    data = rows[0][:1].expand(sum(e["length"] for e in entries)).memmap_like(tmp / STORAGE_DIR)
+    data = rows[0][:1].expand(start).memmap_like(tmp / STORAGE_DIR)
     torch.cat(rows, 0, out=data)
     manifest = {"version": CACHE_VERSION, "source": str(src.resolve()), "files": entries,
                 "instructions": instructions, "total_steps": int(data.shape[0]), "skipped": skipped}

@@ -155,7 +155,7 @@ def pipeline_cmd(args) -> int:
 
 def eval_cmd(args) -> int:
     """Evaluate a policy on held-out episodes with vectorized envs: success with its 95 percent interval, stages, failures, latency."""
-    from nativemem_rl.evaluation import EvalConfig, evaluate
+    from nativemem_rl.evaluation import EvalConfig, evaluate, time_limit
 
     out = args.out or str(Path(args.policy if Path(args.policy).is_dir() else "runs") / f"eval_{args.task}")
     cfg = EvalConfig(task=args.task, policy=args.policy, episodes=args.episodes, num_envs=args.num_envs,
@@ -169,13 +169,6 @@ def eval_cmd(args) -> int:
     report.pop("episode_records")
     print(json.dumps(report))
     return 0
-
-
-def time_limit(max_episode_steps: int) -> dict:
-    """--max-episode-steps N -> the env's task options (0: the task's own time limit)."""
-    if max_episode_steps < 0:
-        raise ValueError(f"--max-episode-steps {max_episode_steps} (must be >= 0; 0: the task's own time limit)")
-    return {"max_episode_steps": max_episode_steps} if max_episode_steps else {}
 
 
 def add_max_episode_steps(p) -> None:

@@ -36,7 +36,7 @@ from .checkpoint import read_meta
 from .collectors.collect import CollectConfig, collect
 from .collectors.dataset import build_cache, episode_files
 from .collectors.policies import SAMPLING
-from .evaluation import HELDOUT_SEED, EvalConfig, default_query_every, evaluate
+from .evaluation import HELDOUT_SEED, EvalConfig, default_query_every, evaluate, time_limit
 from .token_cache import write_token_cache
 from .train_config import TrainConfig
 
@@ -97,7 +97,7 @@ class DaggerConfig:
                              f"or a memory-free stage 0 one (got stage {stage}, tokenizer "
                              f"{bool(meta.get('has_tokenizer'))})")
         self.betas = parse_beta(self.beta, self.iters)
-        self.task_kwargs = {"max_episode_steps": self.max_episode_steps} if self.max_episode_steps else {}
+        self.task_kwargs = time_limit(self.max_episode_steps)
 
 
 def _link_episodes(src: Path, data: Path, prefix: int) -> None:

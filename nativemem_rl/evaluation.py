@@ -316,6 +316,13 @@ def summarize(records: list[dict], stages: int, latencies: list[float], *, gener
             "latency_ms_median": float(lat.median()), "latency_ms_p95": float(lat.quantile(0.95))}
 
 
+def time_limit(max_episode_steps: int) -> dict:
+    """A time limit in control steps -> the env's task options (``task_kwargs``); 0: the task's own limit."""
+    if max_episode_steps < 0:
+        raise ValueError(f"max_episode_steps={max_episode_steps} (must be >= 0; 0: the task's own time limit)")
+    return {"max_episode_steps": max_episode_steps} if max_episode_steps else {}
+
+
 def default_query_every(chunk_size: int) -> int:
     """The evaluator's cadence when none is given: a query every half chunk."""
     return max(1, chunk_size // 2)

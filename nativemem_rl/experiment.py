@@ -15,7 +15,7 @@ import platform
 import sys
 from pathlib import Path
 
-from .evaluation import HELDOUT_SEED, EvalConfig, compare, evaluate
+from .evaluation import HELDOUT_SEED, EvalConfig, compare, evaluate, time_limit
 from .pipeline import run_pipeline, stage_root
 
 # row key -> (label, pipeline variant or scripted policy name, model stage)
@@ -66,7 +66,7 @@ def run_experiment(suite: str, tasks: list[str], preset: str, out: str | Path, *
         raise ValueError(f"--suite must be one of {sorted(SUITES)}, got {suite!r}")
     keys = SUITES[suite] + (["expert", "memory-free-expert"] if scripted else [])
     out = Path(out)
-    task_kwargs = {"max_episode_steps": max_episode_steps} if max_episode_steps else {}
+    task_kwargs = time_limit(max_episode_steps)
     limit = f" --max-episode-steps {max_episode_steps}" if max_episode_steps else ""
     cells: dict[str, dict[str, dict]] = {k: {} for k in keys}
     for task in tasks:
