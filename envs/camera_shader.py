@@ -29,6 +29,7 @@ import sapien
 from mani_skill.render.shaders import PREBUILT_SHADER_CONFIGS, ShaderConfig
 
 from .lite_meshes import cache_root as mesh_cache_root
+from .rendering import use_lut_free_shader
 
 STOCK_PACK = "minimal"
 PACK_NAME = "minimal_no_brdf_lut"
@@ -117,3 +118,18 @@ def lut_free_shader_config(source: Path | None = None, root: Path | None = None)
         sapien.render.set_picture_format(name, fmt)
     return ShaderConfig(shader_pack=str(pack), texture_names=stock.texture_names,
                         texture_transforms=stock.texture_transforms)
+
+
+def camera_sensor_configs(image_size: int, render_backend: str) -> dict:
+    """ManiSkill ``sensor_configs`` of the task cameras: square ``image_size`` pictures and, on the software
+    renderer (``rendering.use_lut_free_shader``), the shader without the BRDF table."""
+    configs = dict(width=image_size, height=image_size)
+    if use_lut_free_shader(render_backend):
+        configs["shader_config"] = lut_free_shader_config()
+    return configs
+
+
+def uses_lut_free_pack(sensor_configs: dict) -> bool:
+    """Whether ``camera_sensor_configs`` gave the rewritten pack (not the stock one it falls back to)."""
+    config = sensor_configs.get("shader_config")
+    return config is not None and Path(config.shader_pack).name == PACK_NAME

@@ -16,8 +16,8 @@ from torchrl.data import Binary, Bounded, Composite, NonTensor, Unbounded
 from torchrl.envs import EnvBase
 
 from . import tasks as _tasks  # registers the memory tasks with ManiSkill
-from .camera_shader import lut_free_shader_config
-from .rendering import LUT_FREE_SHADER_ENV, resolve_render_backend, resolve_sim_backend, use_lut_free_shader
+from .camera_shader import camera_sensor_configs, uses_lut_free_pack
+from .rendering import LUT_FREE_SHADER_ENV, resolve_render_backend, resolve_sim_backend
 from .tasks.standard import INSTRUCTIONS, STANDARD_TASKS, standard_task_kwargs
 
 # Our view names -> ManiSkill sensor uid, and the TensorDict key each is written to.
@@ -135,17 +135,14 @@ class ManiSkillEnv(EnvBase):
             task_kwargs = {**standard_task_kwargs(task), **task_kwargs}
         sim = resolve_sim_backend(sim_backend)
         render = resolve_render_backend(render_backend, obs_mode)
-        sensor_configs = dict(width=image_size, height=image_size)
-        lut_free = use_lut_free_shader(render)
-        if lut_free:
-            sensor_configs["shader_config"] = lut_free_shader_config()
+        sensor_configs = camera_sensor_configs(image_size, render)
         self._gym_env = gym.make(
             # Cameras are read by _render_views, only on the steps that need a frame.
             task, num_envs=num_envs, obs_mode="state",
             control_mode="pd_ee_delta_pos", reward_mode="sparse", sim_backend=sim,
             render_backend=render, sensor_configs=sensor_configs, **task_kwargs)
         self.base = self._gym_env.unwrapped
-        if lut_free and any(s.render_system.cubemap is not None for s in self.base.scene.sub_scenes):
+        if uses_lut_free_pack(sensor_configs) and any(s.render_system.cubemap is not None for s in self.base.scene.sub_scenes):
             self.base.close()
             raise RuntimeError(f"task {task!r} sets an environment map, which the camera shader without the "
                                f"BRDF look-up table would light wrongly: run with {LUT_FREE_SHADER_ENV}=0")

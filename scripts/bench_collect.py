@@ -30,6 +30,7 @@ from tqdm import tqdm
 
 from nativemem_rl.collectors.collect import CollectConfig, collect
 from nativemem_rl.envs import make_env
+from nativemem_rl.envs.camera_shader import camera_sensor_configs
 from nativemem_rl.envs.rendering import resolve_render_backend
 
 CHUNK = 50  # steps each path takes before the next one's turn
@@ -37,8 +38,9 @@ CHUNK = 50  # steps each path takes before the next one's turn
 
 def raw_stepper(task: str):
     """``chunk()`` steps the ManiSkill gymnasium env itself ``CHUNK`` times (random actions, reset when done)."""
-    env = gym.make(task, obs_mode="rgb", control_mode="pd_ee_delta_pos", render_backend=resolve_render_backend(
-        "auto", "rgb"), sensor_configs=dict(width=64, height=64), reward_mode="sparse")
+    render = resolve_render_backend("auto", "rgb")  # and the cameras ManiSkillEnv gives it, shader included
+    env = gym.make(task, obs_mode="rgb", control_mode="pd_ee_delta_pos", render_backend=render,
+                   sensor_configs=camera_sensor_configs(64, render), reward_mode="sparse")
     env.reset(seed=0)
 
     def chunk() -> None:

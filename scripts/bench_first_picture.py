@@ -24,6 +24,8 @@ from pathlib import Path
 
 from tqdm import tqdm
 
+from nativemem_rl import bench
+
 SHADERS = {"stock minimal": "0", "without BRDF table": "1"}
 CHILD = """
 import json, sys, time
@@ -70,7 +72,9 @@ def main(argv=None) -> int:
                 for name, flag in SHADERS.items():
                     runs[(w, name)].append(measure(args.task, w, flag))
                     bar.update()
-    result = {"task": args.task, "rounds": args.rounds, "rows": []}
+    result = {"task": args.task, "rounds": args.rounds, "machine": bench.machine(),
+              "command": "python scripts/bench_first_picture.py " + " ".join(sys.argv[1:] if argv is None else argv),
+              "rows": []}
     print(f"{args.task}, medians of {args.rounds} fresh processes each:")
     print(f"{'workers':>7}  {'shader':<19} {'make s':>7} {'reset s':>8} {'process s':>9} {'steps/s':>8}")
     for w in args.workers:

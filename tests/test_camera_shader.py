@@ -7,7 +7,8 @@ import pytest
 import torch
 
 from nativemem_rl.envs import MEMORY_TASKS, STANDARD_TASKS, ManiSkillEnv, camera_shader
-from nativemem_rl.envs.camera_shader import PACK_NAME, STOCK_PACK, lut_free_pack, lut_free_shader_config
+from nativemem_rl.envs.camera_shader import (PACK_NAME, STOCK_PACK, camera_sensor_configs, lut_free_pack,
+                                             lut_free_shader_config, uses_lut_free_pack)
 from nativemem_rl.envs.rendering import LUT_FREE_SHADER_ENV, use_lut_free_shader
 
 FRAME_KEYS = (("observation", "image"), ("observation", "wrist_image"))
@@ -73,12 +74,15 @@ def test_a_sapien_shader_without_the_expected_line_keeps_the_stock_pack_with_a_w
     with pytest.warns(UserWarning, match=f"{changed}.*expected the line"):
         config = lut_free_shader_config(source=source, root=tmp_path / "cache")
     assert config.shader_pack == STOCK_PACK
+    assert not uses_lut_free_pack({"shader_config": config})  # so an environment map is not refused then
     assert not list((tmp_path / "cache").glob(f"*/{PACK_NAME}"))  # nothing half-rewritten is cached
 
 
 def test_only_the_software_renderer_uses_it_and_the_variable_turns_it_off(monkeypatch):
     assert use_lut_free_shader("cpu") and use_lut_free_shader("sapien_cpu")
     assert not use_lut_free_shader("sapien_cuda") and not use_lut_free_shader("none")
+    assert uses_lut_free_pack(camera_sensor_configs(16, "cpu"))
+    assert camera_sensor_configs(16, "sapien_cuda") == {"width": 16, "height": 16}  # ManiSkill's own shader
     monkeypatch.setenv(LUT_FREE_SHADER_ENV, "0")
     assert not use_lut_free_shader("cpu")
 
