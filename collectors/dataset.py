@@ -7,7 +7,10 @@ every row, plus ``manifest.json`` (per-file SHA-256, episode boundaries, instruc
 Rebuilding compares checksums, so a changed, added or removed file is detected; a
 build that fails leaves the previous cache and every source file untouched; a build
 that succeeds keeps the old build's token caches (stale by manifest digest, updated
-by ``write_token_cache``).
+by ``write_token_cache``). ``out`` must be a new or empty folder or a previous cache:
+the source folder, a folder above it, a file or a folder holding anything a cache does
+not is refused before anything is read or written, so a build never deletes what it
+did not create.
 
 A rebuild reads only the added and changed files: the rows of every episode whose
 file (name, SHA-256) is unchanged are taken from the previous build. Its manifest
@@ -123,6 +126,31 @@ def _key_name(key: str | tuple[str, ...]) -> str:
     return key if isinstance(key, str) else ".".join(key)
 
 
+def _cache_contents(out: Path) -> set[str]:
+    """What a build may replace in ``out``: its manifest, its storage folder and the token caches."""
+    return {MANIFEST, STORAGE_DIR} | {p.name for p in out.glob(TOKEN_CACHES)}
+
+
+def check_cache_folder(src: Path, out: Path) -> None:
+    """Refuse an ``out`` that a build would damage: the source itself or a folder above it, an existing file, a
+    folder that is neither empty nor a dataset cache (a foreign file in it is named)."""
+    src_r, out_r = src.resolve(), out.resolve()
+    if out_r == src_r or out_r in src_r.parents:
+        raise ValueError(f"--out {out} is the episode folder {src} or holds it; the cache needs a folder of its own "
+                         f"(e.g. {src.parent / (src.name + '_cache')})")
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {out} is a file, not a cache folder")
+    if not out.is_dir() or not any(out.iterdir()):
+        return
+    if not (out / MANIFEST).is_file():
+        raise ValueError(f"--out {out} is a folder with other files and not a dataset cache (no {MANIFEST}); "
+                         "give a new or empty folder")
+    foreign = sorted(p.name for p in out.iterdir() if p.name not in _cache_contents(out))
+    if foreign:
+        raise ValueError(f"--out {out} holds files a dataset cache does not ({', '.join(foreign[:5])}"
+                         f"{', ...' if len(foreign) > 5 else ''}); a rebuild would delete them, so it is refused")
+
+
 def _read_episode_file(path: Path) -> tuple[TensorDict, dict]:
     """``read_episode`` plus what the manifest records to reuse the episode: the STEP_KEYS it holds and its
     own scene-label width (a build pads to the widest episode)."""
@@ -199,6 +227,7 @@ def build_cache(src: str | Path, out: str | Path, *, skip_bad: bool = False, for
     """Build or update the cache of ``src`` at ``out``; ``force``: read every file, even when up to date."""
     src, out = Path(src), Path(out)
     files = episode_files(src)
+    check_cache_folder(src, out)
     sums = {p.name: sha256(p) for p in files}
     old = json.loads((out / MANIFEST).read_text()) if (out / MANIFEST).is_file() else None
     old_sums = {f["name"]: f["sha256"] for f in old["files"]} if old else {}
@@ -237,23 +266,44 @@ def build_cache(src: str | Path, out: str | Path, *, skip_bad: bool = False, for
         entries.append(_entry(path, sums[path.name], meta, start, td.shape[0]))
         start += td.shape[0]
     rows = _pad_scene_labels(rows)
+    # The new build is written beside ``out`` (a scratch folder of this build's own name) and swapped in: only
+    # the old build's own manifest and storage are removed, and only once the new one is complete.
     tmp = out.with_name(f".{out.name}.building")
     shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir(parents=True)
-    # tensordict's cat into the new files (out=): each key is copied once, straight to disk, with no concatenated
-    # copy of all episodes in memory, and the new build holds no view of the previous one, removed below.
-    data = rows[0][:1].expand(start).memmap_like(tmp / STORAGE_DIR)
-    torch.cat(rows, 0, out=data)
-    manifest = {"version": CACHE_VERSION, "source": str(src.resolve()), "files": entries,
-                "instructions": instructions, "total_steps": int(data.shape[0]), "skipped": skipped}
-    (tmp / MANIFEST).write_text(json.dumps(manifest, indent=2))
-    if out.exists():
-        for kept in out.glob(TOKEN_CACHES):
-            os.replace(kept, tmp / kept.name)
-        shutil.rmtree(out)
-    tmp.rename(out)
+    try:
+        tmp.mkdir(parents=True)
+        # tensordict's cat into the new files (out=): each key is copied once, straight to disk, with no
+        # concatenated copy of all episodes in memory, and the new build holds no view of the previous one.
+        data = rows[0][:1].expand(start).memmap_like(tmp / STORAGE_DIR)
+        torch.cat(rows, 0, out=data)
+        manifest = {"version": CACHE_VERSION, "source": str(src.resolve()), "files": entries,
+                    "instructions": instructions, "total_steps": int(data.shape[0]), "skipped": skipped}
+        (tmp / MANIFEST).write_text(json.dumps(manifest, indent=2))
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    _swap_in(tmp, out)
     return BuildResult(True, len(entries), int(data.shape[0]), added, changed, removed, skipped,
                        read=len(entries) - len(reusable), reused=len(reusable))
+
+
+def _swap_in(new: Path, out: Path) -> None:
+    """Replace the cache at ``out`` by the complete build ``new``; the token caches move over to it."""
+    if not out.exists():
+        new.rename(out)
+        return
+    for kept in out.glob(TOKEN_CACHES):
+        os.replace(kept, new / kept.name)
+    old = out.with_name(f".{out.name}.old")
+    shutil.rmtree(old, ignore_errors=True)
+    old.mkdir()
+    for name in (MANIFEST, STORAGE_DIR):
+        if (out / name).exists():
+            os.replace(out / name, old / name)
+    for item in new.iterdir():
+        os.replace(item, out / item.name)
+    new.rmdir()
+    shutil.rmtree(old)
 
 
 class EpisodeDataset:

@@ -103,6 +103,59 @@ def test_build_skip_bad_lists_and_skips_and_touches_nothing(demos, tmp_path):
     assert "3 episodes (3 read, 0 reused)" in cli.stdout
 
 
+def snapshot(folder):
+    return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+@pytest.mark.parametrize("target", ["source", "parent", "foreign", "file"])
+def test_build_refuses_an_out_it_would_damage_and_writes_nothing(demos, tmp_path, target):
+    folder = tmp_path / "home" / "demos"
+    shutil.copytree(demos, folder)
+    (tmp_path / "home" / "notes.txt").write_text("keep me")
+    foreign = tmp_path / "results"
+    foreign.mkdir()
+    (foreign / "table.json").write_text("{}")
+    (tmp_path / "model.pt").write_bytes(b"weights")
+    out, match = {"source": (folder, "is the episode folder"), "parent": (tmp_path / "home", "holds it"),
+                  "foreign": (foreign, "not a dataset cache"), "file": (tmp_path / "model.pt", "is a file")}[target]
+    before = snapshot(tmp_path)
+    with pytest.raises(ValueError, match=match) as err:
+        build_cache(folder, out)
+    assert str(out) in str(err.value)
+    assert snapshot(tmp_path) == before  # nothing deleted, nothing left behind (no scratch folder either)
+    cli = subprocess.run([sys.executable, "-m", "nativemem_rl.cli", "dataset", "build", str(folder), "--out",
+                          str(out)], capture_output=True, text=True, timeout=300)
+    assert cli.returncode == 2 and "Traceback" not in cli.stderr and match in cli.stderr, cli.stderr
+    assert snapshot(tmp_path) == before
+
+
+def test_a_rebuild_keeps_its_token_caches_and_refuses_a_cache_with_foreign_files(demos, tmp_path):
+    cache = tmp_path / "cache"
+    build_cache(demos, cache)
+    (cache / "tokens_abc.safetensors").write_bytes(b"q_hat")
+    assert build_cache(demos, cache, force=True).rebuilt
+    assert (cache / "tokens_abc.safetensors").read_bytes() == b"q_hat"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["cache"]  # no scratch or old build left
+    (cache / "my_notes.md").write_text("mine")
+    with pytest.raises(ValueError, match="my_notes.md"):
+        build_cache(demos, cache, force=True)
+    assert (cache / "my_notes.md").read_text() == "mine" and EpisodeDataset(cache).manifest["files"]
+
+
+def test_a_failed_build_leaves_no_scratch_folder_and_the_old_cache(demos, tmp_path, monkeypatch):
+    cache = tmp_path / "cache"
+    build_cache(demos, cache)
+    before = snapshot(cache)
+    import nativemem_rl.collectors.dataset as dataset_module
+
+    def disk_full(*args, **kwargs):  # a write that fails half-way (stands in for a full disk)
+        raise OSError(28, "No space left on device")
+    monkeypatch.setattr(dataset_module.json, "dumps", disk_full)
+    with pytest.raises(OSError, match="No space"):
+        build_cache(demos, cache, force=True)
+    assert snapshot(cache) == before and sorted(p.name for p in tmp_path.iterdir()) == ["cache"]
+
+
 def test_info_reports_per_task_numbers(demos):
     info = dataset_info(demos)["tasks"][TASK]
     assert info["episodes"] == 3 and info["success_rate"] == 1.0
