@@ -100,7 +100,8 @@ def tasks(args) -> int:
 
 
 def train_cmd(args) -> int:
-    """Train one stage (0, 1 or 2) from a YAML config with key=value overrides; resumes from out/checkpoints."""
+    """Train one stage (0, 1 or 2) from a YAML config with key=value overrides; resumes from out/checkpoints.
+    Data-parallel under torchrun: torchrun --standalone --nproc_per_node N -m nativemem_rl.cli train ..."""
     from nativemem_rl.train_config import load_train_config
     from nativemem_rl.training import train
 
@@ -117,6 +118,8 @@ def train_cmd(args) -> int:
                                       capacity=cfg.data.capacity, every=cfg.data.memory_every)
     result = train(cfg, given_model=raw.get("model"), evaluate=evaluate)
     result.pop("losses", None)
+    if result.get("rank", 0) != 0:  # under torchrun rank 0 reports for all (result["ranks"])
+        return 0
     print(f"stage {result['stage']}: {result['steps']}/{result['total_steps']} steps, "
           f"{result['steps_per_s']} steps/s, loss {result['loss_first']} -> {result['loss_last']}; "
           f"model {result['model']}; logs {result['logs']}; result {Path(result['out']) / 'result.json'}")

@@ -54,6 +54,8 @@ class OptimConfig:
                                           # after every step from the first step's weights (horizon about
                                           # 1 / (1 - ema_decay) steps); out/model and the periodic evaluation
                                           # use it, the step checkpoints keep the raw weights; 0 = off
+    max_nonfinite_steps: int = 10         # a step whose loss or gradient is NaN/inf is dropped (no weight or
+                                          # optimizer change); the run stops with an error at this many
 
 
 @dataclass
@@ -107,7 +109,8 @@ class TrainConfig:
         for key, value in [("data.batch_size", self.data.batch_size), ("data.memory_every", self.data.memory_every),
                            ("data.capacity", self.data.capacity), ("optim.steps", self.optim.steps),
                            ("run.checkpoint_every", self.run.checkpoint_every), ("run.log_every", self.run.log_every),
-                           ("run.threads", self.run.threads), ("run.keep_checkpoints", self.run.keep_checkpoints)]:
+                           ("run.threads", self.run.threads), ("run.keep_checkpoints", self.run.keep_checkpoints),
+                           ("optim.max_nonfinite_steps", self.optim.max_nonfinite_steps)]:
             if value < 1:
                 problems.append(f"{key} must be >= 1, got {value}")
         if self.data.window < 0 or self.optim.warmup_steps < 0 or self.run.eval_every < 0:

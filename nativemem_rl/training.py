@@ -13,7 +13,10 @@ bar, ``log_interval`` and the checkpoint interval count.
 Hooks registered (``Trainer.register_op``):
 
 - ``process_optim_batch``: ``StepSampler`` rows -> ``batches.loss_batch``
-- ``post_optim``: the learning-rate schedule (linear warm-up, cosine decay), and with
+- the optimizer step: ``stepper.GuardedStepper``, TorchRL's ``DefaultOptimizationStepper`` (gradient
+  clipping at ``optim.clip_norm``) that drops a step whose loss or gradient is NaN/inf and stops the run
+  after ``optim.max_nonfinite_steps`` of them, naming the step, the loss terms and the dataset rows
+- ``post_optim`` (only after a step that was applied): the learning-rate schedule (linear warm-up, cosine decay), and with
   ``optim.ema_decay`` the exponential moving average of the weights (``torch.optim.swa_utils``'
   ``AveragedModel``): ``out/model`` and the periodic evaluation use the average, the step
   checkpoints keep the raw weights and the average's state for an exact resume
@@ -22,12 +25,17 @@ Hooks registered (``Trainer.register_op``):
 - ``post_steps``: checkpoint every ``run.checkpoint_every`` steps, and the
   periodic evaluation callable (``evaluate(policy, tokenizer, step) -> dict``)
 
-Gradient clipping is Trainer's own (``DefaultOptimizationStepper``,
-``clip_norm``). A checkpoint is ``checkpoint.save_checkpoint`` (safetensors +
-JSON, with the resolved ``TrainConfig`` in ``extra``) plus ``trainer_state.pt``:
-optimizer, schedule, RNG states and log bookkeeping, all plain tensors and
-dicts, read back with ``torch.load(weights_only=True)``, so a resumed run
-continues with bit-identical losses.
+A checkpoint is ``checkpoint.save_checkpoint`` (safetensors + JSON, with the
+resolved ``TrainConfig`` in ``extra``) plus ``trainer_state.pt``: ``Trainer.state_dict()`` (its
+counters, the optimizer and the modules registered with ``Trainer.register_module``: schedule,
+loss log, weight average) without the weights, and each rank's RNG and sampler state; all plain
+tensors and dicts, read back with ``torch.load(weights_only=True)`` and restored with
+``Trainer.load_state_dict``, so a resumed run continues with bit-identical losses.
+
+Under ``torchrun`` (``WORLD_SIZE`` > 1) the same loop runs data-parallel (see ``ddp``): the loss
+module is wrapped in ``DistributedDataParallel`` (gloo on CPU, NCCL on CUDA), each rank samples its
+own shard of the rows (``StepSampler.shard``), the logged losses are the mean over ranks, and only
+rank 0 writes checkpoints, logs and ``result.json``.
 """
 
 from __future__ import annotations
@@ -41,23 +49,25 @@ from pathlib import Path
 from typing import Callable
 
 import torch
+import torch.distributed as dist
 from tensordict import TensorDict, TensorDictBase
 from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 from torchrl.trainers import Trainer
-from torchrl.trainers.trainers import DefaultOptimizationStepper
 
 from .batches import augment, loss_batch
 from .checkpoint import CheckpointError, load_checkpoint, read_meta, save_checkpoint, weights_hash
 from .config import NativeMemConfig
+from .ddp import Ranks, gather, process_group
 from .language import Vocabulary
 from .losses import PER_SAMPLE_KEY, ActionLoss, Stage1MemoryLoss, Stage2FinetuneLoss
 from .memory_tokenizer import MemoryTokenizer
 from .policy import NativeMemPolicy
+from .stepper import GuardedStepper
 from .token_cache import cache_path, read_token_cache
 from .train_config import TrainConfig
 
 STATE_FILE = "trainer_state.pt"
-STATE_VERSION = 1
+STATE_VERSION = 2  # 1: the counters written by hand (read still, see load_trainer_state)
 MODEL_DIR = "model"  # the finished stage: out/model (a plain model checkpoint)
 
 Evaluate = Callable[[NativeMemPolicy, "MemoryTokenizer | None", int], dict]
@@ -80,6 +90,12 @@ class OfflineSteps:
         return seed
 
     def shutdown(self):
+        pass
+
+    def state_dict(self) -> dict:  # Trainer.state_dict() asks; the step count is the Trainer's own
+        return {}
+
+    def load_state_dict(self, state: dict) -> None:
         pass
 
 
@@ -109,6 +125,7 @@ class StepSampler:
             raise ValueError(f"data.exclude_tasks {list(exclude_tasks)} leaves no episode in {dataset.path}")
         self.rows = torch.cat([torch.arange(int(dataset.starts[i]), int(dataset.starts[i] + dataset.lengths[i]))
                                for i in keep])
+        self.seed = seed
         self.generator = torch.Generator().manual_seed(seed)
         self.prioritized = round(prioritized * batch_size)
         self.priority = torch.zeros(len(dataset))  # per storage row: 0 = never drawn (excluded task)
@@ -126,6 +143,26 @@ class StepSampler:
         rows.set(("history", "index"), h_index)
         rows.set(("history", "mask"), h_mask)
         return rows
+
+    def shard(self, rank: int, world: int) -> None:
+        """Data-parallel rank ``rank`` of ``world``: draw only every ``world``-th allowed row (from the
+        ``rank``-th) with its own generator (seed + rank), so the ranks see different rows."""
+        rows = self.rows[rank::world]
+        if not len(rows):
+            raise ValueError(f"{len(self.rows)} rows of {self.dataset.path} cannot be shared by {world} ranks")
+        self.priority[self.rows] = 0.0
+        self.rows = rows
+        self.priority[rows] = 1e3
+        self.generator.manual_seed(self.seed + rank)
+
+    def state_dict(self) -> dict:
+        return {"rng": self.generator.get_state(), "priority": self.priority}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.generator.set_state(state["rng"])
+        saved = state.get("priority")
+        if saved is not None and saved.shape == self.priority.shape:  # else: an older per-row layout
+            self.priority = saved
 
     def update_priority(self, index: torch.Tensor, loss: torch.Tensor) -> None:
         """Rows at storage ``index`` had per-sample ``loss`` (rows never sampled keep priority 1e3)."""
@@ -181,22 +218,26 @@ def lr_factor(step: int, *, warmup: int, total: int, min_ratio: float) -> float:
 
 # -- logging ---------------------------------------------------------------------------------------------
 class Loggers:
-    """TorchRL's CSVLogger, plus its TensorboardLogger when tensorboard is installed; Trainer calls
-    ``log_scalar`` on whatever logger it holds."""
+    """TorchRL's CSVLogger, plus its TensorboardLogger (``run.tensorboard``, on by default; tensorboard is
+    a dependency of the package); Trainer calls ``log_scalar`` on whatever logger it holds."""
 
     def __init__(self, log_dir: Path, exp_name: str, tensorboard: bool):
         from torchrl.record.loggers.csv import CSVLogger
 
         self.loggers = [CSVLogger(exp_name=exp_name, log_dir=str(log_dir))]
         self.csv_dir = log_dir / exp_name / "scalars"
+        self.tensorboard_dir = None
         if tensorboard:
             try:
                 import tensorboard  # noqa: F401
-                from torchrl.record.loggers.tensorboard import TensorboardLogger
+            except ImportError as err:
+                raise ImportError("run.tensorboard=true but the tensorboard package is not installed: "
+                                  "pip install tensorboard, or set run.tensorboard=false") from err
+            from torchrl.record.loggers.tensorboard import TensorboardLogger
 
-                self.loggers.append(TensorboardLogger(exp_name=exp_name, log_dir=str(log_dir / "tensorboard")))
-            except ImportError:
-                pass
+            logger = TensorboardLogger(exp_name=exp_name, log_dir=str(log_dir / "tensorboard"))
+            self.tensorboard_dir = Path(logger.log_dir)
+            self.loggers.append(logger)
 
     def log_scalar(self, name, value, step=None):
         for logger in self.loggers:
@@ -217,6 +258,12 @@ class TrainLog:
         self.trainer, self.optimizer, self.log_every = trainer, optimizer, log_every
         self.losses: list[tuple[int, float]] = []
         self._mark = (None, time.perf_counter())
+
+    def state_dict(self) -> dict:  # a module of the Trainer: its state goes into trainer_state.pt
+        return {"losses": torch.tensor(self.losses, dtype=torch.float64).reshape(-1, 2)}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.losses = [(int(s), float(v)) for s, v in state["losses"].tolist()]
 
     def __call__(self, optim_steps: int, average_losses: TensorDictBase | None):
         step = self.trainer.collected_frames
@@ -355,7 +402,8 @@ def completed_model(out: str | Path) -> Path | None:
 
 def _comparable(config: dict) -> dict:
     out = {k: v for k, v in config.items() if k != "run"}
-    out["optim"] = {k: v for k, v in out["optim"].items() if k != "steps"}
+    # more steps, or more patience with non-finite steps, continue the same run
+    out["optim"] = {k: v for k, v in out["optim"].items() if k not in ("steps", "max_nonfinite_steps")}
     return out
 
 
@@ -372,12 +420,14 @@ def _first_difference(a: dict, b: dict, prefix="") -> str | None:
 
 
 class Checkpointer:
-    """``post_steps`` hook: every ``checkpoint_every`` steps and at the last one, write a checkpoint."""
+    """``post_steps`` hook: every ``checkpoint_every`` steps and at the last one, write a checkpoint.
 
-    def __init__(self, trainer: Trainer, cfg: TrainConfig, stage: StageModel, optimizer, scheduler,
-                 sampler: StepSampler, log: TrainLog, average: AveragedModel | None = None):
-        self.trainer, self.cfg, self.stage, self.average = trainer, cfg, stage, average
-        self.optimizer, self.scheduler, self.sampler, self.log = optimizer, scheduler, sampler, log
+    Every rank calls it (each rank's RNG and sampler state are gathered); rank 0 alone writes."""
+
+    def __init__(self, trainer: Trainer, cfg: TrainConfig, stage: StageModel, sampler: StepSampler,
+                 log: TrainLog, average: AveragedModel | None = None, ranks: Ranks = Ranks()):
+        self.trainer, self.cfg, self.stage, self.average, self.ranks = trainer, cfg, stage, average, ranks
+        self.sampler, self.log = sampler, log
         self.out = Path(cfg.run.out)
         self.saved: list[str] = []
 
@@ -396,15 +446,15 @@ class Checkpointer:
 
     def save(self, step: int) -> Path:
         folder = checkpoint_dir(self.out, step)
+        ranks = gather({"torch_rng": torch.get_rng_state(), "sampler": self.sampler.state_dict()})
+        if not self.ranks.main:
+            return folder
         weights = {"weights": "raw"} if self.average is not None else {}
         save_checkpoint(folder, self.stage.policy, self.stage.tokenizer, extra={**self.extra(step), **weights})
-        state = {"version": STATE_VERSION, "step": step, "optimizer": self.optimizer.state_dict(),
-                 "scheduler": self.scheduler.state_dict(), "torch_rng": torch.get_rng_state(),
-                 "sampler_rng": self.sampler.generator.get_state(), "sampler_priority": self.sampler.priority,
-                 "last_log": dict(self.trainer._last_log),
-                 "losses": torch.tensor(self.log.losses, dtype=torch.float64).reshape(-1, 2)}
-        if self.average is not None:
-            state["average"] = self.average.state_dict()
+        trainer = self.trainer.state_dict()
+        trainer.pop("loss_module")  # the weights are model.safetensors
+        state = {"version": STATE_VERSION, "step": step, "world_size": self.ranks.world, "trainer": trainer,
+                 "ranks": ranks}
         tmp = folder / f".{STATE_FILE}.tmp"
         torch.save(state, tmp)
         tmp.replace(folder / STATE_FILE)
@@ -429,11 +479,28 @@ def evaluated_weights(stage: StageModel, average: AveragedModel | None):
 
 
 def load_trainer_state(folder: Path) -> dict:
+    """``trainer_state.pt`` of a checkpoint folder, in the current layout (version 1 is converted)."""
     state = torch.load(folder / STATE_FILE, weights_only=True)  # plain tensors and dicts only
+    if state.get("version") == 1:
+        return _state_from_version_1(state)
     if state.get("version") != STATE_VERSION:
         raise CheckpointError(f"{folder / STATE_FILE}: trainer state version {state.get('version')!r}, "
-                              f"this code reads {STATE_VERSION}")
+                              f"this code reads {STATE_VERSION} (and 1)")
     return state
+
+
+def _state_from_version_1(state: dict) -> dict:
+    """Version 1 kept the Trainer's counters and the modules' states side by side, single-process only."""
+    step = state["step"]
+    trainer = {"collector": {}, "optimizer": state["optimizer"], "optimization_stepper": {},
+               "state": {"collected_frames": step, "_last_log": dict(state["last_log"]), "_last_save": 0,
+                         "_optim_count": step},
+               "scheduler": state["scheduler"], "log": {"losses": state["losses"]}}
+    if "average" in state:
+        trainer["average"] = state["average"]
+    sampler = {"rng": state["sampler_rng"], "priority": state.get("sampler_priority")}
+    return {"version": STATE_VERSION, "step": step, "world_size": 1, "trainer": trainer,
+            "ranks": [{"torch_rng": state["torch_rng"], "sampler": sampler}]}
 
 
 class PeriodicEvaluation:
@@ -441,7 +508,7 @@ class PeriodicEvaluation:
     scalars are logged as ``eval/<name>``. The evaluation issue plugs its evaluator in here."""
 
     def __init__(self, trainer: Trainer, stage: StageModel, evaluate: Evaluate, every: int,
-                 average: AveragedModel | None = None):
+                 average: AveragedModel | None = None):  # rank 0 only
         self.trainer, self.stage, self.evaluate, self.every, self.average = trainer, stage, evaluate, every, average
         self.results: list[dict] = []
 
@@ -467,7 +534,37 @@ def train(cfg: TrainConfig, *, evaluate: Evaluate | None = None, given_model: di
           stop_after: int | None = None) -> dict:
     """Run (or resume) one stage; returns the result dict also written to ``run.out/result.json``.
 
-    ``stop_after`` ends the run early after that many total steps, as a kill would (used by tests)."""
+    Under torchrun every rank runs this (data-parallel, see the module doc); each returns the result,
+    rank 0 writes it. ``stop_after`` ends the run early after that many total steps, as a kill would
+    (used by tests)."""
+    with process_group(cfg.run.device) as (ranks, device):
+        return _train(cfg, ranks, device, evaluate=evaluate, given_model=given_model, stop_after=stop_after)
+
+
+def _resume_state(cfg: TrainConfig, resume_from: Path, ranks: Ranks) -> dict:
+    """The trainer state of ``resume_from`` after checking it was written by this config and world size."""
+    saved = read_meta(resume_from)["extra"].get("train_config", {})
+    if saved:  # fields added since that checkpoint was written compare at their defaults
+        saved = TrainConfig.from_dict(saved).to_dict()
+    now = cfg.to_dict()
+    if cfg.stage.init:  # a stage started from a checkpoint takes that checkpoint's model
+        now["model"] = saved.get("model", {})
+    elif not now["model"].get("scene_dim") and cfg.stage.scene_weight:  # sized from the data
+        now["model"]["scene_dim"] = saved.get("model", {}).get("scene_dim", 0)
+    diff = _first_difference(_comparable(now), _comparable(saved)) if saved else "train_config (missing)"
+    if diff:
+        raise ValueError(f"cannot resume {resume_from}: its config differs at {diff}; "
+                         "use another run.out or run.resume=false")
+    state = load_trainer_state(resume_from)
+    if state["world_size"] != ranks.world:
+        raise ValueError(f"cannot resume {resume_from}: it was written by {state['world_size']} data-parallel "
+                         f"rank(s), this run has {ranks.world} (torchrun --nproc_per_node); use the same "
+                         "number, another run.out or run.resume=false")
+    return state
+
+
+def _train(cfg: TrainConfig, ranks: Ranks, rank_device: torch.device | None, *, evaluate: Evaluate | None,
+           given_model: dict | None, stop_after: int | None) -> dict:
     from .collectors.dataset import EpisodeDataset
 
     out = Path(cfg.run.out)
@@ -476,31 +573,19 @@ def train(cfg: TrainConfig, *, evaluate: Evaluate | None = None, given_model: di
     try:
         dataset = EpisodeDataset(cfg.data.cache)
         resume_from = latest_checkpoint(out) if cfg.run.resume else None
-        state = None
-        if resume_from is not None:
-            saved = read_meta(resume_from)["extra"].get("train_config", {})
-            if saved:  # fields added since that checkpoint was written compare at their defaults
-                saved = TrainConfig.from_dict(saved).to_dict()
-            now = cfg.to_dict()
-            if cfg.stage.init:  # a stage started from a checkpoint takes that checkpoint's model
-                now["model"] = saved.get("model", {})
-            elif not now["model"].get("scene_dim") and cfg.stage.scene_weight:  # sized from the data
-                now["model"]["scene_dim"] = saved.get("model", {}).get("scene_dim", 0)
-            diff = _first_difference(_comparable(now), _comparable(saved)) if saved else "train_config (missing)"
-            if diff:
-                raise ValueError(f"cannot resume {resume_from}: its config differs at {diff}; "
-                                 "use another run.out or run.resume=false")
-            state = load_trainer_state(resume_from)
-        torch.manual_seed(cfg.run.seed)
+        state = _resume_state(cfg, resume_from, ranks) if resume_from is not None else None
+        torch.manual_seed(cfg.run.seed)  # the same initial weights on every rank
         stage = build_stage(cfg, dataset, resume_from=resume_from, given_model=given_model)
         check_data_fits_model(dataset, stage.policy.config, cfg.data.target)
         start = state["step"] if state else 0
         if start >= cfg.optim.steps and completed_model(out):
             return json.loads((out / "result.json").read_text()) if (out / "result.json").is_file() else {
                 "out": str(out), "model": str(out / MODEL_DIR), "steps": start, "skipped": True}
+        if ranks.distributed:
+            torch.manual_seed(cfg.run.seed + ranks.rank)  # flow-matching noise and times differ per rank
 
-        device = torch.device("cuda" if cfg.run.device == "auto" and torch.cuda.is_available()
-                              else "cpu" if cfg.run.device == "auto" else cfg.run.device)
+        device = rank_device or torch.device("cuda" if cfg.run.device == "auto" and torch.cuda.is_available()
+                                             else "cpu" if cfg.run.device == "auto" else cfg.run.device)
         loss = stage.loss.to(device).train()  # batches are assembled on the CPU, then moved
         optimizer = torch.optim.AdamW(loss.trainable_parameters(), lr=cfg.optim.lr,
                                       weight_decay=cfg.optim.weight_decay)
@@ -510,30 +595,36 @@ def train(cfg: TrainConfig, *, evaluate: Evaluate | None = None, given_model: di
         sampler = StepSampler(dataset, batch_size=cfg.data.batch_size, every=cfg.data.memory_every,
                               capacity=stage.capacity, exclude_tasks=cfg.data.exclude_tasks, seed=cfg.run.seed,
                               pin_first=cfg.data.pin_first, prioritized=cfg.data.prioritized)
-        loggers = Loggers(out / "logs", f"stage{cfg.stage.stage}", cfg.run.tensorboard)
+        if ranks.distributed:
+            sampler.shard(ranks.rank, ranks.world)
+        loggers = Loggers(out / "logs", f"stage{cfg.stage.stage}", cfg.run.tensorboard) if ranks.main else None
         total = cfg.optim.steps if stop_after is None else min(cfg.optim.steps, stop_after)
+        last = {}
+        stepper = GuardedStepper(o.max_nonfinite_steps, rows=lambda: last.get("index"))
+        module = loss
+        if ranks.distributed:  # averages the trainable parameters' gradients over the ranks in backward()
+            module = torch.nn.parallel.DistributedDataParallel(
+                loss, device_ids=[device.index] if device.type == "cuda" else None)
         trainer = Trainer(collector=OfflineSteps(start, total), total_frames=total, frame_skip=1,
-                          optim_steps_per_batch=1, loss_module=loss, optimizer=optimizer,
-                          optimization_stepper=DefaultOptimizationStepper(), logger=loggers,
+                          optim_steps_per_batch=1, loss_module=module, optimizer=optimizer,
+                          optimization_stepper=stepper, logger=loggers,
                           clip_grad_norm=True, clip_norm=o.clip_norm if o.clip_norm > 0 else None,
-                          progress_bar=cfg.run.progress, log_interval=cfg.run.log_every - 1,
+                          progress_bar=cfg.run.progress and ranks.main, log_interval=cfg.run.log_every - 1,
                           auto_log_optim_steps=False)
         log = TrainLog(trainer, optimizer, cfg.run.log_every)
         average = weight_average(stage, o.ema_decay) if o.ema_decay > 0 else None
+        # the Trainer's state_dict() holds its counters, the optimizer and these (see Checkpointer.save)
+        trainer.register_module("scheduler", scheduler)
+        trainer.register_module("log", log)
+        if average is not None:
+            trainer.register_module("average", average)
         if state:
-            if average is not None:
-                average.load_state_dict(state["average"])
-            optimizer.load_state_dict(state["optimizer"])
-            scheduler.load_state_dict(state["scheduler"])
-            torch.set_rng_state(state["torch_rng"])
-            sampler.generator.set_state(state["sampler_rng"])
-            saved = state.get("sampler_priority")
-            if saved is not None and saved.shape == sampler.priority.shape:  # else: an older per-row layout
-                sampler.priority = saved
-            trainer.collected_frames = trainer._optim_count = start
-            trainer._last_log = dict(state["last_log"])
-            log.losses = [(int(s), float(v)) for s, v in state["losses"].tolist()]
-            loggers.truncate_after(start)
+            trainer.load_state_dict({**state["trainer"], "loss_module": module.state_dict()})
+            mine = state["ranks"][ranks.rank]
+            torch.set_rng_state(mine["torch_rng"])
+            sampler.load_state_dict(mine["sampler"])
+            if loggers is not None:
+                loggers.truncate_after(start)
 
         data, views = dataset.data, [("observation", v) for v in stage.policy.config.views]
 
@@ -542,11 +633,10 @@ def train(cfg: TrainConfig, *, evaluate: Evaluate | None = None, given_model: di
         shift = cfg.data.shift if vla_trains else 0
         state_dropout = cfg.data.state_dropout if vla_trains else 0.0
 
-        last = {}
-
         def sample_loss_batch(_batch: TensorDictBase) -> TensorDictBase:
             rows = sampler.sample()
             last["index"] = rows.get("index")
+            last.setdefault("first_rows", last["index"].tolist())
             batch = loss_batch(data, rows, lengths=dataset.lengths, vocabulary=stage.policy.vocabulary,
                                instructions=dataset.instructions, horizon=stage.policy.config.chunk_size,
                                max_words=stage.policy.config.max_words, memory=stage.memory,
@@ -555,32 +645,41 @@ def train(cfg: TrainConfig, *, evaluate: Evaluate | None = None, given_model: di
                                     generator=sampler.generator).to(device)
             return last["batch"]
 
-        def update_priority() -> None:  # the loss wrote each sample's loss into the batch it was given
-            sampler.update_priority(last["index"], last["batch"].get(PER_SAMPLE_KEY).cpu())
+        modules = stage.modules()
 
-        checkpointer = Checkpointer(trainer, cfg, stage, optimizer, scheduler, sampler, log, average)
+        def after_step() -> None:
+            """Schedule, priorities and weight average move only with a step that reached the weights."""
+            if stepper.skipped:
+                return
+            scheduler.step()
+            if sampler.prioritized:  # the loss wrote each sample's loss into the batch it was given
+                sampler.update_priority(last["index"], last["batch"].get(PER_SAMPLE_KEY).cpu())
+            if average is not None:
+                average.update_parameters(modules)
+
+        checkpointer = Checkpointer(trainer, cfg, stage, sampler, log, average, ranks)
         trainer.register_op("process_optim_batch", sample_loss_batch)
-        trainer.register_op("post_optim", scheduler.step)
-        if sampler.prioritized:
-            trainer.register_op("post_optim", update_priority)
-        if average is not None:
-            modules = stage.modules()
-            trainer.register_op("post_optim", lambda: average.update_parameters(modules))
+        trainer.register_op("post_optim", after_step)
         trainer.register_op("post_optim_complete_log", log)
         trainer.register_op("post_steps", checkpointer)
         evaluation = None
-        if evaluate is not None and cfg.run.eval_every:
+        if evaluate is not None and cfg.run.eval_every and ranks.main:
             evaluation = PeriodicEvaluation(trainer, stage, evaluate, cfg.run.eval_every, average)
             trainer.register_op("post_steps", evaluation)
         began = time.perf_counter()
-        trainer.train()
+        try:
+            trainer.train()
+        finally:
+            pbar = getattr(trainer, "_pbar", None)  # Trainer opens a tqdm bar and leaves it open
+            if pbar is not None:
+                pbar.close()
         seconds = time.perf_counter() - began
-        if trainer.progress_bar:
-            trainer._pbar.close()
         steps_now = trainer.collected_frames - start
         losses = [v for _, v in log.losses]
         head = losses[:cfg.run.log_every]
         tail = losses[-cfg.run.log_every:]
+        per_rank = gather({"rank": ranks.rank, "first_rows": last.get("first_rows"),
+                           "weights_hash": weights_hash(stage.policy)})
         result = {"stage": cfg.stage.stage, "out": str(out), "steps": trainer.collected_frames,
                   "total_steps": cfg.optim.steps, "resumed_from": str(resume_from) if resume_from else None,
                   "steps_this_run": steps_now, "seconds": round(seconds, 2), "ema_decay": o.ema_decay,
@@ -588,10 +687,15 @@ def train(cfg: TrainConfig, *, evaluate: Evaluate | None = None, given_model: di
                   "loss_first": sum(head) / len(head) if head else None,
                   "loss_last": sum(tail) / len(tail) if tail else None,
                   "trainable_parameters": sum(p.numel() for p in loss.trainable_parameters()),
-                  "checkpoints": checkpointer.saved, "logs": str(loggers.csv_dir),
+                  "rank": ranks.rank, "world_size": ranks.world, "backend": dist.get_backend() if ranks.distributed
+                  else None, "rows_per_step": ranks.world * cfg.data.batch_size,
+                  "ranks": per_rank if ranks.distributed else None,
+                  "checkpoints": checkpointer.saved, "logs": str(out / "logs" / f"stage{cfg.stage.stage}" / "scalars"),
+                  "tensorboard": str(loggers.tensorboard_dir) if loggers and loggers.tensorboard_dir else None,
                   "model": str(out / MODEL_DIR) if completed_model(out) else None,
                   "evaluations": evaluation.results if evaluation else [], **stage.info}
-        (out / "result.json").write_text(json.dumps(result, indent=2))
+        if ranks.main:
+            (out / "result.json").write_text(json.dumps(result, indent=2))
         result["losses"] = log.losses
         return result
     finally:
