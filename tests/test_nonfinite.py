@@ -95,3 +95,21 @@ def test_train_logs_the_loss_to_tensorboard_next_to_the_csv(cache, tmp_path):
     assert [s.step for s in scalars] == [1, 2, 3, 4]
     assert [pytest.approx(s.value) for s in scalars] == [v for _, v in result["losses"]]
     assert (Path(result["logs"]) / "loss_action.csv").is_file()
+
+
+@pytest.mark.timeout(300)
+def test_a_version_1_trainer_state_still_resumes_exactly(cache, tmp_path):
+    """Checkpoints written before the Trainer's state went through Trainer.state_dict() resume as before."""
+    from nativemem_rl.training import STATE_FILE
+
+    whole = train(config(cache, tmp_path / "whole", "run.eval_every=0"))
+    train(config(cache, tmp_path / "old", "run.eval_every=0"), stop_after=6)
+    folder = latest_checkpoint(tmp_path / "old")
+    state = torch.load(folder / STATE_FILE, weights_only=True)
+    t, mine = state["trainer"], state["ranks"][0]
+    torch.save({"version": 1, "step": state["step"], "optimizer": t["optimizer"], "scheduler": t["scheduler"],
+                "torch_rng": mine["torch_rng"], "sampler_rng": mine["sampler"]["rng"],
+                "sampler_priority": mine["sampler"]["priority"], "last_log": t["state"]["_last_log"],
+                "losses": t["log"]["losses"]}, folder / STATE_FILE)
+    resumed = train(config(cache, tmp_path / "old", "run.eval_every=0"))
+    assert resumed["resumed_from"] == str(folder) and resumed["losses"] == whole["losses"]
