@@ -8,6 +8,10 @@ An episode the env marks invalid (``("privileged", "invalid")``: a simulation
 blow-up) is never stored as a demonstration: index ``i`` gets
 ``episode_NNNNNN.invalid.json`` (the reason) instead of an MCAP file. Every index is then accounted for by exactly one of the two, so
 resume neither replays it (its seed would blow up again) nor leaves a gap.
+
+Collectors load no models: a checkpoint policy comes in as ``collect(cfg, learned=..., env_transform=...,
+behaviour=...)``, built by ``nativemem_rl.rollouts.collect`` with the memory queue the checkpoint was
+trained with (``behaviour`` records that schedule in every episode, and a resume compares it).
 """
 
 from __future__ import annotations
@@ -22,15 +26,14 @@ from pathlib import Path
 import torch
 from tqdm import tqdm
 from torchrl.collectors import Collector
-from torchrl.envs import TransformedEnv
+from torchrl.envs import Transform, TransformedEnv
 
 from nativemem_rl.envs import SCENE_LABEL_KEY, scene_labels, strip_privileged
 from nativemem_rl.envs.factory import make_scheduled_env
 from nativemem_rl.envs.maniskill_env import check_task, episode_seed, invalid_reason
-from nativemem_rl.memory import MemoryTokens
-
+from .fields import from_dict
 from .mcap_episodes import EpisodeFileError, read_metadata, write_episode
-from .policies import SAMPLING, SCRIPTED, is_checkpoint, load_learned, make_policy
+from .policies import SAMPLING, SCRIPTED, is_checkpoint, make_policy
 
 EPISODE_FILE = re.compile(r"^episode_(\d{6})\.mcap$")
 INVALID_FILE = re.compile(r"^episode_(\d{6})\.invalid\.json$")
@@ -43,6 +46,9 @@ def episode_path(out: Path, index: int) -> Path:
 
 def invalid_path(out: Path, index: int) -> Path:
     return out / f"episode_{index:06d}.invalid.json"
+
+
+SCHEDULE_KEYS = ("memory_capacity", "memory_every")  # former fields; see CollectConfig.from_yaml
 
 
 @dataclass
@@ -64,12 +70,10 @@ class CollectConfig:
     noise_std: float = 0.0      # expert policy: Gaussian noise on its motion (DART); pair with expert_labels
     beta: float = 0.0           # checkpoint policy: probability that the expert acts instead (DAgger)
     sampling: str = "random"    # checkpoint policy: chunks from Gaussian noise (random) or zero noise (deterministic)
-    # memory queue of a checkpoint policy that has a memory tokenizer
-    memory_capacity: int = 32
-    memory_every: int = 5
+    # (a checkpoint's memory queue is not set here: it runs with the schedule it was trained with)
 
     def __post_init__(self):
-        integers = ("episodes", "workers", "seed", "image_size", "jpeg_quality", "memory_capacity", "memory_every")
+        integers = ("episodes", "workers", "seed", "image_size", "jpeg_quality")
         bad = [f"{name}={getattr(self, name)!r} (must be an integer)" for name in integers
                if isinstance(getattr(self, name), bool) or not isinstance(getattr(self, name), int)]
         if bad:
@@ -84,7 +88,6 @@ class CollectConfig:
                   ("seed", self.seed >= 0, ">= 0"),
                   ("policy", self.policy in SCRIPTED or is_checkpoint(self.policy),
                    f"one of {list(SCRIPTED)} or a checkpoint folder"),
-                  ("memory_every", self.memory_every >= 1, ">= 1"), ("memory_capacity", self.memory_capacity >= 2, ">= 2"),
                   ("noise_std", self.noise_std >= 0, ">= 0"), ("beta", 0 <= self.beta <= 1, "in [0, 1]"),
                   ("sampling", self.sampling in SAMPLING, f"one of {list(SAMPLING)}"),
                   ("obs_mode", self.obs_mode in ("rgb", "state"), "'rgb' or 'state'"),
@@ -104,11 +107,13 @@ class CollectConfig:
         """YAML keys map 1:1 onto the fields; unknown keys or wrong types name the key."""
         import yaml
 
-        from nativemem_rl.config import from_dict
-
         values = yaml.safe_load(Path(path).read_text()) or {}
         if not isinstance(values, dict):
             raise ValueError(f"{path}: expected a mapping of CollectConfig fields")
+        old = sorted(set(values) & set(SCHEDULE_KEYS))
+        if old:
+            raise KeyError(f"{path}: {old} are no collection settings any more: a checkpoint runs with the memory "
+                           "schedule it was trained with (nativemem collect --capacity / --update-every check it)")
         try:
             return from_dict(cls, {**values, **overrides})
         except (KeyError, TypeError, ValueError) as err:
@@ -130,9 +135,10 @@ class CollectResult:
         return self.env_steps / max(self.seconds, 1e-9)
 
 
-def completed_indices(out: Path, cfg: CollectConfig) -> set[int]:
-    """Episodes already on disk; stray temporary files of an interrupted run are removed."""
-    done, behaviour, env_kwargs = set(), _behaviour(cfg), _env_kwargs(cfg)
+def completed_indices(out: Path, cfg: CollectConfig, behaviour: dict | None = None) -> set[int]:
+    """Episodes already on disk; stray temporary files of an interrupted run are removed. Each must have been
+    collected with the same behaviour (``_behaviour`` plus the caller's ``behaviour``, e.g. the memory schedule)."""
+    done, behaviour, env_kwargs = set(), {**_behaviour(cfg), **(behaviour or {})}, _env_kwargs(cfg)
     for tmp in [*out.glob(".episode_*.mcap.tmp"), *out.glob(".episode_*.invalid.json.tmp")]:
         tmp.unlink()
     for path in sorted([*out.glob("episode_*.mcap"), *out.glob("episode_*.invalid.json")]):
@@ -178,10 +184,20 @@ def _same_setting(recorded, wanted) -> bool:
     return recorded == wanted
 
 
-def collect(cfg: CollectConfig) -> CollectResult:
+def collect(cfg: CollectConfig, *, learned=None, env_transform: Transform | None = None,
+            behaviour: dict | None = None) -> CollectResult:
+    """Collect ``cfg.episodes`` episodes into ``cfg.out``.
+
+    A checkpoint policy (``cfg.policy`` a folder) is loaded by the caller: ``learned`` is the module that acts
+    (see ``policies.FirstActionOfChunk``), ``env_transform`` what it needs in the env (its memory queue), and
+    ``behaviour`` (JSON) what else decides its actions, recorded in every episode and checked on resume."""
+    if is_checkpoint(cfg.policy) and learned is None:
+        raise ValueError(f"collect: policy {cfg.policy!r} is a checkpoint; collect it with nativemem_rl.rollouts.collect "
+                         "(or hand in learned= and env_transform=)")
+    run = _Run(learned, env_transform, dict(behaviour or {}))
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
-    existing = completed_indices(out, cfg)
+    existing = completed_indices(out, cfg, run.behaviour)
     if existing and not cfg.resume:
         raise FileExistsError(f"{out} already holds {len(existing)} episode(s); pass --resume to complete the set "
                               "or choose another --out")
@@ -195,7 +211,7 @@ def collect(cfg: CollectConfig) -> CollectResult:
     for _ in range(3):  # a pass can only miss an episode if a worker reset was spent elsewhere
         if not todo:
             break
-        _collect_pass(cfg, out, todo, result, bar, start)
+        _collect_pass(cfg, run, out, todo, result, bar, start)
         todo = [i for i in todo if i not in set(result.written) and i not in result.invalid]
     bar.close()
     result.seconds = time.perf_counter() - start
@@ -204,18 +220,24 @@ def collect(cfg: CollectConfig) -> CollectResult:
     return result
 
 
-def _collect_pass(cfg: CollectConfig, out: Path, todo: list[int], result: CollectResult, bar, start: float):
+@dataclass
+class _Run:
+    """What the caller of ``collect`` handed in besides the config."""
+    learned: object
+    env_transform: Transform | None
+    behaviour: dict
+
+
+def _collect_pass(cfg: CollectConfig, run: _Run, out: Path, todo: list[int], result: CollectResult, bar,
+                  start: float):
     workers = max(1, min(cfg.workers, len(todo)))
     schedules = [todo[w::workers] for w in range(workers)]
     env = make_scheduled_env(cfg.task, schedules, seed=cfg.seed, obs_mode=cfg.obs_mode, image_size=cfg.image_size,
                              **cfg.task_kwargs)
     policy = make_policy(cfg.policy, cfg.task, env.action_spec, seed=cfg.seed, expert_labels=cfg.expert_labels,
-                         noise_std=cfg.noise_std, beta=cfg.beta)
-    if is_checkpoint(cfg.policy):
-        tokenizer = load_learned(cfg.policy)[1]
-        if tokenizer is not None:  # the memory queue the policy reads, updated at its own rate
-            env = TransformedEnv(env, MemoryTokens(tokenizer, capacity=cfg.memory_capacity,
-                                                   update_every=cfg.memory_every))
+                         noise_std=cfg.noise_std, beta=cfg.beta, learned=run.learned)
+    if run.env_transform is not None:  # e.g. the memory queue the policy reads, updated at its own rate
+        env = TransformedEnv(env, run.env_transform.clone())
     collector = Collector(env, policy, frames_per_batch=64 * workers, total_frames=-1, trajs_per_batch=1,
                           traj_format="cat", auto_register_policy_transforms=False,
                           exploration_type=SAMPLING[cfg.sampling])
@@ -230,7 +252,7 @@ def _collect_pass(cfg: CollectConfig, out: Path, todo: list[int], result: Collec
                     break
                 continue
             if bool(trajectory["next", "privileged", "invalid"].any()):
-                _record_invalid(cfg, out, index, trajectory, result)
+                _record_invalid(cfg, out, index, trajectory, result, run.behaviour)
                 wanted.discard(index)
                 bar.update(1)
                 if not wanted:
@@ -243,7 +265,7 @@ def _collect_pass(cfg: CollectConfig, out: Path, todo: list[int], result: Collec
             success = bool(episode["next", "success"][-1])
             write_episode(episode_path(out, index), episode, {
                 "task": cfg.task, "episode_index": index, "seed": episode_seed(index, cfg.seed),
-                "collection_seed": cfg.seed, **_behaviour(cfg),  # what a resume checks again
+                "collection_seed": cfg.seed, **_behaviour(cfg), **run.behaviour,  # what a resume checks again
                 "env_kwargs": _env_kwargs(cfg),
                 "controller": "pd_ee_delta_pos", "control_freq": CONTROL_FREQ,
                 "instruction": episode["language_instruction"][0], "success": success,
@@ -262,13 +284,14 @@ def _collect_pass(cfg: CollectConfig, out: Path, todo: list[int], result: Collec
             env.close()
 
 
-def _record_invalid(cfg: CollectConfig, out: Path, index: int, trajectory, result: CollectResult) -> None:
+def _record_invalid(cfg: CollectConfig, out: Path, index: int, trajectory, result: CollectResult,
+                    behaviour: dict) -> None:
     """An invalid episode (simulation blow-up): no MCAP file, a marker with the reason instead."""
     step = int(trajectory["next", "privileged", "invalid"].reshape(-1).nonzero()[0])
     nxt = trajectory["next", "privileged"][step]
     reason = invalid_reason(float(nxt["object_speed"]), float(nxt["object_distance"]))
     marker = {"task": cfg.task, "episode_index": index, "seed": episode_seed(index, cfg.seed),
-              "collection_seed": cfg.seed, **_behaviour(cfg), "step": step, "reason": reason}
+              "collection_seed": cfg.seed, **_behaviour(cfg), **behaviour, "step": step, "reason": reason}
     path = invalid_path(out, index)
     tmp = path.with_name(f".{path.name}.tmp")
     tmp.write_text(json.dumps(marker, indent=2))

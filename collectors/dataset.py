@@ -378,7 +378,7 @@ class HistoryIndices(Transform):
         return tensordict
 
 
-def step_buffer(dataset: EpisodeDataset, *, batch_size: int, every: int = 1, capacity: int = 64,
+def step_buffer(dataset: EpisodeDataset, *, batch_size: int, every: int, capacity: int,
                 generator: torch.Generator | None = None) -> TensorDictReplayBuffer:
     """(a) single steps, each with the indices of its full history at the memory update rate."""
     buffer = TensorDictReplayBuffer(storage=dataset.storage, sampler=RandomSampler(), batch_size=batch_size,

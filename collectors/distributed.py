@@ -58,11 +58,11 @@ def _worker_env(task: str, seed: int, schedule, kwargs: dict):
     return make_env(task, seed=seed, **kwargs)
 
 
-def _worker_policy(policy: str, task: str, seed: int):
-    return make_policy(policy, task, None, seed=seed)
+def _worker_policy(policy, task: str, seed: int):
+    return policy() if callable(policy) else make_policy(policy, task, None, seed=seed)
 
 
-def make_distributed_collector(task: str, *, workers: int = 2, policy: str = "expert", frames_per_batch: int = 64,
+def make_distributed_collector(task: str, *, workers: int = 2, policy="expert", frames_per_batch: int = 64,
                                total_frames: int = -1, kind: str = "distributed", sync: bool = True,
                                launcher: str = "mp", backend: str = "gloo", tcp_port: int | None = None,
                                seed: int = 0, schedules: list[list[int]] | None = None, obs_mode: str = "rgb",
@@ -70,9 +70,10 @@ def make_distributed_collector(task: str, *, workers: int = 2, policy: str = "ex
     """A TorchRL distributed collector of ``workers`` worker nodes, one single-env collector on each.
 
     Args:
-        policy: a scripted policy (``expert``, ``memory-free``, ``random``) or a checkpoint folder,
-            built on each worker by ``collectors.policies.make_policy`` (a policy factory: scripted
-            experts hold simulator-reading state that is not sent over the wire).
+        policy: a scripted policy (``expert``, ``memory-free``, ``random``), built on each worker by
+            ``collectors.policies.make_policy`` (a policy factory: scripted experts hold simulator-reading
+            state that is not sent over the wire), or a picklable callable that builds the policy there
+            (collectors load no checkpoints: e.g. a ``functools.partial`` of a loader in ``nativemem_rl``).
         frames_per_batch: frames of one yielded batch; with ``sync=True`` (or ``kind="distributed-sync"``)
             it is split evenly over the workers and the batch is ``[workers, 1, frames_per_batch // workers]``.
         kind: ``"distributed"`` (``DistributedCollector``: rank 0 tells each worker when to collect;

@@ -114,18 +114,10 @@ def is_checkpoint(name: str) -> bool:
     return Path(name).is_dir() and (Path(name) / "config.json").is_file()
 
 
-def load_learned(path: str):
-    """(policy executing first chunk actions, its memory tokenizer or None, checkpoint meta)."""
-    from nativemem_rl.checkpoint import load_checkpoint
-
-    policy, tokenizer, meta = load_checkpoint(path)
-    policy.eval()
-    return FirstActionOfChunk(policy), tokenizer, meta
-
-
 def make_policy(name: str, task: str, action_spec, *, seed: int = 0, expert_labels: bool = False,
-                noise_std: float = 0.0, beta: float = 0.0):
-    """``expert`` | ``memory-free`` | ``random`` | a checkpoint folder (see ``load_learned``).
+                noise_std: float = 0.0, beta: float = 0.0, learned=None):
+    """``expert`` | ``memory-free`` | ``random`` | a checkpoint folder, whose loaded policy the caller
+    hands in as ``learned`` (collectors load no models: ``nativemem_rl.rollouts`` does).
 
     ``noise_std`` > 0 makes the expert a ``NoisyExpert``; ``beta`` > 0 mixes the expert into a
     checkpoint policy (``BetaMixture``); ``expert_labels`` stores the clean expert action."""
@@ -138,7 +130,10 @@ def make_policy(name: str, task: str, action_spec, *, seed: int = 0, expert_labe
     elif name == "random":
         policy = RandomPolicy(action_spec)
     elif is_checkpoint(name):
-        policy = load_learned(name)[0]
+        if learned is None:
+            raise ValueError(f"policy {name!r} is a checkpoint: its loaded policy must be handed in as learned= "
+                             "(nativemem_rl.rollouts.collect does it)")
+        policy = learned
         if beta > 0:
             policy = BetaMixture(policy, make_expert(task, seed=seed), beta, seed=seed)
     else:

@@ -12,6 +12,7 @@ source files' checksums and the decimation ratio.
 ``PandaWristCamLite`` takes the place of ManiSkill's ``panda_wristcam`` and
 loads that copy when ``rendering.use_lite_meshes`` says so (the software
 renderer), the original URDF otherwise (ManiSkill's CUDA renderer, no renderer).
+Importing this module registers it; ``maniskill_env`` does, before any env loads a robot.
 """
 
 from __future__ import annotations
@@ -26,6 +27,8 @@ import numpy as np
 
 from mani_skill.agents.registration import REGISTERED_AGENTS, AgentSpec
 from mani_skill.agents.robots.panda.panda_wristcam import PandaWristCam
+
+from .rendering import use_lite_meshes  # the one place that decides
 
 CACHE_ENV = "NATIVEMEM_MESH_CACHE"
 # Fraction of each visual mesh's triangles kept (1.0 = no decimation).
@@ -202,8 +205,6 @@ class PandaWristCamLite(PandaWristCam):
     decimation_ratio = DECIMATION_RATIO
 
     def _load_articulation(self, initial_pose=None):
-        from .rendering import use_lite_meshes  # the one place that decides; imports this module
-
         self.lite_meshes = use_lite_meshes(self.scene.backend.render_device)
         self.urdf_path = str(lite_urdf(self.source_urdf_path, self.decimation_ratio)) if self.lite_meshes \
             else self.source_urdf_path

@@ -15,6 +15,7 @@ from tensordict import NonTensorData, NonTensorStack, TensorDict, TensorDictBase
 from torchrl.data import Binary, Bounded, Composite, NonTensor, Unbounded
 from torchrl.envs import EnvBase
 
+from . import lite_meshes as _lite_meshes  # noqa: F401  registers the Panda that wears decimated meshes
 from . import tasks as _tasks  # registers the memory tasks with ManiSkill
 from .camera_shader import camera_sensor_configs, uses_lut_free_pack
 from .rendering import LUT_FREE_SHADER_ENV, resolve_render_backend, resolve_sim_backend

@@ -6,8 +6,6 @@ import os
 
 import torch
 
-from . import lite_meshes  # noqa: F401  panda_wristcam that asks use_lite_meshes() below
-
 LITE_MESHES_ENV = "NATIVEMEM_LITE_MESHES"
 LUT_FREE_SHADER_ENV = "NATIVEMEM_LUT_FREE_SHADER"
 SOFTWARE_RENDER_BACKENDS = ("cpu", "sapien_cpu")
@@ -48,7 +46,7 @@ def resolve_render_backend(render_backend: str, obs_mode: str) -> str:
 
 
 def use_lite_meshes(render_device) -> bool:
-    """Whether robots load decimated visual meshes (``lite_meshes``): on the software
+    """Whether robots load decimated visual meshes (``lite_meshes``, which asks this): on the software
     renderer only, where rasterising ~560k triangles per camera is most of a step.
     Same physics either way. ``NATIVEMEM_LITE_MESHES=0`` turns them off.
     This is the one place that choice is made.

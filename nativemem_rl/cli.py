@@ -38,8 +38,9 @@ def quickstart(args) -> int:
 
 
 def collect_cmd(args) -> int:
-    """Collect episodes of a task with a scripted policy into one MCAP file per episode."""
-    from nativemem_rl.collectors.collect import CollectConfig, collect
+    """Collect episodes of a task with a scripted policy or a checkpoint into one MCAP file per episode."""
+    from nativemem_rl.collectors.collect import CollectConfig
+    from nativemem_rl.rollouts import collect
 
     given = {k: v for k, v in vars(args).items() if k in CollectConfig.__dataclass_fields__ and v is not None}
     if args.delay_steps is not None:
@@ -51,7 +52,8 @@ def collect_cmd(args) -> int:
         if missing:
             raise SystemExit(f"nativemem collect: {', '.join(missing)} required (or --config FILE)")
         cfg = CollectConfig(**given)
-    result = collect(cfg)
+    result = collect(cfg, capacity=args.capacity, update_every=args.update_every,
+                     override_schedule=args.override_schedule)
     args.out = cfg.out
     report = {"out": args.out, "written": len(result.written), "already_there": result.skipped_existing,
               "successes": result.successes, "env_steps": result.env_steps,
@@ -113,8 +115,8 @@ def train_cmd(args) -> int:
 
         if not cfg.run.eval_every:
             raise ValueError("--eval-task needs run.eval_every=N (optimizer steps between evaluations)")
-        evaluate = periodic_evaluator(args.eval_task, episodes=args.eval_episodes, num_envs=args.eval_envs,
-                                      capacity=cfg.data.capacity, every=cfg.data.memory_every)
+        evaluate = periodic_evaluator(args.eval_task, cfg.memory, episodes=args.eval_episodes,
+                                      num_envs=args.eval_envs)
     result = train(cfg, given_model=raw.get("model"), evaluate=evaluate)
     result.pop("losses", None)
     print(f"stage {result['stage']}: {result['steps']}/{result['total_steps']} steps, "
@@ -159,8 +161,9 @@ def eval_cmd(args) -> int:
 
     out = args.out or str(Path(args.policy if Path(args.policy).is_dir() else "runs") / f"eval_{args.task}")
     cfg = EvalConfig(task=args.task, policy=args.policy, episodes=args.episodes, num_envs=args.num_envs,
-                     seed=args.seed, query_every=args.query_every, memory_capacity=args.memory_capacity,
-                     memory_every=args.memory_every, use_memory=not args.no_memory, sampling=args.sampling, out=out,
+                     seed=args.seed, query_every=args.query_every, capacity=args.capacity,
+                     update_every=args.update_every, override_schedule=args.override_schedule,
+                     use_memory=not args.no_memory, sampling=args.sampling, out=out,
                      check_heldout=not args.no_heldout_check, progress=not args.no_progress,
                      task_kwargs=time_limit(args.max_episode_steps))
     report = evaluate(cfg)
@@ -169,6 +172,31 @@ def eval_cmd(args) -> int:
     report.pop("episode_records")
     print(json.dumps(report))
     return 0
+
+
+class _Renamed(argparse.Action):
+    """A flag that was renamed: using it is an error that names the new one."""
+
+    def __init__(self, option_strings, dest, new: str = "", **kwargs):
+        super().__init__(option_strings, dest, nargs="?", help=argparse.SUPPRESS, **kwargs)
+        self.new = new
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        parser.error(f"{option_string} is now {self.new}")
+
+
+def add_schedule_flags(p, default) -> None:
+    """--capacity / --update-every (checked against the checkpoint's memory schedule) and --override-schedule."""
+    p.add_argument("--capacity", type=int, default=default,
+                   help="memory slots of a memory checkpoint (default: as trained; another value needs "
+                        "--override-schedule)")
+    p.add_argument("--update-every", type=int, default=default,
+                   help="control steps between memory updates (default: as trained; another value needs "
+                        "--override-schedule)")
+    p.add_argument("--override-schedule", action="store_true",
+                   help="run the checkpoint with another --capacity / --update-every than it was trained with")
+    p.add_argument("--memory-capacity", action=_Renamed, new="--capacity")
+    p.add_argument("--memory-every", action=_Renamed, new="--update-every")
 
 
 def add_max_episode_steps(p) -> None:
@@ -188,8 +216,7 @@ def add_eval_verbs(sub) -> None:
                    help=f"evaluation collection seed (default {HELDOUT_SEED}); checked against the training seeds")
     p.add_argument("--query-every", type=int, default=0,
                    help="control steps per policy query, executed from the chunk (default: half the chunk)")
-    p.add_argument("--memory-capacity", type=int, default=0, help="memory slots (default: as trained)")
-    p.add_argument("--memory-every", type=int, default=0, help="memory update period in steps (default: as trained)")
+    add_schedule_flags(p, default=0)
     p.add_argument("--no-memory", action="store_true", help="run a memory checkpoint without its memory")
     p.add_argument("--sampling", choices=["deterministic", "random"], default="deterministic",
                    help="chunk sampling: deterministic (flow from zero noise, default) or random (from Gaussian noise)")
@@ -330,6 +357,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--image-format", choices=["png", "jpeg"], help="default png")
     p.add_argument("--jpeg-quality", type=int, help="default 90")
     p.add_argument("--delay-steps", type=int, default=None, help="task delay_steps option")
+    add_schedule_flags(p, default=None)
     p.set_defaults(func=collect_cmd)
     p = sub.add_parser("dataset", help=dataset_cmd.__doc__, description=dataset_cmd.__doc__)
     p.add_argument("action", choices=["info", "build"])

@@ -33,10 +33,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from .checkpoint import read_meta
-from .collectors.collect import CollectConfig, collect
+from .collectors.collect import CollectConfig
 from .collectors.dataset import build_cache, episode_files
 from .collectors.policies import SAMPLING
 from .evaluation import HELDOUT_SEED, EvalConfig, default_query_every, evaluate, time_limit
+from .rollouts import collect
+from .schedule import upgrade_train_config
 from .token_cache import write_token_cache
 from .train_config import TrainConfig
 
@@ -121,7 +123,7 @@ def _continue_config(start: str, cache: Path, out: Path, steps: int, overrides) 
     """``start``'s own stage (2, or 0 for a memory-free policy) continued from it on ``cache`` for ``steps``."""
     from .train_config import load_train_config
 
-    saved = read_meta(start)["extra"]["train_config"]
+    saved = upgrade_train_config(read_meta(start)["extra"]["train_config"])  # keeps its memory schedule
     base = {k: v for k, v in saved.items() if k != "model"}
     base["stage"] = {**saved["stage"], "init": str(start), "token_cache": ""}
     base["data"] = {**saved["data"], "cache": str(cache), "target": "expert"}
@@ -158,8 +160,6 @@ def _chain(cfg: DaggerConfig, name: str, label: str, seed_offset: int, demos: Pa
     first = 1 + max((_link_prefix(path.name) for path in episode_files(demos)), default=0)
     start = read_meta(cfg.policy)
     current, history = cfg.policy, []
-    capacity = start["extra"]["train_config"]["data"]["capacity"]
-    every = start["extra"]["train_config"]["data"]["memory_every"]
     image_size = start["model"]["image_size"]
     for i, beta in enumerate(cfg.betas):
         it, clock = root / f"iter_{i:02d}", _Stopwatch()
@@ -169,7 +169,7 @@ def _chain(cfg: DaggerConfig, name: str, label: str, seed_offset: int, demos: Pa
                                         workers=cfg.workers, policy=current, beta=beta, expert_labels=True,
                                         sampling=cfg.rollout_sampling,
                                         seed=seed, image_size=image_size, resume=True, progress=cfg.progress,
-                                        memory_capacity=capacity, memory_every=every, task_kwargs=cfg.task_kwargs)
+                                        task_kwargs=cfg.task_kwargs)  # runs with current's memory schedule
         else:
             collect_cfg = CollectConfig(task=cfg.task, episodes=cfg.episodes_per_iter, out=str(it / "rollouts"),
                                         workers=cfg.workers, policy="expert", noise_std=cfg.noise_std,

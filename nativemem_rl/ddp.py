@@ -67,8 +67,9 @@ def ddp_train(cfg: TrainConfig, *, given_model: dict | None = None) -> dict:
     optimizer = torch.optim.AdamW(loss.trainable_parameters(), lr=o.lr, weight_decay=o.weight_decay)
     scheduler = torch.optim.lr_scheduler.LambdaLR(
         optimizer, lambda s: lr_factor(s, warmup=o.warmup_steps, total=o.steps, min_ratio=o.min_lr_ratio))
-    sampler = StepSampler(dataset, batch_size=cfg.data.batch_size, every=cfg.data.memory_every,
-                          capacity=stage.capacity, exclude_tasks=cfg.data.exclude_tasks, seed=cfg.run.seed + rank)
+    sampler = StepSampler(dataset, batch_size=cfg.data.batch_size, every=cfg.memory.update_every,
+                          capacity=stage.capacity, exclude_tasks=cfg.data.exclude_tasks, seed=cfg.run.seed + rank,
+                          pin_first=cfg.memory.pin_first)
     torch.manual_seed(cfg.run.seed + rank)  # flow-matching noise and times differ per rank too
     data, views = dataset.data, [("observation", v) for v in stage.policy.config.views]
     params = list(loss.trainable_parameters())

@@ -46,6 +46,7 @@ from .collectors.policies import SAMPLING, SCRIPTED, is_checkpoint, make_policy
 from .envs.factory import make_scheduled_env
 from .envs.maniskill_env import episode_seed
 from .memory import MemoryTokens
+from .schedule import MemorySchedule
 
 HELDOUT_SEED = 1000  # collection seed of evaluation episodes; training collections use small seeds
 CHUNK_KEY = "action_chunk"  # the actions MultiAction executes, [*B, query_every, A]
@@ -129,8 +130,9 @@ class EvalConfig:
     num_envs: int = 2
     seed: int = HELDOUT_SEED
     query_every: int = 0                # control steps per policy query (0: half the chunk)
-    memory_capacity: int = 0            # 0: the capacity the checkpoint was trained with
-    memory_every: int = 0               # 0: the memory rate the checkpoint was trained with
+    capacity: int = 0                   # memory slots; 0: as trained (another value needs override_schedule)
+    update_every: int = 0               # memory rate; 0: as trained (another value needs override_schedule)
+    override_schedule: bool = False     # run a memory checkpoint with another capacity / rate on purpose
     use_memory: bool = True             # False: run a memory checkpoint without its memory (ablation)
     sampling: str = "deterministic"     # how chunks are sampled: deterministic | random (see SAMPLING)
     out: str = ""
@@ -142,8 +144,8 @@ class EvalConfig:
     def __post_init__(self):
         checks = [("episodes", self.episodes >= 1, ">= 1"), ("num_envs", self.num_envs >= 1, ">= 1"),
                   ("query_every", self.query_every >= 0, ">= 0"), ("seed", self.seed >= 0, ">= 0"),
-                  ("memory_capacity", self.memory_capacity == 0 or self.memory_capacity >= 2, "0 or >= 2"),
-                  ("memory_every", self.memory_every >= 0, ">= 0"),
+                  ("capacity", self.capacity == 0 or self.capacity >= 2, "0 or >= 2"),
+                  ("update_every", self.update_every >= 0, ">= 0"),
                   ("sampling", self.sampling in SAMPLING, f"one of {list(SAMPLING)}"),
                   ("policy", self.policy in SCRIPTED or is_checkpoint(self.policy),
                    f"one of {list(SCRIPTED)} or a checkpoint folder")]
@@ -334,19 +336,17 @@ def build_policy(cfg: EvalConfig):
         scripted = UniformRandom() if cfg.policy == "random" else make_policy(cfg.policy, cfg.task, None, seed=cfg.seed)
         return StepPolicy(scripted), None, 64, {"kind": "scripted", "query_every": 1}
     from .checkpoint import load_checkpoint
+    from .rollouts import checkpoint_memory
 
     policy, tokenizer, meta = load_checkpoint(cfg.policy)
     policy.eval()
-    data = meta.get("extra", {}).get("train_config", {}).get("data", {})
     query_every = cfg.query_every or default_query_every(policy.config.chunk_size)
     memory, how = None, {"kind": "checkpoint", "query_every": query_every, "memory": False,
                          "stage": meta.get("extra", {}).get("train_config", {}).get("stage", {}).get("stage")}
     if tokenizer is not None and cfg.use_memory:
-        capacity = cfg.memory_capacity or int(data.get("capacity", 16))
-        every = cfg.memory_every or int(data.get("memory_every", 4))
-        pin_first = bool(data.get("pin_first", True))
-        memory = MemoryTokens(tokenizer.eval(), capacity=capacity, update_every=every, pin_first=pin_first)
-        how.update(memory=True, memory_capacity=capacity, memory_every=every, pin_first=pin_first)
+        memory, schedule = checkpoint_memory(cfg.policy, tokenizer, override_schedule=cfg.override_schedule,
+                                             capacity=cfg.capacity or None, update_every=cfg.update_every or None)
+        how.update(memory=True, memory_schedule=schedule.to_dict(), schedule_overridden=cfg.override_schedule)
     return ChunkPolicy(policy, query_every), memory, policy.config.image_size, how
 
 
@@ -391,13 +391,22 @@ def markdown(report: dict) -> str:
              f"{r['latency_ms_median']:.1f} ms, p95 {r['latency_ms_p95']:.1f} ms over {r['queries']} queries; "
              f"query every {r['query_every']} control steps ({r.get('sampling', 'random')} chunks); "
              f"env steps/s {r['env_steps_per_s']}",
-             f"- memory: {'capacity %s, update every %s steps' % (r['memory_capacity'], r['memory_every']) if r.get('memory') else 'none'}",
+             f"- memory: {_memory_line(r)}",
              f"- held out: {'checked against %d training episodes' % r['heldout']['training_episodes'] if r['heldout']['checked'] else 'not checked'}",
              "", "| episode | seed | success | stage | length | failure |", "|---|---|---|---|---|---|"]
     lines += [f"| {e['episode_index']} | {e['seed']} | {e['success']} | S{e['stage']} | {e['length']} | "
               f"{e['failure'] or ''}{': ' + e['failure_detail'] if e.get('failure_detail') else ''} |"
               for e in r["episode_records"]]
     return "\n".join(lines) + "\n"
+
+
+def _memory_line(report: dict) -> str:
+    if not report.get("memory"):
+        return "none"
+    s = report["memory_schedule"]
+    return (f"capacity {s['capacity']}, update every {s['update_every']} steps, "
+            f"first frame {'pinned' if s['pin_first'] else 'not pinned'}"
+            + (" (overriding the trained schedule)" if report.get("schedule_overridden") else ""))
 
 
 def plot_report(report: dict, path: Path) -> Path:
@@ -445,18 +454,22 @@ def compare(first: dict, second: dict) -> dict:
     return {k: float(v) for k, v in result.items()}
 
 
-def periodic_evaluator(task: str, *, episodes: int = 10, num_envs: int = 2, seed: int = HELDOUT_SEED,
-                       query_every: int = 0, capacity: int = 16, every: int = 4):
-    """The trainer's ``evaluate(policy, tokenizer, step)`` hook, running this evaluator on the live model."""
+def periodic_evaluator(task: str, schedule: MemorySchedule, *, episodes: int = 10, num_envs: int = 2,
+                       seed: int = HELDOUT_SEED, query_every: int = 0, task_kwargs: dict | None = None):
+    """The trainer's ``evaluate(policy, tokenizer, step)`` hook, running this evaluator on the live model.
+
+    ``schedule``: the run's train config ``memory`` section, the schedule its checkpoints record."""
 
     def run(policy, tokenizer, step: int) -> dict:
         if next(policy.parameters()).device.type != "cpu":  # envs hand over CPU tensors: evaluate a CPU copy
             policy = copy.deepcopy(policy).cpu()
             tokenizer = copy.deepcopy(tokenizer).cpu() if tokenizer is not None else None
-        memory = MemoryTokens(tokenizer, capacity=capacity, update_every=every) if tokenizer is not None else None
+        memory = (MemoryTokens.from_schedule(tokenizer, schedule.resolved(policy.config.views))
+                  if tokenizer is not None else None)
         chunked = ChunkPolicy(policy, query_every or default_query_every(policy.config.chunk_size))
         records, _, _ = run_episodes(task, chunked, episodes=episodes, num_envs=num_envs, seed=seed,
-                                     image_size=policy.config.image_size, memory=memory, progress=False)
+                                     image_size=policy.config.image_size, memory=memory, progress=False,
+                                     task_kwargs=task_kwargs)
         s = summarize(records, num_stages(task), chunked.latencies)
         return {"success_rate": s["success_rate"], "mean_length": s["mean_length"],
                 **{f"stage_{k}": v for k, v in s["stage_success"].items()}}

@@ -29,6 +29,8 @@ from torch import nn
 from torchrl.data import Binary, Composite, Unbounded
 from torchrl.envs import Transform
 
+from .schedule import MemorySchedule
+
 TOKENS, MASK, STEP, CLOCK = ("memory", "tokens"), ("memory", "mask"), ("memory", "step"), ("memory", "clock")
 DEFAULT_IMAGE_KEYS = (("observation", "image"), ("observation", "wrist_image"))
 
@@ -55,6 +57,17 @@ class MemoryTokens(Transform):
         self.tokenizer = tokenizer
         self.capacity, self.update_every, self.pin_first = int(capacity), int(update_every), bool(pin_first)
         self._token_dim: int | None = None
+
+    @classmethod
+    def from_schedule(cls, tokenizer: nn.Module, schedule: MemorySchedule) -> "MemoryTokens":
+        """The queue a policy trained with ``schedule`` reads (see ``MemorySchedule.from_checkpoint``)."""
+        return cls(tokenizer, capacity=schedule.capacity, update_every=schedule.update_every,
+                   image_keys=schedule.image_keys or DEFAULT_IMAGE_KEYS, pin_first=schedule.pin_first)
+
+    @property
+    def schedule(self) -> MemorySchedule:
+        """The schedule this queue runs."""
+        return MemorySchedule(self.capacity, self.update_every, self.pin_first, tuple(self.in_keys))
 
     # -- tokenizer ---------------------------------------------------------------
     @torch.no_grad()

@@ -44,29 +44,29 @@ TINY_MODEL = ["model.image_size=32", "model.patch_size=16", "model.vision_width=
 PRESETS = {
     "tiny": {
         "collect": {"episodes": 3, "image_size": 32, "workers": 1, "noise_std": 0.05, "expert_labels": True},
-        "common": ["data.batch_size=8", "run.log_every=5", "run.checkpoint_every=10", "data.memory_every=4",
+        "common": ["data.batch_size=8", "run.log_every=5", "run.checkpoint_every=10", "memory.update_every=4",
                    "optim.warmup_steps=5", "optim.lr=3e-3", "run.threads=1", "data.target=expert"],
         "stages": {0: TINY_MODEL + ["optim.steps=40"], 1: ["optim.steps=20", "data.window=2"],
-                   2: ["optim.steps=20", "data.capacity=6"]},
+                   2: ["optim.steps=20", "memory.capacity=6"]},
     },
     "cpu-small": {
         "collect": {"episodes": 64, "image_size": 64, "workers": 2, "noise_std": 0.05, "expert_labels": True},
-        "common": ["data.batch_size=32", "run.log_every=20", "run.checkpoint_every=250", "data.memory_every=8",
+        "common": ["data.batch_size=32", "run.log_every=20", "run.checkpoint_every=250", "memory.update_every=8",
                    "run.threads=1", "data.target=expert"],  # 2 threads ran ~7x slower on the loaded 2-core machine
         "stages": {0: ["model.image_size=64", "model.patch_size=16", "model.layout_token=true", "optim.steps=4000"],
                    1: ["optim.steps=1000", "data.window=3"],
-                   2: ["optim.steps=1500", "data.capacity=16"]},
+                   2: ["optim.steps=1500", "memory.capacity=16"]},
     },
     "full": {  # for a GPU machine (run.device=auto picks CUDA); not run on this CPU-only machine
         "collect": {"episodes": 200, "image_size": 64, "workers": 8, "noise_std": 0.05, "expert_labels": True},
         # tasks that need more demonstrations than the preset's: ClickButtons' binding of the instructed colours
         # to the buttons took 1,024 even from privileged state (docs/RESULTS.md, "ClickButtons without vision")
         "task_episodes": {"ClickButtons-v1": 1024},
-        "common": ["data.batch_size=128", "run.log_every=50", "run.checkpoint_every=1000", "data.memory_every=4",
+        "common": ["data.batch_size=128", "run.log_every=50", "run.checkpoint_every=1000", "memory.update_every=4",
                    "run.threads=4", "data.target=expert"],
         "stages": {0: ["model.image_size=64", "model.patch_size=8", "optim.steps=30000"],
                    1: ["optim.steps=15000", "data.window=6"],
-                   2: ["optim.steps=20000", "data.capacity=48"]},
+                   2: ["optim.steps=20000", "memory.capacity=48"]},
     },
 }
 
@@ -78,7 +78,7 @@ VARIANTS = {
     "nativemem": {},
     "no-stage1": {"skip_stage1": True},                          # mean-pooled encoder features as memory
     "unfrozen-vla": {1: ["stage.train_vla=true"]},               # the VLA trains along in stage 1
-    "sparse-0.5hz": {1: ["data.memory_every=40"], 2: ["data.memory_every=40"]},  # 20 Hz control / 40
+    "sparse-0.5hz": {1: ["memory.update_every=40"], 2: ["memory.update_every=40"]},  # 20 Hz control / 40
     # short horizons: no pinned first frame, memory = the last N seconds at the preset's memory rate
     "short-2s": {"horizon_s": 2}, "short-4s": {"horizon_s": 4}, "short-6s": {"horizon_s": 6},
 }
@@ -100,9 +100,9 @@ def stage_config(stage: int, preset: str, out: Path, overrides=(), variant: str 
                                  + VARIANTS[variant].get(stage, []) + list(overrides), base={"stage": {"stage": stage}})
     horizon = VARIANTS[variant].get("horizon_s")
     if horizon and stage:
-        frames = max(2, math.ceil(horizon * CONTROL_HZ / cfg.data.memory_every))
-        cfg.data.pin_first = False
-        cfg.data.capacity = frames                                   # stage 2 (and evaluation) slots
+        frames = max(2, math.ceil(horizon * CONTROL_HZ / cfg.memory.update_every))
+        cfg.memory.pin_first = False
+        cfg.memory.capacity = frames                                 # stage 2 (and evaluation) slots
         cfg.data.window = min(cfg.data.window, frames - 1)           # stage 1: recent frames + current
     return cfg, raw
 

@@ -3,8 +3,9 @@
 Stored next to the dataset cache as ``CACHE/tokens_<hash[:16]>.safetensors``:
 one tensor ``q_hat`` [rows, V, D] (row = storage index of the dataset, so
 ``batches.cached_memory`` looks memory frames up by their history indices),
-with metadata naming the tokenizer's full ``weights_hash``, the views and the
-dataset's row count and manifest digest. Stage 2 refuses a cache whose
+with metadata naming the tokenizer's full ``weights_hash``, the views (the image keys of the
+checkpoint's ``MemorySchedule``, which the metadata records whole) and the dataset's row count and
+manifest digest. Stage 2 refuses a cache whose
 tokenizer hash is not the one of the tokenizer it starts from.
 
 The metadata also holds the cache's episode layout (``episodes``: name, sha256,
@@ -29,6 +30,7 @@ from tqdm import tqdm
 
 from .checkpoint import load_checkpoint, weights_hash
 from .memory_tokenizer import MemoryTokenizer
+from .schedule import MemorySchedule
 
 FORMAT = "nativemem-token-cache"
 LAYOUT_FIELDS = ("name", "sha256", "start", "length")
@@ -103,13 +105,14 @@ def write_token_cache(tokenizer_checkpoint: str | Path, dataset_cache: str | Pat
     (the dataset was rebuilt) by tokenizing only its new and changed episodes. ``force``: all rows anew."""
     from .collectors.dataset import EpisodeDataset
 
-    policy, tokenizer, _ = load_checkpoint(tokenizer_checkpoint)
+    _, tokenizer, _ = load_checkpoint(tokenizer_checkpoint)
     if tokenizer is None:
         raise TokenCacheError(f"{tokenizer_checkpoint} holds no memory tokenizer (train stage 1 first)")
     digest = weights_hash(tokenizer)
     path = cache_path(dataset_cache, digest)
     dataset = EpisodeDataset(dataset_cache)
-    views = policy.config.views
+    schedule = MemorySchedule.from_checkpoint(tokenizer_checkpoint)
+    views = tuple(key[-1] for key in schedule.image_keys)  # ("observation", view) each
     old, old_starts = torch.empty(0), {}
     if path.is_file() and not force:
         try:
@@ -130,13 +133,14 @@ def write_token_cache(tokenizer_checkpoint: str | Path, dataset_cache: str | Pat
     compute_tokens(tokenizer, dataset, views, episodes=todo, out=tokens, batch_size=batch_size, progress=progress)
     meta = {"format": FORMAT, "tokenizer_hash": digest, "views": json.dumps(list(views)),
             "rows": str(tokens.shape[0]), "dataset_manifest": manifest_digest(dataset_cache),
-            "episodes": json.dumps(layout), "tokenizer_checkpoint": str(Path(tokenizer_checkpoint).resolve())}
+            "episodes": json.dumps(layout), "tokenizer_checkpoint": str(Path(tokenizer_checkpoint).resolve()),
+            "memory_schedule": json.dumps(schedule.to_dict())}
     tmp = path.with_name(f".{path.name}.tmp")
     save_file({"q_hat": tokens}, str(tmp), metadata=meta)
     os.replace(tmp, path)
     computed = sum(e["length"] for e in todo)
     return {"path": str(path), "tokenizer_hash": digest, "rows": tokens.shape[0], "views": list(views),
-            "token_dim": tokens.shape[-1], "computed": True, "reused_rows": tokens.shape[0] - computed,
+            "token_dim": tokens.shape[-1], "memory_schedule": schedule.to_dict(), "computed": True, "reused_rows": tokens.shape[0] - computed,
             "computed_rows": computed}
 
 
@@ -160,7 +164,8 @@ def read_token_cache(path: str | Path, dataset_cache: str | Path, *, expect_hash
     if meta.get("dataset_manifest") != manifest_digest(dataset_cache):
         raise TokenCacheError(f"{path} was made from another build of {dataset_cache}; rerun cache-tokens")
     info = {"tokenizer_hash": meta["tokenizer_hash"], "rows": tokens.shape[0],
-            "views": json.loads(meta.get("views", "[]")), "token_dim": tokens.shape[-1]}
+            "views": json.loads(meta.get("views", "[]")), "token_dim": tokens.shape[-1],
+            "memory_schedule": json.loads(meta.get("memory_schedule", "null"))}
     return tokens, info
 
 

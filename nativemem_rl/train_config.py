@@ -1,8 +1,8 @@
 """Training configuration: one dataclass per concern, YAML maps onto them 1:1.
 
 ``configs/train/stage{0,1,2}.yaml`` has the sections ``model`` (``NativeMemConfig``),
-``data`` (``DataConfig``), ``optim`` (``OptimConfig``), ``stage`` (``StageConfig``) and
-``run`` (``RunConfig``). ``load_train_config(path, ["optim.lr=1e-4", ...])``
+``data`` (``DataConfig``), ``memory`` (``MemorySchedule``: capacity, update_every, pin_first,
+image_keys), ``optim`` (``OptimConfig``), ``stage`` (``StageConfig``) and ``run`` (``RunConfig``). ``load_train_config(path, ["optim.lr=1e-4", ...])``
 applies ``key=value`` overrides (dotted keys, values parsed as YAML scalars);
 an unknown key or a value of the wrong type is an error naming the dotted key.
 For stages 1 and 2 (and stage 0 when it is set) the model comes from the ``stage.init`` checkpoint; a
@@ -19,6 +19,7 @@ from pathlib import Path
 import yaml
 
 from .config import NativeMemConfig, from_dict
+from .schedule import MemorySchedule, renamed_key_error
 
 STAGES = (0, 1, 2)
 
@@ -28,10 +29,7 @@ class DataConfig:
     cache: str = ""                       # dataset cache folder (`nativemem dataset build` output)
     exclude_tasks: tuple[str, ...] = ()   # tasks never sampled (stage 1 holds out GroceryCheckout)
     batch_size: int = 32
-    memory_every: int = 4                 # memory update rate, control steps between memory frames
     window: int = 4                       # stage 1: recent frames besides the first and the current one
-    capacity: int = 16                    # stage 2: memory slots (first frame + most recent frames)
-    pin_first: bool = True                # memory keeps the episode's first frame (False: short horizon only)
     target: str = "action"                # action chunks to imitate: "action" (executed) or "expert"
                                           # (the expert label of each visited state: DART / DAgger data)
     shift: int = 0                        # stages 0 and 2: random-shift augmentation of the current views,
@@ -93,6 +91,7 @@ class RunConfig:
 class TrainConfig:
     model: NativeMemConfig = field(default_factory=NativeMemConfig)
     data: DataConfig = field(default_factory=DataConfig)
+    memory: MemorySchedule = field(default_factory=MemorySchedule)  # stage 1 reads update_every, stage 2 all
     optim: OptimConfig = field(default_factory=OptimConfig)
     stage: StageConfig = field(default_factory=StageConfig)
     run: RunConfig = field(default_factory=RunConfig)
@@ -104,8 +103,7 @@ class TrainConfig:
         if self.stage.stage in (1, 2) and not self.stage.init:
             problems.append(f"stage.init: stage {self.stage.stage} starts from a checkpoint of stage "
                             f"{self.stage.stage - 1}")
-        for key, value in [("data.batch_size", self.data.batch_size), ("data.memory_every", self.data.memory_every),
-                           ("data.capacity", self.data.capacity), ("optim.steps", self.optim.steps),
+        for key, value in [("data.batch_size", self.data.batch_size), ("optim.steps", self.optim.steps),
                            ("run.checkpoint_every", self.run.checkpoint_every), ("run.log_every", self.run.log_every),
                            ("run.threads", self.run.threads), ("run.keep_checkpoints", self.run.keep_checkpoints)]:
             if value < 1:
@@ -120,8 +118,6 @@ class TrainConfig:
             problems.append(f"data.shift must be >= 0 pixels, got {self.data.shift}")
         if self.data.target not in ("action", "expert"):
             problems.append(f"data.target must be 'action' or 'expert', got {self.data.target!r}")
-        if self.data.capacity < 2 and self.stage.stage == 2:
-            problems.append(f"data.capacity must be >= 2 for stage 2, got {self.data.capacity}")
         if not 0.0 <= self.optim.min_lr_ratio <= 1.0:
             problems.append(f"optim.min_lr_ratio must be in [0, 1], got {self.optim.min_lr_ratio}")
         if self.optim.lr <= 0:
@@ -134,7 +130,7 @@ class TrainConfig:
             raise ValueError("train config: " + "; ".join(problems))
 
     def to_dict(self) -> dict:
-        out = {"model": self.model.to_dict()}
+        out = {"model": self.model.to_dict(), "memory": self.memory.to_dict()}
         for name in ("data", "optim", "stage", "run"):
             section = dataclasses.asdict(getattr(self, name))
             out[name] = {k: list(v) if isinstance(v, tuple) else v for k, v in section.items()}
@@ -153,6 +149,9 @@ class TrainConfig:
         for name, section in values.items():
             section = section if section is not None else {}
             if isinstance(section, dict):
+                renamed = renamed_key_error(name, section)
+                if renamed:
+                    raise KeyError(renamed)
                 known = {f.name for f in dataclasses.fields(hints[name])}
                 bad = sorted(set(section) - known)
                 if bad:

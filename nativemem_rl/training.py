@@ -54,6 +54,7 @@ from .losses import PER_SAMPLE_KEY, ActionLoss, Stage1MemoryLoss, Stage2Finetune
 from .memory_tokenizer import MemoryTokenizer
 from .policy import NativeMemPolicy
 from .token_cache import cache_path, read_token_cache
+from .schedule import upgrade_train_config
 from .train_config import TrainConfig
 
 STATE_FILE = "trainer_state.pt"
@@ -326,7 +327,7 @@ def build_stage(cfg: TrainConfig, dataset, *, resume_from: Path | None = None,
                          f"and the model {len(policy.config.views)} views")
     loss = Stage2FinetuneLoss(policy, tokenizer, train_vision=cfg.stage.train_vision, scene_weight=weight,
                               progress_weight=cfg.stage.progress_weight)
-    return StageModel(loss, policy, tokenizer, "cached", cfg.data.capacity, tokens, {"token_cache": str(path), **info})
+    return StageModel(loss, policy, tokenizer, "cached", cfg.memory.capacity, tokens, {"token_cache": str(path), **info})
 
 
 # -- checkpoints -----------------------------------------------------------------------------------------
@@ -480,7 +481,7 @@ def train(cfg: TrainConfig, *, evaluate: Evaluate | None = None, given_model: di
         if resume_from is not None:
             saved = read_meta(resume_from)["extra"].get("train_config", {})
             if saved:  # fields added since that checkpoint was written compare at their defaults
-                saved = TrainConfig.from_dict(saved).to_dict()
+                saved = TrainConfig.from_dict(upgrade_train_config(saved)).to_dict()
             now = cfg.to_dict()
             if cfg.stage.init:  # a stage started from a checkpoint takes that checkpoint's model
                 now["model"] = saved.get("model", {})
@@ -507,9 +508,9 @@ def train(cfg: TrainConfig, *, evaluate: Evaluate | None = None, given_model: di
         o = cfg.optim
         scheduler = torch.optim.lr_scheduler.LambdaLR(
             optimizer, lambda s: lr_factor(s, warmup=o.warmup_steps, total=o.steps, min_ratio=o.min_lr_ratio))
-        sampler = StepSampler(dataset, batch_size=cfg.data.batch_size, every=cfg.data.memory_every,
+        sampler = StepSampler(dataset, batch_size=cfg.data.batch_size, every=cfg.memory.update_every,
                               capacity=stage.capacity, exclude_tasks=cfg.data.exclude_tasks, seed=cfg.run.seed,
-                              pin_first=cfg.data.pin_first, prioritized=cfg.data.prioritized)
+                              pin_first=cfg.memory.pin_first, prioritized=cfg.data.prioritized)
         loggers = Loggers(out / "logs", f"stage{cfg.stage.stage}", cfg.run.tensorboard)
         total = cfg.optim.steps if stop_after is None else min(cfg.optim.steps, stop_after)
         trainer = Trainer(collector=OfflineSteps(start, total), total_frames=total, frame_skip=1,

@@ -30,7 +30,7 @@ from nativemem_rl.batches import cached_memory, history_frames, history_steps
 from nativemem_rl.losses import Stage1MemoryLoss, Stage2FinetuneLoss
 
 ROWS = 512  # plus room for the longest history
-EVERY = 4  # memory_every of the stage configs
+EVERY = 4  # memory.update_every of the stage configs
 
 
 def synthetic_rows(cfg, rows: int):

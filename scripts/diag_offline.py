@@ -22,6 +22,7 @@ from tensordict.nn import InteractionType, set_interaction_type
 from nativemem_rl.batches import loss_batch
 from nativemem_rl.checkpoint import load_checkpoint
 from nativemem_rl.collectors.dataset import EpisodeDataset, history_indices
+from nativemem_rl.schedule import MemorySchedule
 from nativemem_rl.token_cache import read_token_cache, write_token_cache
 
 
@@ -72,9 +73,8 @@ if __name__ == "__main__":
     if tokenizer is not None:
         info = write_token_cache(args.checkpoint, args.cache)
         tokens = read_token_cache(info["path"], args.cache, expect_hash=info["tokenizer_hash"])[0]
-        data_cfg = meta["extra"]["train_config"]["data"]
-        memory_cfg = {"every": int(data_cfg["memory_every"]), "capacity": int(data_cfg["capacity"]),
-                      "pin_first": bool(data_cfg.get("pin_first", True))}
+        schedule = MemorySchedule.from_checkpoint(args.checkpoint)
+        memory_cfg = {"every": schedule.update_every, "capacity": schedule.capacity, "pin_first": schedule.pin_first}
     result = first_action_errors(policy, EpisodeDataset(args.cache), args.early, token_cache=tokens,
                                  memory_cfg=memory_cfg,
                                  mode=InteractionType.RANDOM if args.random else InteractionType.DETERMINISTIC)

@@ -1,12 +1,14 @@
 # Stage 1: VLA frozen; train the memory tokenizer (E_mem, q_mem) and W_mem, b_mem through the VLA's own
-# action loss. History = first frame + `window` recent frames at the memory rate + the current frame.
+# action loss. History = first frame + `window` recent frames at the memory rate (memory.update_every)
+# + the current frame.
 # The model comes from stage.init (the stage 0 checkpoint). GroceryCheckout stays unseen here.
 data:
   cache: runs/pipeline/cache
   exclude_tasks: [GroceryCheckout-v1]
   batch_size: 32
-  memory_every: 4
   window: 4
+memory:
+  update_every: 4
 optim:
   steps: 1000
   lr: 3.0e-4

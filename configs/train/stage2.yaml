@@ -1,10 +1,12 @@
 # Stage 2: tokenizer frozen; memory = cached q̂ (nativemem cache-tokens) of the first frame and every
-# `memory_every`-th frame up to now, at most `capacity` slots; fine-tune VLA backbone, head, W_mem, b_mem.
+# `memory.update_every`-th frame up to now, at most `memory.capacity` slots; fine-tune VLA backbone, head, W_mem, b_mem.
 data:
   cache: runs/pipeline/cache
   batch_size: 32
-  memory_every: 4
+memory:
+  update_every: 4
   capacity: 16
+  pin_first: true
 optim:
   steps: 1000
   lr: 1.0e-4
