@@ -13,7 +13,8 @@ from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
 from google.protobuf.struct_pb2 import Struct
 from mcap.reader import make_reader
 
-from nativemem_rl.collectors.collect import CollectConfig, collect
+from nativemem_rl.collectors.collect import CollectConfig
+from nativemem_rl.rollouts import collect  # scripted policies as collectors.collect; checkpoints with their schedule
 from nativemem_rl.collectors.mcap_episodes import EpisodeFileError, read_episode, read_metadata, write_episode
 from nativemem_rl.envs import make_env, make_expert, strip_privileged
 from nativemem_rl.envs.maniskill_env import episode_seed
@@ -166,7 +167,7 @@ def test_checkpoint_policy_with_memory_collects_with_expert_labels(tmp_path):
     _untrained_checkpoint(tmp_path / "ckpt")
     out = tmp_path / "rollouts"
     result = collect(CollectConfig(task=TASK, episodes=1, out=str(out), policy=str(tmp_path / "ckpt"),
-                                   expert_labels=True, memory_capacity=4, memory_every=5, progress=False))
+                                   expert_labels=True, progress=False))
     td, meta = read_episode(out / "episode_000000.mcap")
     assert result.written == [0] and meta["policy"] == str(tmp_path / "ckpt")
     assert ("expert", "action") in td.keys(include_nested=True)
@@ -178,7 +179,7 @@ def test_checkpoint_rollouts_sample_chunks_as_configured_and_a_resume_keeps_the_
 
     def actions(name, sampling):
         collect(CollectConfig(task=TASK, episodes=1, out=str(tmp_path / name), policy=ckpt, sampling=sampling,
-                              memory_capacity=4, memory_every=5, task_kwargs={"max_episode_steps": 30},
+                              task_kwargs={"max_episode_steps": 30},
                               progress=False))
         td, meta = read_episode(tmp_path / name / "episode_000000.mcap")
         assert meta["sampling"] == sampling and meta["length"] == 30
@@ -190,7 +191,7 @@ def test_checkpoint_rollouts_sample_chunks_as_configured_and_a_resume_keeps_the_
     assert not torch.allclose(deterministic, actions("random", "random"))
     with pytest.raises(EpisodeFileError, match=r"episode_000000\.mcap.*sampling='deterministic' \(this run: 'random'\)"):
         collect(CollectConfig(task=TASK, episodes=2, out=str(tmp_path / "deterministic"), policy=ckpt,
-                              sampling="random", resume=True, memory_capacity=4, memory_every=5, progress=False))
+                              sampling="random", resume=True, progress=False))
     assert sorted(p.name for p in (tmp_path / "deterministic").iterdir()) == ["episode_000000.mcap"]
     with pytest.raises(ValueError, match="sampling='noisy'"):
         CollectConfig(task=TASK, episodes=1, out=str(tmp_path / "bad"), policy=ckpt, sampling="noisy")

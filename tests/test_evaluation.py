@@ -37,7 +37,8 @@ def test_eval_cli_reports_heldout_episodes_stages_latency_and_files(tiny_run, tm
     assert report["task_kwargs"] == {"max_episode_steps": 60} and all(e["length"] <= 60 for e in report["episode_records"])
     assert [e["seed"] for e in report["episode_records"]] == [episode_seed(i, 1000) for i in range(3)]
     assert report["heldout"]["checked"] and report["heldout"]["training_episodes"] == 3
-    assert report["memory"] and report["memory_capacity"] == 6 and report["memory_every"] == 4
+    assert report["memory"] and report["memory_schedule"]["capacity"] == 6
+    assert report["memory_schedule"]["update_every"] == 4 and report["memory_schedule"]["pin_first"] is True
     assert 0 <= report["ci_low"] <= report["success_rate"] <= report["ci_high"] <= 1
     stages = list(report["stage_success"].values())
     assert len(stages) == 3 and stages == sorted(stages, reverse=True)
@@ -365,9 +366,9 @@ def test_table4_experiment_trains_each_ablation_and_writes_the_table(tiny_run, t
     assert not vla_changed(out / TASK / "stage1" / "model")          # the paper's stage 1: VLA frozen
     assert vla_changed(variants / "unfrozen-vla" / "stage1" / "model")
     sparse = json.loads((out / TASK / "evals" / "sparse-0.5hz" / "eval.json").read_text())
-    assert sparse["memory_every"] == 40
+    assert sparse["memory_schedule"]["update_every"] == 40
     short = json.loads((out / TASK / "evals" / "short-2s" / "eval.json").read_text())
-    assert short["pin_first"] is False and short["memory_capacity"] == 10  # 2 s x 20 Hz / every 4
+    assert short["memory_schedule"]["pin_first"] is False and short["memory_schedule"]["capacity"] == 10  # 2 s x 20 Hz / every 4
     assert json.loads((out / TASK / "evals" / "memory-free-vla" / "eval.json").read_text())["memory"] is False
     text = results.read_text()
     assert text.startswith("# Results\n\nHand-written notes that must survive.\n")

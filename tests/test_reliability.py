@@ -81,7 +81,7 @@ def test_model_config_accepts_or_names_the_key(values):
 
 TRAIN_KEYS = st.sampled_from(["optim.lr", "optim.steps", "optim.weight_decay", "optim.min_lr_ratio",
                               "optim.warmup_steps", "optim.clip_norm", "data.batch_size", "data.window",
-                              "data.capacity", "data.exclude_tasks", "stage.stage", "run.threads", "run.seed",
+                              "memory.capacity", "data.capacity", "data.exclude_tasks", "stage.stage", "run.threads", "run.seed",
                               "run.resume", "model.patch_size", "model.heads", "model.mlp_ratio", "model.views",
                               "optim.momentum", "trainer.steps", "optim", "a.b.c"])
 RAW = st.one_of(st.integers(-2, 70).map(str), st.sampled_from([".nan", ".inf", "-.inf", "1e-4", "0.0", "-1.5",
