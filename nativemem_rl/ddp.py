@@ -7,15 +7,12 @@ group is set up from torchrun's environment (NCCL on CUDA, gloo on CPU; ``run.de
 ``cuda:LOCAL_RANK``), the loss module is wrapped in ``DistributedDataParallel`` and each rank samples
 its own shard of the rows; only rank 0 writes checkpoints, logs and ``result.json``. Every data, stage
 and optimizer option of the single-process trainer applies unchanged.
-
-``python -m nativemem_rl.ddp ARGS`` (under torchrun) is an alias of ``python -m nativemem_rl.cli train ARGS``.
 """
 
 from __future__ import annotations
 
 import contextlib
 import os
-import sys
 from dataclasses import dataclass
 from datetime import timedelta
 
@@ -87,14 +84,3 @@ def gather(value) -> list:
     out = [None] * dist.get_world_size()
     dist.all_gather_object(out, value)
     return out
-
-
-def main(argv=None) -> int:
-    """Alias: ``torchrun ... -m nativemem_rl.ddp ARGS`` = ``torchrun ... -m nativemem_rl.cli train ARGS``."""
-    from .cli import main as cli_main
-
-    return cli_main(["train", *(sys.argv[1:] if argv is None else argv)])
-
-
-if __name__ == "__main__":
-    sys.exit(main())
