@@ -1,12 +1,13 @@
-"""``nativemem bench``: run the efficiency benchmarks and write ``docs/BENCHMARKS.md`` (+ JSON, PNG).
+"""``nativemem bench``: run the efficiency benchmarks and write their tables (Markdown, JSON, PNG).
 
-The benchmarks themselves are scripts (``scripts/bench_latency.py``,
-``bench_tokenizer.py``, ``bench_train.py``), each runnable on its own; this
-module holds what they share (machine description, timers, peak-memory
-probes, the default model) and the verb that runs them all and renders the
-report. Every number in the report is measured in that one run, and every
-comparison is a ratio of variants measured interleaved, because the 2-core
-development machine is shared and its load moves absolute times around.
+The benchmarks are modules of the top-level ``benchmarks`` folder of a checkout
+(``python -m benchmarks.bench_latency``, ``bench_tokenizer``, ``bench_train``, ...),
+each runnable on its own and printing its own table; this module holds what they
+share (machine description, timers, peak-memory probes, the default model) and the
+verb that imports them by module name, runs them and renders one report of
+tables. Every number in the report is measured in that one run, and every
+comparison is a ratio of variants measured interleaved, because a shared
+machine's load moves absolute times around.
 
 Peak memory on CPU is the process's resident-set high-water mark (Linux
 ``VmHWM``), reset before each measurement through ``/proc/self/clear_refs``
@@ -17,7 +18,7 @@ after ``malloc_trim``, in a fresh worker process per model; on CUDA it is
 from __future__ import annotations
 
 import ctypes
-import importlib.util
+import importlib
 import json
 import math
 import os
@@ -30,7 +31,7 @@ import sys
 import time
 from pathlib import Path
 
-SCRIPTS = Path(__file__).resolve().parents[1] / "scripts"
+CHECKOUT = Path(__file__).resolve().parents[1]  # the repository root, which holds benchmarks/
 BENCHMARKS = ("latency", "tokenizer", "train")
 INSTRUCTION = "press the red button then the blue one"
 
@@ -61,7 +62,7 @@ def describe(m: dict) -> str:
 
 def report(result: dict, script: str, argv, print_table, json_path: str | None) -> int:
     """A bench script's ending: record its command line, print its table, write its JSON if asked."""
-    result["command"] = f"python scripts/{script} " + " ".join(sys.argv[1:] if argv is None else argv)
+    result["command"] = f"python -m benchmarks.{Path(script).stem} " + " ".join(sys.argv[1:] if argv is None else argv)
     print_table(result)
     if json_path:
         Path(json_path).write_text(json.dumps(result, indent=2))
@@ -176,13 +177,18 @@ def default_models(device: str = "cpu", seed: int = 0):
     return native.to(device).eval(), dense.to(device).eval(), tokenizer.to(device).eval()
 
 
-def load_script(name: str):
-    """Import ``scripts/bench_<name>.py`` as a module (the scripts are not a package)."""
-    path = SCRIPTS / f"bench_{name}.py"
-    spec = importlib.util.spec_from_file_location(f"nativemem_bench_{name}", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+def load_benchmark(name: str):
+    """Import the module ``benchmarks.bench_<name>``. The benchmarks are not part of the installed package:
+    when ``benchmarks`` is not importable (``nativemem`` started outside the checkout's root), the checkout
+    this package was loaded from is put on ``sys.path`` first."""
+    module = f"benchmarks.bench_{name}"
+    try:
+        return importlib.import_module(module)
+    except ModuleNotFoundError as error:
+        if error.name not in ("benchmarks", module) or not (CHECKOUT / "benchmarks" / "__init__.py").is_file():
+            raise
+    sys.path.insert(0, str(CHECKOUT))
+    return importlib.import_module(module)
 
 
 def worker(script: Path, args: list[str], timeout: float) -> dict:
@@ -218,7 +224,7 @@ def bench_cmd(args) -> int:
     bar = tqdm(only, desc="bench", unit="benchmark", disable=not args.progress)
     for name in bar:
         bar.set_postfix(running=name)
-        script = load_script(name)
+        script = load_benchmark(name)
         script_args = script.parser().parse_args(
             (["--quick"] if args.quick else []) + ["--device", args.device, "--threads", str(args.threads)]
             + ([] if args.progress else ["--no-progress"]))
@@ -241,7 +247,7 @@ def bench_cmd(args) -> int:
 def add_bench_verb(sub) -> None:
     p = sub.add_parser("bench", help=bench_cmd.__doc__, description=bench_cmd.__doc__)
     p.add_argument("--quick", action="store_true", help="few history lengths and repetitions (about a minute)")
-    p.add_argument("--out", default="docs", help="docs folder: BENCHMARKS.md here, JSON and PNGs in OUT/bench/")
+    p.add_argument("--out", default="runs/bench", help="BENCHMARKS.md here, JSON and PNGs in OUT/bench/")
     p.add_argument("--device", default="cpu", help="cpu or cuda")
     p.add_argument("--threads", type=int, default=1, help="torch threads (default 1: the machine is shared)")
     p.add_argument("--only", help=f"comma-separated subset of {','.join(BENCHMARKS)}")
@@ -349,11 +355,7 @@ def markdown(results: dict, pngs: dict) -> str:
     m = results["machine"]
     lines = ["# Benchmarks", "",
              "Measured by `" + results["command"] + "` on " + results["started"] + f" ({results['seconds']} s).",
-             "Machine: " + describe(m) + ". GPU column: **not measured** (no GPU was lent to this run; the "
-             "scripts take `--device cuda`).", "",
-             "Every comparison below is a ratio of variants timed interleaved in this one run: the machine is a "
-             "shared 2-core VM with a training job on one core, so absolute times move with its load "
-             f"(load average {m['load_average_1min']} at the start).", "",
+             "Machine: " + describe(m) + f"; device {m['device']}.", "",
              "```", results.get("lscpu", ""), "```", ""]
     targets = [t for name in BENCHMARKS if name in results for t in results[name].get("targets", [])]
     if targets:
@@ -361,21 +363,12 @@ def markdown(results: dict, pngs: dict) -> str:
     lat = results.get("latency")
     if lat:
         by_t = {r["T"]: r for r in lat["rows"]}
-        lines += ["## Latency and memory vs history length (`scripts/bench_latency.py`)", "",
+        lines += ["## Latency and memory vs history length (`benchmarks.bench_latency`)", "",
                   f"![latency and memory vs T]({pngs.get('latency', '')})", "",
-                  f"*{describe(m)}; `{results['command']}`*", "",
-                  "One action chunk = `policy(td)` at batch 1: the ViT over both current views, the backbone over "
-                  "[57 observation + prompt tokens, memory], the flow head's 10 Euler steps. NativeMEM reads T "
-                  "frames x 2 views as 1 + 2T memory tokens (cached q̂); the dense-history model "
-                  "(`nativemem_rl/dense_history.py`, same backbone and weights) reads every patch token, "
-                  "1 + 32T tokens, given precomputed (its best case). "
-                  f"\"queue\" = NativeMEM reading a preallocated `MemoryTokens` queue of {lat['capacity']} slots "
-                  f"with T filled. Peak memory: {lat.get('memory_method') or 'not measured'}, one call per T in a "
-                  "fresh worker process per model; it is the whole process (Python + torch + model), and "
-                  "\"extra\" is the rise during the call.", "",
+                  f"Queue: {lat['capacity']} slots. Peak memory: {lat.get('memory_method') or 'not measured'}.", "",
                   "| T | NativeMEM tokens | NativeMEM median / p95 ms | queue median ms | dense tokens | "
-                  "dense median / p95 ms | dense / NativeMEM | NativeMEM peak (extra) MB | dense peak (extra) MB | "
-                  "GPU |", "|---|---|---|---|---|---|---|---|---|---|"]
+                  "dense median / p95 ms | dense / NativeMEM | NativeMEM peak (extra) MB | dense peak (extra) MB |",
+                  "|---|---|---|---|---|---|---|---|---|"]
         for r in lat["rows"]:
             n, d, q = r["native"], r["dense"], r.get("native_queue", {})
             dense = f"{d['median_ms']:.1f} / {d['p95_ms']:.1f}" if "median_ms" in d else d["skipped"]
@@ -383,12 +376,11 @@ def markdown(results: dict, pngs: dict) -> str:
             nm = f"{n['peak_mb']:.0f} ({n['extra_mb']:.1f})" if "peak_mb" in n else "-"
             dm = f"{d['peak_mb']:.0f} ({d['extra_mb']:.1f})" if "peak_mb" in d else "-"
             lines.append(f"| {r['T']} | {r['native_tokens']} | {n['median_ms']:.1f} / {n['p95_ms']:.1f} | "
-                         f"{_ms(q)} | {r['dense_tokens']} | {dense} | {ratio} | {nm} | {dm} | not measured |")
+                         f"{_ms(q)} | {r['dense_tokens']} | {dense} | {ratio} | {nm} | {dm} |")
         lines.append("")
         diag = [t for t in (0, 200) if t in by_t and "native_backbone" in by_t[t]]
         if diag:
-            lines += ["Where NativeMEM's time goes (same run, interleaved):", "",
-                      "| T | backbone tokens | ViT + backbone ms | action head ms (chunk - backbone) | chunk ms | "
+            lines += ["| T | backbone tokens | ViT + backbone ms | action head ms (chunk - backbone) | chunk ms | "
                       "chunk without K/V reuse ms |", "|---|---|---|---|---|---|"]
             for t in diag:
                 r = by_t[t]
@@ -396,43 +388,27 @@ def markdown(results: dict, pngs: dict) -> str:
                 lines.append(f"| {t} | {r['native_tokens']} | {bb:.1f} | {chunk - bb:.1f} | {chunk:.1f} | "
                              f"{r['native_no_kv_reuse']['median_ms']:.1f} |")
             lines.append("")
-        lines += [LATENCY_NOTES, ""]
     tok = results.get("tokenizer")
     if tok:
         c = tok["costs"]
-        lines += ["## Memory tokenizer cost (`scripts/bench_tokenizer.py`)", "",
+        lines += ["## Memory tokenizer cost (`benchmarks.bench_tokenizer`)", "",
                   "| work (batch 1, both views) | median ms | p95 ms |", "|---|---|---|"]
-        names = {"update": "memory update: `MemoryTokenizer` on both views (q_mem + 16 patches each)",
-                 "step_queue_200": "`MemoryTokens` step (update + ring write), queue of 200 slots",
-                 "step_queue_5000": "`MemoryTokens` step, queue of 5000 slots",
-                 "vision": "VLA vision encoder on both views",
-                 f"chunk_T{tok['history_frames']}": f"NativeMEM action chunk, {tok['history_frames']} frames in memory"}
         for key, entry in c.items():
-            lines.append(f"| {names.get(key, key)} | {entry['median_ms']:.2f} | {entry['p95_ms']:.2f} |")
-        lines += ["", f"One memory update of all views costs **{tok['update_over_vision']:.2f}x** one vision-encoder "
-                  "forward (one extra token per view through the same ViT).", ""]
+            lines.append(f"| {key} | {entry['median_ms']:.2f} | {entry['p95_ms']:.2f} |")
+        lines += ["", f"update / vision encoder: {tok['update_over_vision']:.2f}x", ""]
         side = tok.get("side_by_side")
         if side:
             p, t = side["policy"], side["tokenizer"]
-            lines += ["Side by side on the 2 cores: the policy predicting chunks flat out in one process, the "
-                      "memory tokenizer (`MemoryTokens` step) flat out in another, one thread each; \"alone\" is "
-                      "the same process just before, with the other one idle:", "",
-                      "| process | alone calls/s | side by side calls/s |", "|---|---|---|",
+            lines += ["| process | alone calls/s | side by side calls/s |", "|---|---|---|",
                       f"| policy (chunk, {tok['history_frames']} frames) | {p['alone']['per_s']} | "
                       f"{p['together']['per_s']} |",
-                      f"| memory tokenizer (update) | {t['alone']['per_s']} | {t['together']['per_s']} |", "",
-                      f"Highest sustainable memory update rate next to the policy: **{t['together']['per_s']} "
-                      "updates/s** (both views each), while the policy keeps "
-                      f"{p['together']['per_s']} chunks/s. The background training job shares these cores, so "
-                      "neither process has a core to itself.", ""]
+                      f"| memory tokenizer (update) | {t['alone']['per_s']} | {t['together']['per_s']} |", ""]
     tr = results.get("train")
     if tr:
-        lines += ["## Training throughput (`scripts/bench_train.py`)", "",
+        lines += ["## Training throughput (`benchmarks.bench_train`)", "",
                   f"![training throughput]({pngs.get('train', '')})", "",
-                  f"*{describe(m)}; `{results['command']}`*", "",
-                  f"Batch {tr['batch']}, AdamW, {tr['steps']} timed steps per variant after one warm-up; a step is "
-                  "batch assembly (`nativemem_rl.batches`) + forward + backward + optimizer step on synthetic rows.",
-                  "", "| stage 2 memory slots | memory tokens | frame-views re-encoded per step | cached steps/s | "
+                  f"Batch {tr['batch']}, {tr['steps']} timed steps per variant.", "",
+                  "| stage 2 memory slots | memory tokens | frame-views re-encoded per step | cached steps/s | "
                   "re-encoded steps/s | cached / re-encoded |", "|---|---|---|---|---|---|"]
         for r in tr["stage2"]:
             lines.append(f"| {r['capacity']} | {r['memory_tokens']} | {r['frame_views_encoded_per_step']} | "
@@ -443,33 +419,6 @@ def markdown(results: dict, pngs: dict) -> str:
         for r in tr["stage1"]:
             lines.append(f"| {r['window']} | {r['frames']} | {r['frame_views_tokenized_per_step']} | "
                          f"{r['steps_per_s']:.3f} |")
-        lines += ["", TRAIN_NOTES, ""]
-    lines += ["## Reproduce", "", "```", results["command"],
-              "python scripts/bench_latency.py      # each benchmark alone, same numbers in its own table",
-              "python scripts/bench_tokenizer.py", "python scripts/bench_train.py", "```",
-              "JSON of this run: `bench/benchmarks.json`.", ""]
+        lines.append("")
+    lines += ["JSON of this run: `bench/benchmarks.json`.", ""]
     return "\n".join(lines)
-
-
-LATENCY_NOTES = """Notes on the latency figure:
-
-- The per-call cost of NativeMEM's memory is set by token count: at the CPU preset the current observation
-  and prompt are only 57 tokens, so 200 frames x 2 views (401 memory tokens) make the backbone sequence
-  8x longer. The backbone already runs at a compute-bound rate (SDPA's flash kernel for CPU; the math
-  kernel and a hand-written softmax attention were 2.3x and 3.3x slower at 458 tokens), so the 1.5x
-  target at T=200 cannot be met by this model on a CPU: it would need the memory to be a small fraction
-  of the sequence, as in the paper's pi0.5 (hundreds of image tokens per view and a large action expert).
-- Fixed while measuring, without changing results: (1) the flow head's 10 Euler steps each re-projected
-  the whole backbone context to cross-attention keys/values; `transformer.reuse_context_kv` now projects
-  it once per chunk (bit-identical chunks; see the "without K/V reuse" column). (2) A preallocated
-  `MemoryTokens` queue made the backbone run over every slot, empty or not: with 5000 slots and 200
-  filled a chunk took 5.2 s against 41 ms for an exact 200-slot queue (one measurement while fixing,
-  machine loaded). `NativeMemPolicy.memory_tokens` now drops slots empty in every sample, so cost
-  follows the frames held (the "queue" column); full queues and empty memory give bit-identical
-  results, a partly filled one differs from before by float rounding only (<= 1e-6).
-- Dense rows stop where a call is predicted past the time limit (backbone FLOPs from the last measured
-  T); its memory stays small because SDPA's flash kernel never materialises the attention matrix."""
-
-TRAIN_NOTES = """Re-encoding the history costs one tokenizer forward (17 tokens, 4 ViT layers, no gradient) per
-frame-view per sample, so its share of a step grows with the memory slots while the cached step only
-adds backbone tokens; the speed-up is therefore a function of the slot count, listed above."""

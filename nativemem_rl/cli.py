@@ -346,7 +346,47 @@ def build_parser() -> argparse.ArgumentParser:
     add_eval_verbs(sub)
     add_sb3_verb(sub)
     add_bench_verb(sub)
+    add_diag_verb(sub)
     return parser
+
+
+def state_bc_arguments(parser) -> None:
+    """The options of ``nativemem diag state-bc`` (``nativemem_rl/diag.py``; kept here so that building the
+    command line imports no torch)."""
+    parser.add_argument("--task", default="PutBackBlock-v1")
+    parser.add_argument("--episodes", type=int, nargs="+", default=[64],
+                        help="training demonstrations (seed 0); several numbers: a learning curve on nested sets")
+    parser.add_argument("--noise-std", type=float, default=0.05, help="DART noise of the demonstrations")
+    parser.add_argument("--steps", type=int, default=3000, help="Adam steps per feature set")
+    parser.add_argument("--eval-episodes", type=int, default=50, help="held-out episodes (seed 1000)")
+    parser.add_argument("--features", nargs="+", default=["memory", "memory-free"],
+                        choices=["memory", "timer", "memory-free", "memory-ordered"],
+                        help="feature sets to fit (nativemem_rl.diag.FEATURE_SETS)")
+    parser.add_argument("--position-noise", type=float, nargs="+", default=[0.0], metavar="MM",
+                        help="evaluate each fit with this much noise (mm, std) on the object positions")
+    parser.add_argument("--demos", metavar="FILE", help="keep the collected demonstrations in FILE and, on a "
+                        "later run, read them from it (of the same task and noise, enough episodes)")
+    parser.add_argument("--json", help="write the report here")
+    parser.add_argument("--plot", help="write the learning curve (success against demonstrations) here, a PNG")
+    parser.add_argument("--no-progress", action="store_true")
+
+
+def diag_cmd(args) -> int:
+    """Diagnostics that explain a result, each printing and writing its own report."""
+    from nativemem_rl import diag
+
+    diag.state_bc(args)
+    return 0
+
+
+def add_diag_verb(sub) -> None:
+    p = sub.add_parser("diag", help=diag_cmd.__doc__, description=diag_cmd.__doc__)
+    names = p.add_subparsers(dest="diagnostic", required=True)
+    about = ("behaviour cloning from privileged state, what the demonstrations teach without vision: collects "
+             "state-mode noisy-expert episodes, fits MLPs on the fields the expert reads (with or without the "
+             "recorded progress) and evaluates them closed loop on held-out episodes")
+    state_bc_arguments(names.add_parser("state-bc", help=about, description=about))
+    names.choices["state-bc"].set_defaults(func=diag_cmd)
 
 
 USER_ERRORS = (ValueError, KeyError, TypeError, FileExistsError, FileNotFoundError)

@@ -1,5 +1,6 @@
-"""`nativemem bench --quick` runs every benchmark and writes valid JSON, Markdown and PNGs; the dense-history
-model reads its history keys and trains through the same objective."""
+"""`nativemem bench --quick` imports every benchmark module and writes valid JSON, Markdown and PNGs (the one
+smoke call of the benchmarks in the suite; their timing runs are not tests); the dense-history model reads its
+history keys and trains through the same objective."""
 
 import json
 import math
@@ -48,7 +49,7 @@ def test_bench_quick_writes_every_benchmark(tmp_path):
     for t in lat["targets"] + train["targets"]:
         assert isinstance(t["met"], bool) and math.isfinite(t["value"])
     md = (tmp_path / "BENCHMARKS.md").read_text()
-    assert "nativemem bench --quick" in md and "not measured" in md and "cores" in md
+    assert "nativemem bench --quick" in md and "cores" in md and "no GPU" not in md
     for png in ("latency_memory.png", "train_throughput.png"):
         assert (tmp_path / "bench" / png).read_bytes()[:4] == b"\x89PNG"
 

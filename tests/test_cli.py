@@ -31,7 +31,7 @@ def test_help_lists_subcommands(capsys):
     out = subprocess.run([sys.executable, "-m", "nativemem_rl.cli", "--help"], capture_output=True, text=True)
     assert out.returncode == 0
     verbs = ("quickstart", "collect", "dataset", "tasks", "train", "cache-tokens", "pipeline", "eval", "dagger",
-             "experiment", "sb3-baseline", "bench")
+             "experiment", "sb3-baseline", "bench", "diag")
     for verb in verbs:
         assert verb in out.stdout
     for verb in verbs:  # every verb's --help renders (argparse chokes on a stray % in a help text)

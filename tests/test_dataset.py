@@ -1,6 +1,5 @@
 """Dataset info/build over real MCAP files, bad files, rebuild detection, incremental rebuilds, replay buffers."""
 
-import importlib.util
 import json
 import shutil
 import subprocess
@@ -22,7 +21,6 @@ from nativemem_rl.collectors.dataset import (CACHE_VERSION, MANIFEST, SCENE_KEY,
 from nativemem_rl.collectors.mcap_episodes import EpisodeFileError, read_episode, write_episode
 
 TASK = "ClickButtons-v1"
-SCRIPTS = Path(__file__).resolve().parents[1] / "scripts"
 
 
 @pytest.fixture(scope="module")
@@ -314,20 +312,6 @@ def test_a_cache_of_another_version_is_rebuilt_though_no_file_changed(demos, tmp
     result = build_cache(demos, tmp_path / "cache")
     assert result.rebuilt and result.read == 3
     assert EpisodeDataset(tmp_path / "cache").manifest["version"] == CACHE_VERSION
-
-
-def test_the_rebuild_benchmark_times_both_builds_and_finds_them_identical(demos, tmp_path):
-    spec = importlib.util.spec_from_file_location("bench_dataset_build", SCRIPTS / "bench_dataset_build.py")
-    bench = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(bench)
-    out = tmp_path / "bench.json"
-    assert bench.main(["--demos", str(demos), "--add", "1", "--reps", "1", "--work", str(tmp_path),
-                       "--json", str(out), "--no-progress"]) == 0
-    result = json.loads(out.read_text())
-    assert (result["episodes"], result["read"], result["reused"], result["full_read"]) == (4, 1, 3, 4)
-    assert result["identical"] is True and result["seconds"]["incremental"] > 0 and result["seconds"]["full"] > 0
-    with pytest.raises(ValueError, match="--add 9"):
-        bench.main(["--demos", str(demos), "--add", "9", "--work", str(tmp_path), "--no-progress"])
 
 
 def test_step_buffer_history_and_window_buffer(demos, tmp_path):

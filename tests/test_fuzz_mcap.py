@@ -2,7 +2,11 @@
 naming it, or (a byte that carries no content: message indexes, summary, padding) decodes to exactly
 the original episode. Anything else is a file silently accepted, or a raw exception escaping: a bug.
 
-``scripts/fuzz_mcap.py`` runs the same checks with many more inputs and prints the tally.
+``test_long_fuzz_run_tally`` runs the same checks with many more inputs and prints the tally; it is
+skipped unless asked for:
+
+    NATIVEMEM_FUZZ_INPUTS=20000 NATIVEMEM_FUZZ_CRAFTED=2000 NATIVEMEM_FUZZ_SEED=0 \
+        .venv/bin/python -m pytest tests/test_fuzz_mcap.py -k long_fuzz -s
 """
 
 from __future__ import annotations
@@ -10,6 +14,9 @@ from __future__ import annotations
 import collections
 import io
 import json
+import os
+import random
+import time
 from pathlib import Path
 
 import pytest
@@ -281,3 +288,58 @@ def test_zero_length_episode_is_refused_on_write(tmp_path):
         write_episode(tmp_path / "episode_000000.mcap", empty, {"task": "PutBackBlock-v1"})
     assert "episode_000000.mcap" in str(err.value)
     assert not list(tmp_path.iterdir())  # nothing written, not even a temporary file
+
+
+@pytest.mark.skipif("NATIVEMEM_FUZZ_INPUTS" not in os.environ, reason="long fuzz run: set NATIVEMEM_FUZZ_INPUTS")
+def test_long_fuzz_run_tally(tmp_path):
+    """Seeded random byte mutations (PNG and JPEG episodes) and crafted files; prints one row per input kind
+    with how many were rejected, harmless (decoded to the original), unchanged (no real input) or FAILED
+    (silently accepted, or a raw exception), and fails if any FAILED."""
+    inputs = int(os.environ["NATIVEMEM_FUZZ_INPUTS"])
+    crafted = int(os.environ.get("NATIVEMEM_FUZZ_CRAFTED", "2000"))
+    seed = int(os.environ.get("NATIVEMEM_FUZZ_SEED", "0"))
+    rng = random.Random(seed)
+    tally: dict[str, collections.Counter] = collections.defaultdict(collections.Counter)
+    failures = []
+    began = time.perf_counter()
+    for image_format in ("png", "jpeg"):
+        sub = tmp_path / image_format
+        sub.mkdir()
+        data, original_episode = write_original(sub, image_format)
+        target = sub / "episode_000001.mcap"
+        for _ in range(inputs):
+            kind = rng.choice(BYTE_MUTATIONS)
+            offset, payload = rng.randrange(len(data)), rng.randbytes(rng.randint(1, 16))
+            try:
+                outcome = classify(target, mutate_bytes(data, kind, offset, payload), data, original_episode)
+            except AssertionError as err:
+                outcome = "FAILED"
+                failures.append({"format": image_format, "kind": kind, "offset": offset, "payload": payload.hex(),
+                                 "error": str(err)})
+            tally[f"{image_format} {kind}"][outcome] += 1
+    data, original_episode = write_original(tmp_path, "png")
+    target = tmp_path / "episode_000002.mcap"
+    for _ in range(crafted):
+        kind, topic, index = rng.choice(CRAFTED), rng.choice(TOPICS), rng.randrange(21)
+        try:
+            outcome = classify(target, craft(data, kind, topic, index, rng.randbytes(4)), data, original_episode)
+        except AssertionError as err:
+            outcome = "FAILED"
+            failures.append({"crafted": kind, "topic": topic, "index": index, "error": str(err)})
+        tally[f"crafted {kind}"][outcome] += 1
+    total = collections.Counter()
+    for counts in tally.values():
+        total.update(counts)
+    outcomes = ("rejected", "harmless", "unchanged", "FAILED")
+    print("\n| input | " + " | ".join(outcomes) + " |")
+    print("|---|" + "---|" * len(outcomes))
+    for name in sorted(tally):
+        print(f"| {name} | " + " | ".join(str(tally[name][o]) for o in outcomes) + " |")
+    print("| **all** | " + " | ".join(f"**{total[o]}**" for o in outcomes) + " |")
+    print(f"{sum(total.values())} inputs in {time.perf_counter() - began:.0f} s (seed {seed}); silently accepted "
+          f"or escaped: {total['FAILED']}")
+    if "NATIVEMEM_FUZZ_JSON" in os.environ:
+        Path(os.environ["NATIVEMEM_FUZZ_JSON"]).write_text(json.dumps(
+            {"seed": seed, "total": dict(total), "by_input": {k: dict(v) for k, v in tally.items()},
+             "failures": failures}, indent=2))
+    assert not failures, failures[:10]

@@ -2,9 +2,7 @@
 
 from __future__ import annotations
 
-import importlib.util
 import math
-from pathlib import Path
 
 import pytest
 import torch
@@ -130,20 +128,6 @@ def test_stage0_learns_to_read_the_block_position_off_its_views_and_resumes(tiny
         "head_depth", "chunk_size", "mlp_ratio", "state_dim", "max_words", "scene_dim")})
     untrained.set_scene_statistics(policy.scene_mean, policy.scene_std)
     assert trained < 0.5 * spread and trained < 0.5 * block_rms(untrained, data), (trained, spread)
-    # diag_probe scores the policy's own read-out on held-out rendered episodes beside its probes
-    spec = importlib.util.spec_from_file_location("diag_probe", Path(__file__).resolve().parents[1] / "scripts" /
-                                                  "diag_probe.py")
-    diag = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(diag)
-    model = result["model"]
-    report = diag.main([model, "--fit-episodes", "1", "--test-episodes", "1", "--readout-only", "--closed-loop", "1",
-                        "--state-demos", "2", "--no-progress"])
-    assert list(report["rows"]) == ["mean of the fitting frames (32 px)", f"{model} own scene read-out"]  # no probe
-    row = report["rows"][f"{model} own scene read-out"]
-    assert all(math.isfinite(row[k]) and row[k] > 0 for k in ("rms_x_mm", "rms_y_mm", "rms_z_mm"))
-    loop = report["closed_loop"]["rows"]  # the read-out drives the state MLP on a real rendered episode
-    assert list(loop) == ["true block position", f"block position read out by {model}"]
-    assert all(0 <= r["success_rate"] <= 1 for r in loop.values())
 
 
 def test_scene_weight_on_episodes_without_labels_names_the_cache(tiny_run, tmp_path):

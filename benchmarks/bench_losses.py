@@ -1,6 +1,6 @@
 """Training steps/s of the stage 0/1/2 losses with the CPU-default model (AdamW, synthetic batch).
 
-    .venv/bin/python scripts/bench_losses.py [--batch 32] [--threads 2] [--steps 10] [--window 4]
+    python -m benchmarks.bench_losses [--batch 32] [--threads 2] [--steps 10] [--window 4]
                                              [--capacity 16] [--head flow] [--json out.json]
 
 Stage 1 tokenizes first frame + ``window`` recent frames + current frame per

@@ -1,7 +1,7 @@
 #!/usr/bin/env python
 """Memory-tokenizer cost: one memory update vs one vision-encoder forward, and the update rate next to the policy.
 
-    .venv/bin/python scripts/bench_tokenizer.py [--quick] [--device cpu|cuda] [--threads 1]
+    python -m benchmarks.bench_tokenizer [--quick] [--device cpu|cuda] [--threads 1]
                                                 [--seconds 10] [--json out.json]
 
 CPU-default model (64x64, 2 views, 16 patches per view). Timed interleaved, call by call:
@@ -34,7 +34,7 @@ HISTORY = 200
 
 
 def load_latency():
-    return bench.load_script("latency")
+    return bench.load_benchmark("latency")
 
 
 def transform_inputs(policy, tokenizer, capacity: int, device: str):

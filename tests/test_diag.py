@@ -1,6 +1,6 @@
-"""``scripts/diag_state_bc.py``: behaviour cloning from privileged state, on real state-mode episodes."""
+"""``nativemem diag state-bc`` (``nativemem_rl/diag.py``): behaviour cloning from privileged state, on real
+state-mode episodes."""
 
-import importlib.util
 import json
 from pathlib import Path
 
@@ -10,10 +10,8 @@ from tensordict import TensorDict
 
 from nativemem_rl.collectors.policies import LABEL_KEY
 
-SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "diag_state_bc.py"
-spec = importlib.util.spec_from_file_location("diag_state_bc", SCRIPT)
-diag = importlib.util.module_from_spec(spec)
-spec.loader.exec_module(diag)
+from nativemem_rl import diag
+from nativemem_rl.cli import main as cli_main
 TASK = "PutBackBlock-v1"
 
 
@@ -92,8 +90,9 @@ def test_a_learning_curve_fits_nested_prefixes_of_one_collection_and_plots_them(
     assert (small["rows"], large["rows"]) == (trajectories[0].shape[0], sum(t.shape[0] for t in trajectories))
     assert (small["demonstrations"], large["demonstrations"]) == (1, 2)
     assert plot.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    with pytest.raises(SystemExit):
+    with pytest.raises(ValueError, match="at least 1"):
         diag.main(["--task", TASK, "--episodes", "0"])
+    assert cli_main(["diag", "state-bc", "--task", TASK, "--episodes", "0"]) == 2
 
 
 def test_stored_demonstrations_are_read_back_instead_of_collected_again(tmp_path, monkeypatch, demonstrations):

@@ -1,7 +1,7 @@
 #!/usr/bin/env python
 """Env steps/s with both cameras: ManiSkill's Panda against its decimated-mesh twin, in one run.
 
-    python scripts/bench_render.py [--task PutBackBlock-v1] [--steps 120] [--image-size 64]
+    python -m benchmarks.bench_render [--task PutBackBlock-v1] [--steps 120] [--image-size 64]
 
 Three envs, one with each robot and one without cameras (``obs_mode="state"``),
 get the same seed and the same scripted expert and are stepped in alternating

@@ -1,7 +1,7 @@
 #!/usr/bin/env python
 """Collection throughput: our TorchRL pipeline against the raw ManiSkill loop, in one run.
 
-    python scripts/bench_collect.py [--steps 600] [--task PutBackBlock-v1]
+    python -m benchmarks.bench_collect [--steps 600] [--task PutBackBlock-v1]
 
 Rows (one env, both 64x64 cameras, random actions unless stated):
   raw       gymnasium loop over the ManiSkill env itself (rgb observations)

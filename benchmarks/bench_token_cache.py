@@ -1,7 +1,7 @@
 #!/usr/bin/env python
 """Stage-2 q̂ cache after a dataset rebuild: the incremental update against a full recompute, in one run.
 
-    .venv/bin/python scripts/bench_token_cache.py (--cache CACHE | --collect N) [--add 2] [--tokenizer STAGE1]
+    python -m benchmarks.bench_token_cache (--cache CACHE | --collect N) [--add 2] [--tokenizer STAGE1]
                                                   [--reps 2] [--threads 1] [--work DIR] [--json out.json]
 
 The episodes are those of a built dataset cache (``--cache``: the files of its manifest, read from its

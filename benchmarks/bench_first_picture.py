@@ -1,7 +1,7 @@
 #!/usr/bin/env python
 """Seconds to a process's first camera frame: SAPIEN's stock minimal shader against the one without its BRDF table.
 
-    python scripts/bench_first_picture.py [--task PutBackBlock-v1] [--rounds 3] [--workers 1 2]
+    python -m benchmarks.bench_first_picture [--task PutBackBlock-v1] [--rounds 3] [--workers 1 2]
 
 Each measurement is a fresh Python process (the table is made once per process,
 so only a new process shows its cost) that builds the env, resets it (the first
@@ -73,7 +73,7 @@ def main(argv=None) -> int:
                     runs[(w, name)].append(measure(args.task, w, flag))
                     bar.update()
     result = {"task": args.task, "rounds": args.rounds, "machine": bench.machine(),
-              "command": "python scripts/bench_first_picture.py " + " ".join(sys.argv[1:] if argv is None else argv),
+              "command": "python -m benchmarks.bench_first_picture " + " ".join(sys.argv[1:] if argv is None else argv),
               "rows": []}
     print(f"{args.task}, medians of {args.rounds} fresh processes each:")
     print(f"{'workers':>7}  {'shader':<19} {'make s':>7} {'reset s':>8} {'process s':>9} {'steps/s':>8}")

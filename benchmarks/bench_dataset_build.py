@@ -1,7 +1,7 @@
 #!/usr/bin/env python
 """Dataset cache rebuild after episodes are added: the incremental build against a full one, in one run.
 
-    .venv/bin/python scripts/bench_dataset_build.py --demos DIR [--add 3] [--reps 2] [--threads 1] [--work DIR]
+    python -m benchmarks.bench_dataset_build --demos DIR [--add 3] [--reps 2] [--threads 1] [--work DIR]
                                                     [--json out.json]
 
 The ``episode_*.mcap`` files of ``--demos`` are linked (copied across file systems) into a temporary folder

@@ -1,7 +1,7 @@
 #!/usr/bin/env python
 """Training throughput: stage 2 with cached q̂ vs re-encoding the history every step; stage 1 vs window.
 
-    .venv/bin/python scripts/bench_train.py [--quick] [--device cpu|cuda] [--threads 1] [--batch 32]
+    python -m benchmarks.bench_train [--quick] [--device cpu|cuda] [--threads 1] [--batch 32]
                                             [--capacities 16,64,256] [--windows 1,2,4,8,16] [--json out.json]
 
 CPU-default model, AdamW, synthetic dataset rows (uint8 frames of both views,

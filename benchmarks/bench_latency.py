@@ -1,7 +1,7 @@
 #!/usr/bin/env python
 """Action-chunk latency and peak memory vs history length T: NativeMEM against a dense-history model.
 
-    .venv/bin/python scripts/bench_latency.py [--quick] [--device cpu|cuda] [--threads 1]
+    python -m benchmarks.bench_latency [--quick] [--device cpu|cuda] [--threads 1]
                                               [--lengths 0,25,...] [--json out.json]
 
 Both models are the CPU-default ``NativeMemConfig()`` (64x64, 2 views, 16 patch

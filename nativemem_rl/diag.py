@@ -1,4 +1,5 @@
-"""Diagnostic: behaviour cloning from privileged state, what the demonstrations teach without vision.
+"""``nativemem diag state-bc``: behaviour cloning from privileged state, what the demonstrations teach without
+vision.
 
 Collects noisy-expert episodes as the cpu-small preset does (DART noise std 0.05, clean expert labels,
 training collection seed 0) in state mode, so nothing is rendered; fits an MLP from the privileged
@@ -28,7 +29,7 @@ the bottleneck.
 uses the first N of those episodes (so the smaller sets are nested in the larger); ``--plot PNG`` draws
 success and S1 against the number of demonstrations, one line per feature set.
 
-Usage: python scripts/diag_state_bc.py --task PutBackBlock-v1 [--episodes 64 [256 ...]] [--steps 3000]
+Usage: nativemem diag state-bc --task PutBackBlock-v1 [--episodes 64 [256 ...]] [--steps 3000]
        [--eval-episodes 50] [--position-noise 0 5 10] [--json OUT] [--plot PNG]
 """
 import argparse
@@ -218,27 +219,12 @@ def plot_learning_curve(report: dict, path: str) -> None:
     plt.close(fig)
 
 
-def main(argv=None) -> dict:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--task", default="PutBackBlock-v1")
-    parser.add_argument("--episodes", type=int, nargs="+", default=[64],
-                        help="training demonstrations (seed 0); several numbers: a learning curve on nested sets")
-    parser.add_argument("--noise-std", type=float, default=0.05, help="DART noise of the demonstrations")
-    parser.add_argument("--steps", type=int, default=3000, help="Adam steps per feature set")
-    parser.add_argument("--eval-episodes", type=int, default=50, help="held-out episodes (seed 1000)")
-    parser.add_argument("--features", nargs="+", default=["memory", "memory-free"], choices=list(FEATURE_SETS))
-    parser.add_argument("--position-noise", type=float, nargs="+", default=[0.0], metavar="MM",
-                        help="evaluate each fit with this much noise (mm, std) on the object positions")
-    parser.add_argument("--demos", metavar="FILE", help="keep the collected demonstrations in FILE and, on a "
-                        "later run, read them from it (of the same task and noise, enough episodes)")
-    parser.add_argument("--json", help="write the report here")
-    parser.add_argument("--plot", help="write the learning curve (success against demonstrations) here, a PNG")
-    parser.add_argument("--no-progress", action="store_true")
-    args = parser.parse_args(argv)
+def state_bc(args) -> dict:
+    """Fit and evaluate the privileged-state MLPs; returns the report (also written to ``--json``)."""
     torch.set_num_threads(1)
 
     if min(args.episodes) < 1:
-        parser.error(f"--episodes {args.episodes}: every number of demonstrations must be at least 1")
+        raise ValueError(f"--episodes {args.episodes}: every number of demonstrations must be at least 1")
     sizes = sorted(set(args.episodes))
     began = time.perf_counter()
     if args.demos:
@@ -275,5 +261,11 @@ def main(argv=None) -> dict:
     return report
 
 
-if __name__ == "__main__":
-    main()
+
+def main(argv=None) -> dict:
+    """``nativemem diag state-bc`` with its options as a list, returning the report (for tests and notebooks)."""
+    from nativemem_rl.cli import state_bc_arguments
+
+    parser = argparse.ArgumentParser(prog="nativemem diag state-bc", description=__doc__.split("\n\n")[0])
+    state_bc_arguments(parser)
+    return state_bc(parser.parse_args(argv))
