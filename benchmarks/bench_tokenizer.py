@@ -91,9 +91,9 @@ def side_by_side(seconds: float, device: str, threads: int) -> dict:
     script = Path(__file__)
     procs = {}
     for role in ("policy", "tokenizer"):
-        procs[role] = subprocess.Popen([sys.executable, str(script), "--side-worker", role, "--seconds", str(seconds),
-                                        "--threads", str(threads), "--device", device],
-                                       stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+        procs[role] = subprocess.Popen([*bench.module_command(script), "--side-worker", role, "--seconds",
+                                        str(seconds), "--threads", str(threads), "--device", device],
+                                       stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, cwd=bench.CHECKOUT)
         if procs[role].stdout.readline().strip() != "ready":  # alone phase runs right after "ready"
             raise RuntimeError(f"side worker {role} did not start")
         time.sleep(seconds / 2 + 0.5)  # let its alone phase finish before the next process starts working

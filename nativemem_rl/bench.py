@@ -188,13 +188,20 @@ def load_benchmark(name: str):
         if error.name not in ("benchmarks", module) or not (CHECKOUT / "benchmarks" / "__init__.py").is_file():
             raise
     sys.path.insert(0, str(CHECKOUT))
+    for name in [m for m in sys.modules if m == "benchmarks" or m.startswith("benchmarks.")]:
+        del sys.modules[name]  # another installed package of that name answered first
     return importlib.import_module(module)
 
 
+def module_command(script: Path) -> list[str]:
+    """``python -m benchmarks.<stem>``: a benchmark's worker process, run from the checkout's root."""
+    return [sys.executable, "-m", f"benchmarks.{Path(script).stem}"]
+
+
 def worker(script: Path, args: list[str], timeout: float) -> dict:
-    """Run ``python script --worker ...`` in a fresh process; its last stdout line is JSON."""
-    proc = subprocess.run([sys.executable, str(script), *args], capture_output=True, text=True, timeout=timeout,
-                          env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    """Run ``python -m benchmarks.<script stem> --worker ...`` in a fresh process; its last stdout line is JSON."""
+    proc = subprocess.run([*module_command(script), *args], capture_output=True, text=True, timeout=timeout,
+                          cwd=CHECKOUT, env={**os.environ, "PYTHONUNBUFFERED": "1"})
     if proc.returncode:
         raise RuntimeError(f"{script.name} {' '.join(args)} failed ({proc.returncode}): {proc.stderr[-2000:]}")
     return json.loads(proc.stdout.strip().splitlines()[-1])
