@@ -1,7 +1,7 @@
 #!/usr/bin/env python
 """Memory-tokenizer cost: one memory update vs one vision-encoder forward, and the update rate next to the policy.
 
-    .venv/bin/python scripts/bench_tokenizer.py [--quick] [--device cpu|cuda] [--threads 1]
+    python -m benchmarks.bench_tokenizer [--quick] [--device cpu|cuda] [--threads 1]
                                                 [--seconds 10] [--json out.json]
 
 CPU-default model (64x64, 2 views, 16 patches per view). Timed interleaved, call by call:
@@ -34,7 +34,7 @@ HISTORY = 200
 
 
 def load_latency():
-    return bench.load_script("latency")
+    return bench.load_benchmark("latency")
 
 
 def transform_inputs(policy, tokenizer, capacity: int, device: str):
@@ -91,9 +91,9 @@ def side_by_side(seconds: float, device: str, threads: int) -> dict:
     script = Path(__file__)
     procs = {}
     for role in ("policy", "tokenizer"):
-        procs[role] = subprocess.Popen([sys.executable, str(script), "--side-worker", role, "--seconds", str(seconds),
-                                        "--threads", str(threads), "--device", device],
-                                       stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+        procs[role] = subprocess.Popen([*bench.module_command(script), "--side-worker", role, "--seconds",
+                                        str(seconds), "--threads", str(threads), "--device", device],
+                                       stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, cwd=bench.CHECKOUT)
         if procs[role].stdout.readline().strip() != "ready":  # alone phase runs right after "ready"
             raise RuntimeError(f"side worker {role} did not start")
         time.sleep(seconds / 2 + 0.5)  # let its alone phase finish before the next process starts working
