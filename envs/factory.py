@@ -69,7 +69,7 @@ def _worker(task: str, kwargs: dict) -> ManiSkillEnv:
 def make_env(task: str, *, num_envs: int = 1, obs_mode: str = "rgb", image_size: int = 64,
              views=("base", "wrist"), sim_backend: str = "auto", render_backend: str = "auto",
              seed: int | None = None, **task_kwargs) -> EnvBase:
-    """A TorchRL env with ``batch_size=[num_envs]`` and the keys of DESIGN.md.
+    """A TorchRL env with ``batch_size=[num_envs]`` and the TensorDict keys of the TorchRL VLA schema.
 
     On ``physx_cpu`` ManiSkill simulates one env per process, so ``num_envs > 1``
     is a ``ParallelEnv`` of single-env workers; on the GPU it is one batched

@@ -4,7 +4,7 @@ TorchRL's GymWrapper rejects a ManiSkill env as it is (its action space is
 batched while its spec is not), so this is a direct wrapper in the manner of
 ``torchrl/envs/libs/isaac_lab.py``: one batched simulator, ``batch_size=[num_envs]``,
 partial resets through ManiSkill's ``env_idx`` option. It writes the keys of the
-TorchRL VLA schema (DESIGN.md) plus ``("privileged", ...)`` for the experts.
+TorchRL VLA schema plus ``("privileged", ...)`` for the experts.
 """
 
 from __future__ import annotations

@@ -506,7 +506,7 @@ def _state_from_version_1(state: dict) -> dict:
 
 class PeriodicEvaluation:
     """``post_steps`` hook: call ``evaluate(policy, tokenizer, step)`` every ``eval_every`` steps; its
-    scalars are logged as ``eval/<name>``. The evaluation issue plugs its evaluator in here."""
+    scalars are logged as ``eval/<name>``. The periodic evaluation (``run.eval_every``) runs the evaluator here."""
 
     def __init__(self, trainer: Trainer, stage: StageModel, evaluate: Evaluate, every: int,
                  average: AveragedModel | None = None):  # rank 0 only
