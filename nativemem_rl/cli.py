@@ -62,6 +62,12 @@ def collect_cmd(args) -> int:
     return 0
 
 
+def _some(names: list[str], shown: int = 3) -> str:
+    """``names`` for one line: all of a few, else the first ones and how many more (--json lists them all)."""
+    more = f" and {len(names) - shown} more" if len(names) > shown else ""
+    return f"{len(names)} ({', '.join(names[:shown])}{more})"
+
+
 def dataset_cmd(args) -> int:
     """Inspect an MCAP episode folder or build its TensorDict memmap cache (a rebuild reads only the added and
     changed files)."""
@@ -82,11 +88,10 @@ def dataset_cmd(args) -> int:
     for bad in result.skipped:
         print(f"skipped bad file: {bad}")
     state = "rebuilt" if result.rebuilt else "up to date"
+    changes = "".join(f"; {what} {_some(names)}" for what, names in
+                      [("added", result.added), ("changed", result.changed), ("removed", result.removed)] if names)
     print(f"cache {args.out} {state}: {result.episodes} episodes ({result.read} read, {result.reused} reused), "
-          f"{result.steps} steps"
-          + (f"; added {result.added}" if result.added else "") + (f"; changed {result.changed}" if result.changed
-                                                                   else "")
-          + (f"; removed {result.removed}" if result.removed else ""))
+          f"{result.steps} steps{changes}")
     return 0
 
 
