@@ -32,7 +32,6 @@ success and S1 against the number of demonstrations, one line per feature set.
 Usage: nativemem diag state-bc --task PutBackBlock-v1 [--episodes 64 [256 ...]] [--steps 3000]
        [--eval-episodes 50] [--position-noise 0 5 10] [--json OUT] [--plot PNG]
 """
-import argparse
 import json
 import time
 from pathlib import Path
@@ -259,13 +258,3 @@ def state_bc(args) -> dict:
     if args.plot:
         plot_learning_curve(report, args.plot)
     return report
-
-
-
-def main(argv=None) -> dict:
-    """``nativemem diag state-bc`` with its options as a list, returning the report (for tests and notebooks)."""
-    from nativemem_rl.cli import state_bc_arguments
-
-    parser = argparse.ArgumentParser(prog="nativemem diag state-bc", description=__doc__.split("\n\n")[0])
-    state_bc_arguments(parser)
-    return state_bc(parser.parse_args(argv))

@@ -193,7 +193,7 @@ def test_the_cache_holds_its_rows_once_and_is_read_in_place(demos, tmp_path):
                                                        for k in leaves)
     for key in leaves:  # every tensor maps its file inside the cache: a load copies nothing
         assert Path(ds.data.get(key).filename).parent.resolve().is_relative_to((cache / STORAGE_DIR).resolve())
-    rows = step_buffer(ds, batch_size=16).sample()
+    rows = step_buffer(ds, batch_size=16, every=1, capacity=4).sample()
     assert torch.equal(rows["action"], ds.data["action"][rows["index"]])
     # a storage that does not match its manifest is an error naming both
     manifest = json.loads((cache / MANIFEST).read_text())

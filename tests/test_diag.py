@@ -11,8 +11,14 @@ from tensordict import TensorDict
 from nativemem_rl.collectors.policies import LABEL_KEY
 
 from nativemem_rl import diag
+from nativemem_rl.cli import build_parser
 from nativemem_rl.cli import main as cli_main
 TASK = "PutBackBlock-v1"
+
+
+def run_state_bc(argv: list[str]) -> dict:
+    """``nativemem diag state-bc ARGV``, returning the report."""
+    return diag.state_bc(build_parser().parse_args(["diag", "state-bc", *argv]))
 
 
 def test_memory_free_features_are_the_expert_inputs_without_the_recorded_progress_and_clock():
@@ -70,7 +76,7 @@ def test_position_noise_perturbs_only_the_object_positions_the_policy_reads(demo
 
 def test_the_report_runs_both_feature_sets_closed_loop(tmp_path):
     out = tmp_path / "report.json"
-    report = diag.main(["--task", TASK, "--episodes", "2", "--steps", "20", "--eval-episodes", "1",
+    report = run_state_bc(["--task", TASK, "--episodes", "2", "--steps", "20", "--eval-episodes", "1",
                         "--json", str(out), "--no-progress"])
     assert json.loads(out.read_text()) == report
     assert report["demonstration_success"] == 1.0 and set(report["rows"]) == {"memory", "memory-free"}
@@ -81,7 +87,7 @@ def test_the_report_runs_both_feature_sets_closed_loop(tmp_path):
 
 def test_a_learning_curve_fits_nested_prefixes_of_one_collection_and_plots_them(tmp_path, demonstrations):
     plot = tmp_path / "curve.png"
-    report = diag.main(["--task", TASK, "--episodes", "2", "1", "--steps", "20", "--eval-episodes", "1",
+    report = run_state_bc(["--task", TASK, "--episodes", "2", "1", "--steps", "20", "--eval-episodes", "1",
                         "--features", "memory", "--plot", str(plot), "--no-progress"])
     assert report["episodes"] == [1, 2] and list(report["rows"]) == ["memory, 1 demonstrations",
                                                                      "memory, 2 demonstrations"]
@@ -91,7 +97,7 @@ def test_a_learning_curve_fits_nested_prefixes_of_one_collection_and_plots_them(
     assert (small["demonstrations"], large["demonstrations"]) == (1, 2)
     assert plot.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     with pytest.raises(ValueError, match="at least 1"):
-        diag.main(["--task", TASK, "--episodes", "0"])
+        run_state_bc(["--task", TASK, "--episodes", "0"])
     assert cli_main(["diag", "state-bc", "--task", TASK, "--episodes", "0"]) == 2
 
 
@@ -99,7 +105,7 @@ def test_stored_demonstrations_are_read_back_instead_of_collected_again(tmp_path
     demos = tmp_path / "demos.pt"
     args = ["--task", TASK, "--steps", "20", "--eval-episodes", "1", "--features", "memory", "--demos", str(demos),
             "--no-progress"]
-    diag.main(args + ["--episodes", "2"])
+    run_state_bc(args + ["--episodes", "2"])
 
     class Collected(Exception):
         pass
@@ -108,12 +114,12 @@ def test_stored_demonstrations_are_read_back_instead_of_collected_again(tmp_path
         raise Collected
 
     monkeypatch.setattr(diag, "_collect", collect_again)
-    report = diag.main(args + ["--episodes", "1"])  # fewer than stored: the first one, not collected again
+    report = run_state_bc(args + ["--episodes", "1"])  # fewer than stored: the first one, not collected again
     trajectories, _ = demonstrations
     assert report["rows"]["memory"]["rows"] == trajectories[0].shape[0] and report["demonstration_success"] == 1.0
     for other in (["--episodes", "3"], ["--episodes", "1", "--noise-std", "0.1"]):  # more, or another noise
         with pytest.raises(Collected):
-            diag.main(args + other)
+            run_state_bc(args + other)
 
 
 def test_ordered_buttons_are_the_buttons_the_expert_presses_in_turn():
