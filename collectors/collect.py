@@ -34,10 +34,12 @@ from nativemem_rl.envs.maniskill_env import check_task, episode_seed, invalid_re
 from .fields import from_dict
 from .mcap_episodes import EpisodeFileError, read_metadata, write_episode
 from .policies import SAMPLING, SCRIPTED, is_checkpoint, make_policy
+from .video import write_episode_video
 
 EPISODE_FILE = re.compile(r"^episode_(\d{6})\.mcap$")
 INVALID_FILE = re.compile(r"^episode_(\d{6})\.invalid\.json$")
 CONTROL_FREQ = 20  # ManiSkill's default control frequency for these tasks
+VIDEO_DIR = "videos"  # --video N: mp4 files of the first N episodes, beside the episode files
 
 
 def episode_path(out: Path, index: int) -> Path:
@@ -70,10 +72,11 @@ class CollectConfig:
     noise_std: float = 0.0      # expert policy: Gaussian noise on its motion (DART); pair with expert_labels
     beta: float = 0.0           # checkpoint policy: probability that the expert acts instead (DAgger)
     sampling: str = "random"    # checkpoint policy: chunks from Gaussian noise (random) or zero noise (deterministic)
+    video: int = 0              # also write <out>/videos/episode_NNNNNN_S<stage>_<outcome>.mp4 of episodes 0..video-1
     # (a checkpoint's memory queue is not set here: it runs with the schedule it was trained with)
 
     def __post_init__(self):
-        integers = ("episodes", "workers", "seed", "image_size", "jpeg_quality")
+        integers = ("episodes", "workers", "seed", "image_size", "jpeg_quality", "video")
         bad = [f"{name}={getattr(self, name)!r} (must be an integer)" for name in integers
                if isinstance(getattr(self, name), bool) or not isinstance(getattr(self, name), int)]
         if bad:
@@ -93,7 +96,9 @@ class CollectConfig:
                   ("obs_mode", self.obs_mode in ("rgb", "state"), "'rgb' or 'state'"),
                   ("image_format", self.image_format in ("png", "jpeg"), "'png' or 'jpeg'"),
                   ("jpeg_quality", 1 <= self.jpeg_quality <= 100, "in 1..100"),
-                  ("image_size", self.image_size >= 8, ">= 8")]
+                  ("image_size", self.image_size >= 8, ">= 8"),
+                  ("video", self.video >= 0 and (self.video == 0 or self.obs_mode == "rgb"),
+                   ">= 0, and 0 with obs_mode 'state' (no camera)")]
         bad = [f"{name}={getattr(self, name)!r} (must be {rule})" for name, ok, rule in checks if not ok]
         if bad:
             raise ValueError("collect config: " + "; ".join(bad))
@@ -270,6 +275,8 @@ def _collect_pass(cfg: CollectConfig, run: _Run, out: Path, todo: list[int], res
                 "controller": "pd_ee_delta_pos", "control_freq": CONTROL_FREQ,
                 "instruction": episode["language_instruction"][0], "success": success,
             }, image_format=cfg.image_format, jpeg_quality=cfg.jpeg_quality)
+            if index < cfg.video:
+                write_episode_video(out / VIDEO_DIR, index, episode, fps=CONTROL_FREQ)
             wanted.discard(index)
             result.written.append(index)
             result.successes += success

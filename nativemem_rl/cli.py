@@ -168,7 +168,7 @@ def eval_cmd(args) -> int:
                      update_every=args.update_every, override_schedule=args.override_schedule,
                      use_memory=not args.no_memory, sampling=args.sampling, out=out,
                      check_heldout=not args.no_heldout_check, progress=not args.no_progress,
-                     task_kwargs=time_limit(args.max_episode_steps))
+                     task_kwargs=time_limit(args.max_episode_steps), video=args.video)
     report = evaluate(cfg)
     print(Path(out, "eval.md").read_text().split("\n| episode")[0])
     print(f"written: {out}/eval.json, eval.md, eval.png, episodes.png")
@@ -225,6 +225,7 @@ def add_eval_verbs(sub) -> None:
                    help="chunk sampling: deterministic (flow from zero noise, default) or random (from Gaussian noise)")
     add_max_episode_steps(p)
     p.add_argument("--no-heldout-check", action="store_true", help="skip the training-seed overlap check")
+    p.add_argument("--video", type=int, default=0, help="mp4 files of the first N episodes in <out>/videos")
     p.add_argument("--out", help="report folder (default <policy>/eval_<task>)")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=eval_cmd)
@@ -360,6 +361,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--image-format", choices=["png", "jpeg"], help="default png")
     p.add_argument("--jpeg-quality", type=int, help="default 90")
     p.add_argument("--delay-steps", type=int, default=None, help="task delay_steps option")
+    p.add_argument("--video", type=int, help="mp4 files of the first N episodes in <out>/videos (default 0)")
     add_schedule_flags(p, default=None)
     p.set_defaults(func=collect_cmd)
     p = sub.add_parser("dataset", help=dataset_cmd.__doc__, description=dataset_cmd.__doc__)

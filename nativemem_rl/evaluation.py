@@ -43,6 +43,7 @@ from tqdm import tqdm
 
 from .collectors.dataset import MANIFEST
 from .collectors.policies import SAMPLING, SCRIPTED, is_checkpoint, make_policy
+from .collectors.video import video_links, write_episode_videos
 from .envs.factory import make_scheduled_env
 from .envs.maniskill_env import episode_seed
 from .memory import MemoryTokens
@@ -137,6 +138,7 @@ class EvalConfig:
     sampling: str = "deterministic"     # how chunks are sampled: deterministic | random (see SAMPLING)
     out: str = ""
     sheet_episodes: int = 2             # episodes drawn in the contact sheet
+    video: int = 0                      # mp4 of episodes 0..video-1 in <out>/videos (one frame per query)
     check_heldout: bool = True
     progress: bool = True
     task_kwargs: dict = field(default_factory=dict)
@@ -145,7 +147,7 @@ class EvalConfig:
         checks = [("episodes", self.episodes >= 1, ">= 1"), ("num_envs", self.num_envs >= 1, ">= 1"),
                   ("query_every", self.query_every >= 0, ">= 0"), ("seed", self.seed >= 0, ">= 0"),
                   ("capacity", self.capacity == 0 or self.capacity >= 2, "0 or >= 2"),
-                  ("update_every", self.update_every >= 0, ">= 0"),
+                  ("update_every", self.update_every >= 0, ">= 0"), ("video", self.video >= 0, ">= 0"),
                   ("sampling", self.sampling in SAMPLING, f"one of {list(SAMPLING)}"),
                   ("policy", self.policy in SCRIPTED or is_checkpoint(self.policy),
                    f"one of {list(SCRIPTED)} or a checkpoint folder")]
@@ -364,14 +366,15 @@ def evaluate(cfg: EvalConfig) -> dict:
     policy, memory, image_size, how = build_policy(cfg)
     records, kept, steps_per_s = run_episodes(
         cfg.task, policy, episodes=cfg.episodes, num_envs=cfg.num_envs, seed=cfg.seed, image_size=image_size,
-        memory=memory, progress=cfg.progress, keep=cfg.sheet_episodes,
+        memory=memory, progress=cfg.progress, keep=max(cfg.sheet_episodes, cfg.video),
         task_kwargs=cfg.task_kwargs, sampling=cfg.sampling)
     report = {"task": cfg.task, "policy": cfg.policy, "seed": cfg.seed, "num_envs": cfg.num_envs, **how,
               "sampling": cfg.sampling, "task_kwargs": cfg.task_kwargs,
               "heldout": heldout, "env_steps_per_s": round(steps_per_s, 2),
               **summarize(records, num_stages(cfg.task), policy.latencies), "episode_records": records}
     if cfg.out:
-        write_report(report, kept, Path(cfg.out))
+        report["videos"] = write_episode_videos(kept[:cfg.video], cfg.out, fps=20 / policy.query_every)
+        write_report(report, kept[:cfg.sheet_episodes], Path(cfg.out))
     return report
 
 
@@ -393,6 +396,7 @@ def markdown(report: dict) -> str:
              f"env steps/s {r['env_steps_per_s']}",
              f"- memory: {_memory_line(r)}",
              f"- held out: {'checked against %d training episodes' % r['heldout']['training_episodes'] if r['heldout']['checked'] else 'not checked'}",
+             *([video_links(r["videos"])] if r.get("videos") else []),
              "", "| episode | seed | success | stage | length | failure |", "|---|---|---|---|---|---|"]
     lines += [f"| {e['episode_index']} | {e['seed']} | {e['success']} | S{e['stage']} | {e['length']} | "
               f"{e['failure'] or ''}{': ' + e['failure_detail'] if e.get('failure_detail') else ''} |"
