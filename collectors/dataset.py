@@ -154,7 +154,23 @@ def check_cache_folder(src: Path, out: Path) -> None:
 def _read_episode_file(path: Path) -> tuple[TensorDict, dict]:
     """``read_episode`` plus what the manifest records to reuse the episode: the STEP_KEYS it holds and its
     own scene-label width (a build pads to the widest episode)."""
-    td, meta = read_episode(path)
+    return _with_reuse_fields(*read_episode(path))
+
+
+def episode_sources(src: Path) -> list[tuple[str, str, object]]:
+    """(name, SHA-256, read) of every episode of ``src``: an MCAP episode folder, or a LeRobotDataset v3 folder
+    (``meta/info.json``; every episode's digest covers all its files, so any change reads them all again)."""
+    from .lerobot import LeRobotSource, is_lerobot_dataset
+
+    if not is_lerobot_dataset(src):
+        return [(p.name, sha256(p), lambda p=p: _read_episode_file(p)) for p in episode_files(src)]
+    source = LeRobotSource(src)
+    digest = hashlib.sha256("".join(sha256(p) for p in source.files()).encode()).hexdigest()
+    return [(source.name(i), hashlib.sha256(f"{digest}:{i}".encode()).hexdigest(),
+             lambda i=i: _with_reuse_fields(*source.read(i))) for i in range(len(source))]
+
+
+def _with_reuse_fields(td: TensorDict, meta: dict) -> tuple[TensorDict, dict]:
     keys = td.keys(include_nested=True, leaves_only=True)
     scene_width = td.get(SCENE_KEY).shape[-1] if SCENE_KEY in keys else None
     return td, {**meta, "keys": [_key_name(k) for k in STEP_KEYS if k in keys], "scene_width": scene_width}
@@ -216,19 +232,21 @@ def _pad_scene_labels(rows: list[TensorDict]) -> list[TensorDict]:
     return rows
 
 
-def _entry(path: Path, digest: str, meta: dict, start: int, length: int) -> dict:
+def _entry(name: str, digest: str, meta: dict, start: int, length: int) -> dict:
     """An episode's manifest entry; ``meta`` is its file's metadata or its entry in the previous manifest."""
-    return {"name": path.name, "sha256": digest, "task": meta["task"], "episode_index": meta.get("episode_index"),
+    return {"name": name, "sha256": digest, "task": meta["task"], "episode_index": meta.get("episode_index"),
             "seed": meta.get("seed"), "length": length, "start": start, "success": bool(meta.get("success")),
             "instruction": meta.get("instruction", ""), "keys": meta["keys"], "scene_width": meta["scene_width"]}
 
 
 def build_cache(src: str | Path, out: str | Path, *, skip_bad: bool = False, force: bool = False) -> BuildResult:
-    """Build or update the cache of ``src`` at ``out``; ``force``: read every file, even when up to date."""
+    """Build or update the cache of ``src`` (MCAP episodes or a LeRobotDataset) at ``out``; ``force``: read every
+    file, even when up to date."""
     src, out = Path(src), Path(out)
-    files = episode_files(src)
+    episode_files(src)  # a missing folder is named first
     check_cache_folder(src, out)
-    sums = {p.name: sha256(p) for p in files}
+    sources = episode_sources(src)
+    sums = {name: digest for name, digest, _ in sources}
     old = json.loads((out / MANIFEST).read_text()) if (out / MANIFEST).is_file() else None
     old_sums = {f["name"]: f["sha256"] for f in old["files"]} if old else {}
     added = sorted(set(sums) - set(old_sums))
@@ -242,28 +260,28 @@ def build_cache(src: str | Path, out: str | Path, *, skip_bad: bool = False, for
 
     previous, reusable = (None, {}) if force else _previous_rows(out, old, sums)
     episodes, skipped = [], []
-    for path in files:  # read and validate every new or changed file before writing anything
-        entry = reusable.get(path.name)
+    for name, _, read in sources:  # read and validate every new or changed file before writing anything
+        entry = reusable.get(name)
         if entry is not None:
-            episodes.append((path, _stored_rows(previous, entry), entry))
+            episodes.append((name, _stored_rows(previous, entry), entry))
             continue
         try:
-            td, meta = _read_episode_file(path)
+            td, meta = read()
         except EpisodeFileError as err:
             if not skip_bad:
                 raise
             skipped.append(f"{err}")
             continue
-        episodes.append((path, td, meta))
+        episodes.append((name, td, meta))
     if not episodes:
         raise ValueError(f"{src}: no readable episode files" + (f" (skipped {len(skipped)})" if skipped else ""))
     common = [k for k in STEP_KEYS if all(_key_name(k) in meta["keys"] for _, _, meta in episodes)]
     instructions = sorted({meta.get("instruction", "") for _, _, meta in episodes})
     rows, entries, start = [], [], 0
-    for episode, (path, td, meta) in enumerate(episodes):
+    for episode, (name, td, meta) in enumerate(episodes):
         td = td.select(*common)
         rows.append(_episode_rows(td, episode, instructions.index(meta.get("instruction", ""))))
-        entries.append(_entry(path, sums[path.name], meta, start, td.shape[0]))
+        entries.append(_entry(name, sums[name], meta, start, td.shape[0]))
         start += td.shape[0]
     rows = _pad_scene_labels(rows)
     # The new build is written beside ``out`` (a scratch folder of this build's own name) and swapped in: only

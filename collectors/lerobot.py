@@ -231,6 +231,17 @@ def _video_info(path: Path, fps: float) -> dict:
                 "video.channels": 3, "has_audio": False}
 
 
+def export_cmd(args) -> int:
+    """``nativemem dataset export --format lerobot DATA OUT``."""
+    out = args.dest or args.out
+    if not out:
+        raise SystemExit("dataset export needs the new dataset folder: nativemem dataset export --format lerobot DATA OUT")
+    info = export_lerobot(args.dir, out)
+    print(f"LeRobotDataset {info['codebase_version']} {out}: {info['total_episodes']} episodes, "
+          f"{info['total_frames']} frames, {info['total_tasks']} task(s), features {sorted(info['features'])}")
+    return 0
+
+
 # -- reading -----------------------------------------------------------------------------------------------
 class LeRobotSource:
     """A LeRobotDataset v3 folder, read episode by episode as ``read_episode`` reads MCAP files."""
@@ -350,4 +361,4 @@ class LeRobotSource:
         return td, meta
 
 
-__all__ = ["export_lerobot", "LeRobotSource", "is_lerobot_dataset", "CODEBASE_VERSION"]
+__all__ = ["export_lerobot", "export_cmd", "LeRobotSource", "is_lerobot_dataset", "CODEBASE_VERSION"]

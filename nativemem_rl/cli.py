@@ -73,6 +73,10 @@ def dataset_cmd(args) -> int:
         report = dataset_info(args.dir, skip_bad=args.skip_bad)
         print(json.dumps(report, indent=2) if args.json else format_info(report))
         return 0
+    if args.action == "export":
+        from nativemem_rl.collectors.lerobot import export_cmd
+
+        return export_cmd(args)
     if not args.out:
         raise SystemExit("dataset build needs --out CACHE")
     result = build_cache(args.dir, args.out, skip_bad=args.skip_bad, force=args.force)
@@ -365,8 +369,10 @@ def build_parser() -> argparse.ArgumentParser:
     add_schedule_flags(p, default=None)
     p.set_defaults(func=collect_cmd)
     p = sub.add_parser("dataset", help=dataset_cmd.__doc__, description=dataset_cmd.__doc__)
-    p.add_argument("action", choices=["info", "build"])
-    p.add_argument("dir", help="folder of episode_*.mcap files")
+    p.add_argument("action", choices=["info", "build", "export"])
+    p.add_argument("dir", help="folder of episode_*.mcap files (build: or a LeRobotDataset v3 folder)")
+    p.add_argument("dest", nargs="?", help="export: the new dataset folder")
+    p.add_argument("--format", choices=["lerobot"], default="lerobot", help="export: LeRobotDataset v3.0")
     p.add_argument("--out", help="cache folder (build)")
     p.add_argument("--skip-bad", action="store_true", help="list and skip unreadable files instead of failing")
     p.add_argument("--force", action="store_true",
