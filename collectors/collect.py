@@ -289,7 +289,7 @@ def _record_invalid(cfg: CollectConfig, out: Path, index: int, trajectory, resul
     """An invalid episode (simulation blow-up): no MCAP file, a marker with the reason instead."""
     step = int(trajectory["next", "privileged", "invalid"].reshape(-1).nonzero()[0])
     nxt = trajectory["next", "privileged"][step]
-    reason = invalid_reason(float(nxt["object_speed"]), float(nxt["object_distance"]))
+    reason = invalid_reason(float(nxt["object_speed"]), float(nxt["object_distance"]), name=nxt.get("blow_up_object", None))
     marker = {"task": cfg.task, "episode_index": index, "seed": episode_seed(index, cfg.seed),
               "collection_seed": cfg.seed, **_behaviour(cfg), **behaviour, "step": step, "reason": reason}
     path = invalid_path(out, index)

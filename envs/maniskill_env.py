@@ -27,14 +27,19 @@ VIEWS = {
     "wrist": ("hand_camera", ("observation", "wrist_image")),
 }
 OBS_MODES = ("rgb", "state")
-ACTION_DIM = 4  # pd_ee_delta_pos: dx, dy, dz, gripper
+ACTION_DIM = 4  # our tasks' pd_ee_delta_pos: dx, dy, dz, gripper (other controllers: the env's action space)
+CONTROL_MODE = "pd_ee_delta_pos"
+REWARD_MODE = "sparse"
 STANDARD_PRIVILEGED_ACTORS = ("cube", "obj", "cubeA", "cubeB", "goal_site", "goal_region")
 NONFINITE_ACTIONS = ("raise", "clamp")
 # Simulation blow-up limits. Nothing in these tasks moves faster than ~1 m/s; an object falling
 # from the table top to the floor (0.9 m) lands at ~4.2 m/s. Every object stays within ~1 m of the
-# env origin (parked cues sit 0.5 m under the table top).
+# env origin or of where some object of the task started (parked cues sit 0.5 m under the table top;
+# other suites park objects 1000 m up and bring them back), so distances are measured from the
+# nearest of the env origin and the start positions of the episode's dynamic actors.
 MAX_OBJECT_SPEED = 10.0  # m/s
 WORKSPACE_RADIUS = 2.0  # m
+OBJECT_NAME_BYTES = 48  # ("privileged", "blow_up_object"): the actor's name, UTF-8, zero-padded
 
 
 def registered_tasks() -> list[str]:
@@ -43,13 +48,29 @@ def registered_tasks() -> list[str]:
     return sorted(REGISTERED_ENVS)
 
 
-def invalid_reason(speed: float, distance: float, *, max_object_speed: float = MAX_OBJECT_SPEED,
+def object_name(value) -> str | None:
+    """The actor name of ``("privileged", "blow_up_object")`` (a uint8 tensor, or already a str)."""
+    if value is None or isinstance(value, str):
+        return value or None
+    raw = bytes(torch.as_tensor(value).reshape(-1).to(torch.uint8).tolist()).rstrip(b"\0")
+    return raw.decode("utf-8", "replace") or None
+
+
+def _name_bytes(name: str) -> list[int]:
+    raw = name.encode("utf-8")[:OBJECT_NAME_BYTES]
+    return list(raw) + [0] * (OBJECT_NAME_BYTES - len(raw))
+
+
+def invalid_reason(speed: float, distance: float, *, name=None, max_object_speed: float = MAX_OBJECT_SPEED,
                    workspace_radius: float = WORKSPACE_RADIUS) -> str:
-    """Words for an invalid step, from its ``("privileged", "object_speed" | "object_distance")``."""
+    """Words for an invalid step, from its ``("privileged", "object_speed" | "object_distance" |
+    "blow_up_object")`` (``name``: the actor nearest to or past the limits, as str or its bytes)."""
+    name = object_name(name)
+    what = f"object {name!r}" if name else "an object"
     if speed == float("inf") or distance == float("inf"):
-        return "simulation blow-up: non-finite simulation state"
-    return (f"simulation blow-up: an object {distance:.2f} m from the env origin moving at {speed:.1f} m/s "
-            f"(limits {workspace_radius} m, {max_object_speed} m/s)")
+        return f"simulation blow-up: non-finite simulation state ({what})"
+    return (f"simulation blow-up: {what} {distance:.2f} m from where the task placed its objects, "
+            f"moving at {speed:.1f} m/s (limits {workspace_radius} m, {max_object_speed} m/s)")
 
 
 SEED_STRIDE = 1_000_003
@@ -69,6 +90,38 @@ def registered_max_steps(task: str) -> int:
     from mani_skill.utils.registration import REGISTERED_ENVS
 
     return REGISTERED_ENVS[task].max_episode_steps or 500
+
+
+def missing_assets(task: str) -> list[tuple[str, str]]:
+    """(asset id, where ManiSkill looks for it) of each asset ``task`` declares and the disk lacks."""
+    from mani_skill.utils import assets
+    from mani_skill.utils.registration import REGISTERED_ENVS
+
+    missing = []
+    for asset_id in REGISTERED_ENVS[task].asset_download_ids or []:
+        ids = (assets.expand_data_group_into_individual_data_source_ids(asset_id)
+               if asset_id in assets.DATA_GROUPS else [asset_id])
+        for source_id in ids:
+            if not assets.is_data_source_downloaded(source_id):
+                source = assets.DATA_SOURCES[source_id]
+                missing.append((source_id, str(source.output_dir / source.target_path)))
+    return missing
+
+
+def check_assets(task: str) -> None:
+    """A clear error instead of ManiSkill's interactive download prompt (which would wait on stdin)."""
+    missing = missing_assets(task)
+    if missing:
+        names = " ".join(sorted({a for a, _ in missing}))
+        where = "; ".join(f"{a} (expected at {path})" for a, path in missing[:5])
+        raise FileNotFoundError(f"task {task!r} needs ManiSkill asset(s) not on disk: {where}. Download them with "
+                                f"`.venv/bin/python -m mani_skill.utils.download_asset {names} -y` "
+                                "(MS_ASSET_DIR sets where they go)")
+
+
+def _no_download_prompt(message):
+    raise FileNotFoundError(f"{message.split(' Would you like')[0]} Download them with "
+                            "`.venv/bin/python -m mani_skill.utils.download_asset <asset id> -y`")
 
 
 def check_task(task: str) -> None:
@@ -114,21 +167,48 @@ class ManiSkillEnv(EnvBase):
             speed and distance of any dynamic actor (inf where not finite);
             ``invalid_reason`` words them. These are sim-state diagnostics,
             stripped with the rest of ``"privileged"``. Collection never stores an
-            invalid episode.
+            invalid episode. Distances are measured from the nearest of the env origin
+            and the reset positions of the episode's dynamic actors, so objects a task
+            parks far away on purpose (and brings back to a start position) are no
+            blow-up; ``("privileged", "blow_up_object")`` (uint8 [B, 48]) names the actor
+            nearest to or past the limits (``object_name`` decodes it).
+        control_mode, reward_mode: ManiSkill's; the action spec is the env's action space
+            (default: our tasks' 4-d ``pd_ee_delta_pos`` and sparse reward).
+        wrappers: callables ``gym_env -> gym_env`` applied in order right after ``gym.make``
+            (e.g. a suite's own wrappers); the env steps through them.
+        suite: a benchmark suite of ``envs.suites`` (e.g. ``"mikasa-vla"``): its controller,
+            reward mode, wrappers and reset seeds, unless given here.
+        reset_seed_base: scheduled episode ``i`` is reset with seed ``reset_seed_base + i``
+            instead of ``episode_seed(i, seed)`` (a suite's own seeding).
     """
 
     def __init__(self, task: str, *, num_envs: int = 1, obs_mode: str = "rgb", image_size: int = 64,
                  views=("base", "wrist"), sim_backend: str = "auto", render_backend: str = "auto",
                  seed: int | None = None, unbatched: bool = False, max_episode_steps: int | None = None,
                  episode_schedule=None, frame_every: int = 1, nonfinite_action: str = "raise",
-                 max_object_speed: float = MAX_OBJECT_SPEED, workspace_radius: float = WORKSPACE_RADIUS, **task_kwargs):
-        self.validate_args(task, obs_mode=obs_mode, views=views, nonfinite_action=nonfinite_action)
+                 max_object_speed: float = MAX_OBJECT_SPEED, workspace_radius: float = WORKSPACE_RADIUS,
+                 control_mode: str | None = None, reward_mode: str | None = None, wrappers=(),
+                 suite: str | None = None, reset_seed_base: int | None = None, **task_kwargs):
+        self.validate_args(task, obs_mode=obs_mode, views=views, nonfinite_action=nonfinite_action, suite=suite)
+        if suite is not None:
+            from .suites import suite_env_kwargs
+
+            protocol = suite_env_kwargs(suite, task)
+            control_mode = control_mode or protocol["control_mode"]
+            reward_mode = reward_mode or protocol["reward_mode"]
+            wrappers = tuple(protocol["wrappers"]) + tuple(wrappers)
+            reset_seed_base = protocol["reset_seed_base"] if reset_seed_base is None else reset_seed_base
+        self.suite = suite
+        self.control_mode = control_mode or CONTROL_MODE
+        self.reward_mode = reward_mode or REWARD_MODE
+        self._reset_seed_base = reset_seed_base
         if unbatched and num_envs != 1:
             raise ValueError("unbatched=True needs num_envs=1")
         self.task = task
         self.nonfinite_action = nonfinite_action
         self.max_object_speed, self.workspace_radius = float(max_object_speed), float(workspace_radius)
         self._dynamic_actors = None
+        self._start_pos = None
         self.obs_mode = obs_mode
         self.views = tuple(views) if obs_mode == "rgb" else ()
         self.unbatched = unbatched
@@ -137,12 +217,24 @@ class ManiSkillEnv(EnvBase):
         sim = resolve_sim_backend(sim_backend)
         render = resolve_render_backend(render_backend, obs_mode)
         sensor_configs = camera_sensor_configs(image_size, render)
-        self._gym_env = gym.make(
-            # Cameras are read by _render_views, only on the steps that need a frame.
-            task, num_envs=num_envs, obs_mode="state",
-            control_mode="pd_ee_delta_pos", reward_mode="sparse", sim_backend=sim,
-            render_backend=render, sensor_configs=sensor_configs, **task_kwargs)
+        from mani_skill.utils import download_asset
+
+        prompt, download_asset.prompt_yes_no = download_asset.prompt_yes_no, _no_download_prompt
+        try:
+            self._gym_env = gym.make(
+                # Cameras are read by _render_views, only on the steps that need a frame.
+                task, num_envs=num_envs, obs_mode="state",
+                control_mode=self.control_mode, reward_mode=self.reward_mode, sim_backend=sim,
+                render_backend=render, sensor_configs=sensor_configs, **task_kwargs)
+        finally:
+            download_asset.prompt_yes_no = prompt
         self.base = self._gym_env.unwrapped
+        try:
+            for wrap in wrappers:
+                self._gym_env = wrap(self._gym_env)
+        except Exception:
+            self.base.close()
+            raise
         if uses_lut_free_pack(sensor_configs) and any(s.render_system.cubemap is not None for s in self.base.scene.sub_scenes):
             self.base.close()
             raise RuntimeError(f"task {task!r} sets an environment map, which the camera shader without the "
@@ -172,9 +264,14 @@ class ManiSkillEnv(EnvBase):
 
     @staticmethod
     def validate_args(task: str, *, obs_mode: str = "rgb", views=("base", "wrist"), nonfinite_action: str = "raise",
-                      **_) -> None:
+                      suite: str | None = None, **_) -> None:
         """Fail early, naming the bad value, before any simulator is started."""
+        if suite is not None:
+            from .suites import suite_env_kwargs
+
+            suite_env_kwargs(suite, task)  # registers the suite's tasks and checks the id
         check_task(task)
+        check_assets(task)
         if nonfinite_action not in NONFINITE_ACTIONS:
             raise ValueError(f"unknown nonfinite_action {nonfinite_action!r}; choose one of {NONFINITE_ACTIONS}")
         if obs_mode not in OBS_MODES:
@@ -197,6 +294,7 @@ class ManiSkillEnv(EnvBase):
         priv["invalid"] = Binary(n=1, shape=(*b, 1), dtype=torch.bool, device=dev)
         priv["object_speed"] = Unbounded(shape=(*b, 1), device=dev)
         priv["object_distance"] = Unbounded(shape=(*b, 1), device=dev)
+        priv["blow_up_object"] = Unbounded(shape=(*b, OBJECT_NAME_BYTES), dtype=torch.uint8, device=dev)
         self.observation_spec = Composite(
             observation=Composite(obs, shape=b, device=dev),
             privileged=Composite(priv, shape=b, device=dev),
@@ -208,13 +306,31 @@ class ManiSkillEnv(EnvBase):
             shape=b, device=dev)
         if self.nonfinite_action == "clamp":
             self.observation_spec["nonfinite_action"] = Binary(n=1, shape=(*b, 1), dtype=torch.bool, device=dev)
-        self.action_spec = Bounded(-1.0, 1.0, shape=(*b, ACTION_DIM), device=dev)
+        self.action_spec = self._action_spec_of_env()
         self.reward_spec = Unbounded(shape=(*b, 1), device=dev)
         self.done_spec = Composite(
             done=Binary(n=1, shape=(*b, 1), dtype=torch.bool, device=dev),
             terminated=Binary(n=1, shape=(*b, 1), dtype=torch.bool, device=dev),
             truncated=Binary(n=1, shape=(*b, 1), dtype=torch.bool, device=dev),
             shape=b, device=dev)
+
+    def _action_spec_of_env(self) -> Bounded:
+        """The env's own (per sub-env) action space as a TorchRL spec."""
+        space = self.base.single_action_space
+        if not isinstance(space, gym.spaces.Box) or len(space.shape) != 1:
+            raise ValueError(f"task {self.task!r} with control mode {self.control_mode!r} has action space {space}; "
+                             "only a flat Box is supported")
+        b, dev = self.batch_size, self.device
+        low, high = torch.as_tensor(space.low, dtype=torch.float32), torch.as_tensor(space.high, dtype=torch.float32)
+        if (low == low[0]).all() and (high == high[0]).all():
+            low, high = float(low[0]), float(high[0])
+        else:
+            low, high = low.expand(*b, -1).clone(), high.expand(*b, -1).clone()
+        return Bounded(low, high, shape=(*b, space.shape[0]), device=dev)
+
+    @property
+    def action_dim(self) -> int:
+        return int(self.action_spec.shape[-1])
 
     # -- reading the simulator -------------------------------------------------
     def _proprio(self) -> torch.Tensor:
@@ -235,26 +351,66 @@ class ManiSkillEnv(EnvBase):
                     priv[f"{name}_grasped"] = agent.is_grasping(actor)[:, None]
         return priv
 
-    def _blow_up(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """-> [N] invalid (the simulation state is not trustworthy), [N] largest object speed (m/s) and
-        distance from the env origin (m) over the dynamic actors, inf where not finite."""
+    def _actors(self) -> list:
         if self._dynamic_actors is None:
             self._dynamic_actors = [a for a in self.base.scene.actors.values() if a.px_body_type == "dynamic"]
-        n = self.base.num_envs
-        speed = torch.zeros(n, device=self.device)
-        distance = torch.zeros(n, device=self.device)
-        for actor in self._dynamic_actors:
-            speed = torch.maximum(speed, actor.get_linear_velocity().norm(dim=-1).nan_to_num(torch.inf))
-            distance = torch.maximum(distance, actor.pose.p.norm(dim=-1).nan_to_num(torch.inf))
-        joints = torch.isfinite(self.base.agent.robot.get_qpos()).all(-1)
-        speed = torch.where(joints, speed, torch.full_like(speed, torch.inf))
-        invalid = (speed > self.max_object_speed) | (distance > self.workspace_radius)
-        return invalid, speed, distance
+            self._actor_names = torch.tensor([_name_bytes(a.name) for a in self._dynamic_actors] or
+                                             [_name_bytes("")], dtype=torch.uint8, device=self.device)
+        return self._dynamic_actors
 
-    def _instructions(self) -> list[str]:
+    def _actor_positions(self) -> torch.Tensor:
+        """[N, K, 3] positions of the K dynamic actors (relative to each env's origin)."""
+        actors = self._actors()
+        if not actors:
+            return torch.zeros(self.base.num_envs, 0, 3, device=self.device)
+        return torch.stack([a.pose.p for a in actors], 1).float()
+
+    def _record_start(self, env_idx=None) -> None:
+        """Remember the reset positions of the dynamic actors (of the envs ``env_idx`` only, if given)."""
+        pos = self._actor_positions().nan_to_num(0.0, posinf=0.0, neginf=0.0)
+        if self._start_pos is None or env_idx is None:
+            self._start_pos = pos.clone()
+        else:
+            self._start_pos[env_idx] = pos[env_idx]
+
+    def _blow_up(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """-> [N] invalid (the simulation state is not trustworthy), [N] largest object speed (m/s) and
+        distance (m) over the dynamic actors, inf where not finite, and [N, 48] the name of the actor
+        nearest to or past the limits. A distance is from the nearest of the env origin and the start
+        positions of the episode's dynamic actors."""
+        actors = self._actors()
+        n, k = self.base.num_envs, len(actors)
+        joints = torch.isfinite(self.base.agent.robot.get_qpos()).all(-1)
+        if k == 0:
+            speed = torch.where(joints, torch.zeros(n, device=self.device), torch.inf)
+            distance = torch.zeros(n, device=self.device)
+            return speed > self.max_object_speed, speed, distance, self._actor_names.expand(n, -1).clone()
+        pos = self._actor_positions()
+        if self._start_pos is None:
+            self._record_start()
+        refs = torch.cat([self._start_pos, torch.zeros(n, 1, 3, device=self.device)], 1)  # [N, K+1, 3]
+        dist = (pos[:, :, None] - refs[:, None]).norm(dim=-1).min(-1).values  # [N, K]
+        dist = torch.where(torch.isfinite(pos).all(-1), dist, torch.inf).nan_to_num(torch.inf)
+        vel = torch.stack([a.get_linear_velocity() for a in actors], 1).float().norm(dim=-1).nan_to_num(torch.inf)
+        vel = torch.where(joints[:, None], vel, torch.inf)
+        worst = torch.maximum(vel / self.max_object_speed, dist / self.workspace_radius).argmax(-1)
+        speed, distance = vel.max(-1).values, dist.max(-1).values
+        invalid = (speed > self.max_object_speed) | (distance > self.workspace_radius)
+        return invalid, speed, distance, self._actor_names[worst]
+
+    def _instructions(self, info: dict | None = None) -> list[str]:
+        """Ours (``instructions``), else the env's own (``language_instruction`` / ``LANGUAGE_INSTRUCTION``,
+        or ``info["language_instruction"]``), else our table of standard tasks, else the task id."""
+        n = self.base.num_envs
         if hasattr(self.base, "instructions"):
             return list(self.base.instructions)
-        return [INSTRUCTIONS.get(self.task, self.task)] * self.base.num_envs
+        for text in (getattr(self.base, "language_instruction", None), getattr(self.base, "LANGUAGE_INSTRUCTION", None),
+                     (info or {}).get("language_instruction")):
+            if isinstance(text, str) and text:
+                return [text] * n
+            if isinstance(text, (list, tuple)) and len(text) == n and all(isinstance(t, str) for t in text):
+                return list(text)
+        return [INSTRUCTIONS.get(self.task, self.task)] * n
 
     def _squeeze(self, x):
         return x[0] if self.unbatched else x
@@ -291,7 +447,7 @@ class ManiSkillEnv(EnvBase):
         out["episode_index"] = torch.full((n, 1), self._episode_index, dtype=torch.long, device=self.device)
         td = TensorDict({k: self._squeeze(v) for k, v in out.items()}, batch_size=self.batch_size,
                         device=self.device)
-        texts = self._instructions()
+        texts = self._instructions(info)
         td.set("language_instruction", NonTensorData(texts[0], device=self.device) if self.unbatched
                else NonTensorStack.from_list(texts))
         return td
@@ -308,22 +464,26 @@ class ManiSkillEnv(EnvBase):
         if self._schedule is not None:
             self._episode_index = self._schedule.pop(0) if self._schedule else -1
             if self._episode_index >= 0:
-                seed = episode_seed(self._episode_index, self._seed_base)
+                seed = (episode_seed(self._episode_index, self._seed_base) if self._reset_seed_base is None
+                        else self._reset_seed_base + self._episode_index)
         obs, info = self._gym_env.reset(seed=seed, options=options)
+        self._record_start(options.get("env_idx"))
         td = self._observation(obs, info)
         zeros = torch.zeros((*self.batch_size, 1), dtype=torch.bool, device=self.device)
         td.update({"done": zeros, "terminated": zeros.clone(), "truncated": zeros.clone(),
                    ("privileged", "invalid"): zeros.clone()})
-        invalid, speed, distance = self._blow_up()
+        invalid, speed, distance, name = self._blow_up()
         td.update({("privileged", "object_speed"): self._squeeze(speed[:, None]),
-                   ("privileged", "object_distance"): self._squeeze(distance[:, None])})
+                   ("privileged", "object_distance"): self._squeeze(distance[:, None]),
+                   ("privileged", "blow_up_object"): self._squeeze(name)})
         if self.nonfinite_action == "clamp":
             td.set("nonfinite_action", zeros.clone())
         return td
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         n = self.base.num_envs
-        action = tensordict.get("action").reshape(n, ACTION_DIM)
+        dim = self.action_dim
+        action = tensordict.get("action").reshape(n, dim)
         nonfinite = ~torch.isfinite(action).all(-1)
         if nonfinite.any():
             if self.nonfinite_action == "raise":
@@ -332,10 +492,10 @@ class ManiSkillEnv(EnvBase):
                                  "nonfinite_action='clamp') replaces them and flags the step)")
             space = self.action_spec.space
             action = torch.where(torch.isnan(action), torch.zeros_like(action), action).clamp(
-                space.low.reshape(-1, ACTION_DIM), space.high.reshape(-1, ACTION_DIM))
+                space.low.reshape(-1, dim), space.high.reshape(-1, dim))
         obs, reward, terminated, _, info = self._gym_env.step(action)
         truncated = self.base.elapsed_steps.reshape(n) >= self.max_episode_steps
-        invalid, speed, distance = self._blow_up()
+        invalid, speed, distance, name = self._blow_up()
         terminated = terminated.reshape(n).bool() | invalid
         td = self._observation(obs, info)
         td.update({
@@ -346,6 +506,7 @@ class ManiSkillEnv(EnvBase):
             ("privileged", "invalid"): self._squeeze(invalid[:, None]),
             ("privileged", "object_speed"): self._squeeze(speed[:, None]),
             ("privileged", "object_distance"): self._squeeze(distance[:, None]),
+            ("privileged", "blow_up_object"): self._squeeze(name),
         })
         if self.nonfinite_action == "clamp":
             td.set("nonfinite_action", self._squeeze(nonfinite[:, None]))

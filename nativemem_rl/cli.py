@@ -160,15 +160,17 @@ def pipeline_cmd(args) -> int:
 
 def eval_cmd(args) -> int:
     """Evaluate a policy on held-out episodes with vectorized envs: success with its 95 percent interval, stages, failures, latency."""
+    from nativemem_rl.envs.suites import suite_protocol
     from nativemem_rl.evaluation import EvalConfig, evaluate, time_limit
 
     out = args.out or str(Path(args.policy if Path(args.policy).is_dir() else "runs") / f"eval_{args.task}")
-    cfg = EvalConfig(task=args.task, policy=args.policy, episodes=args.episodes, num_envs=args.num_envs,
-                     seed=args.seed, query_every=args.query_every, capacity=args.capacity,
+    protocol = suite_protocol(args.suite) if args.suite else {}  # a suite's own episode count and reset seeds
+    cfg = EvalConfig(task=args.task, policy=args.policy, episodes=args.episodes or protocol.get("episodes", 50),
+                     num_envs=args.num_envs, seed=args.seed, query_every=args.query_every, capacity=args.capacity,
                      update_every=args.update_every, override_schedule=args.override_schedule,
                      use_memory=not args.no_memory, sampling=args.sampling, out=out,
                      check_heldout=not args.no_heldout_check, progress=not args.no_progress,
-                     task_kwargs=time_limit(args.max_episode_steps))
+                     task_kwargs={**time_limit(args.max_episode_steps), **({"suite": args.suite} if args.suite else {})})
     report = evaluate(cfg)
     print(Path(out, "eval.md").read_text().split("\n| episode")[0])
     print(f"written: {out}/eval.json, eval.md, eval.png, episodes.png")
@@ -213,8 +215,10 @@ def add_eval_verbs(sub) -> None:
     p = sub.add_parser("eval", help=eval_cmd.__doc__, description=eval_cmd.__doc__)
     p.add_argument("--policy", required=True, help="checkpoint folder, or expert | memory-free | random")
     p.add_argument("--task", required=True, help="e.g. PutBackBlock-v1")
-    p.add_argument("--episodes", type=int, default=50, help="held-out episodes 0..N-1 of --seed (default 50)")
+    p.add_argument("--episodes", type=int, default=0, help="held-out episodes 0..N-1 of --seed (default 50, or the suite's)")
     p.add_argument("--num-envs", type=int, default=2, help="env worker processes (CPU) or batched envs (GPU)")
+    p.add_argument("--suite", choices=["mikasa-vla"], help="a benchmark suite's own protocol: controller, reward, "
+                   "wrappers, reset seeds (mikasa-vla: START_SEED + i) and episode count")
     p.add_argument("--seed", type=int, default=HELDOUT_SEED,
                    help=f"evaluation collection seed (default {HELDOUT_SEED}); checked against the training seeds")
     p.add_argument("--query-every", type=int, default=0,

@@ -118,7 +118,7 @@ class UniformRandom(TensorDictModuleBase):
     in_keys, out_keys = [], ["action"]
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        return tensordict.set("action", torch.rand(*tensordict.batch_size, 4) * 2 - 1)
+        return tensordict.set("action", torch.rand(*tensordict.batch_size, getattr(self, "action_dim", 4)) * 2 - 1)
 
 
 # -- configuration -------------------------------------------------------------------------------------
@@ -229,7 +229,8 @@ def _episode_record(trajectory: TensorDictBase, seed: int, steps_per_frame: int)
         # the reason is a category, so the failure table counts blow-ups together; the numbers go in the detail
         reason = f"simulation blow-up at S{stage}"
         detail = invalid_reason(float(nxt.get(("privileged", "object_speed"))[-1]),
-                                float(nxt.get(("privileged", "object_distance"))[-1]))
+                                float(nxt.get(("privileged", "object_distance"))[-1]),
+                                name=nxt.get(("privileged", "blow_up_object"), [None])[-1])
     elif bool(nxt.get("success")[-1]):
         pass
     elif bool(nxt.get("fail")[-1]):
@@ -253,6 +254,8 @@ def run_episodes(task: str, policy, *, episodes: int, num_envs: int = 2, seed: i
     schedules = [list(range(episodes))[w::workers] for w in range(workers)]
     env = make_scheduled_env(task, schedules, seed=seed, obs_mode=obs_mode, image_size=image_size,
                              **(task_kwargs or {}))
+    if isinstance(getattr(policy, "policy", None), UniformRandom):  # the env's action size (a suite's may differ)
+        policy.policy.action_dim = env.action_spec.shape[-1]
     transforms = ([memory] if memory is not None else []) + [StepCounter()]
     if isinstance(policy, ChunkPolicy):  # transforms before MultiAction run at every control step
         transforms.append(MultiAction(action_key="action", chunk_key=CHUNK_KEY, stack_rewards=False))

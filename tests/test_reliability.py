@@ -254,7 +254,7 @@ def test_blow_up_is_detected_marked_invalid_and_never_stored(tmp_path, monkeypat
     assert hits == ["block"]
     assert sorted(result.written) == [0, 2] and list(result.invalid) == [1]
     print(result.invalid[1])
-    assert result.invalid[1].startswith("simulation blow-up: an object 5.") and "moving at 99." in result.invalid[1]
+    assert result.invalid[1].startswith("simulation blow-up: object 'block' 4.9") and "moving at 99." in result.invalid[1]
     assert sorted(p.name for p in out.iterdir()) == ["episode_000000.mcap", "episode_000001.invalid.json",
                                                      "episode_000002.mcap"]
     for i in (0, 2):
@@ -293,7 +293,7 @@ def test_blow_ups_at_different_speeds_count_as_one_failure_reason_in_an_evaluati
     report = summarize(records, num_stages(TASK), [])
     assert report["failures"] == {"simulation blow-up at S0": 2}
     details = [r["failure_detail"] for r in records[:2]]
-    assert details[0] != details[1] and all(d.startswith("simulation blow-up: an object") for d in details)
+    assert details[0] != details[1] and all(d.startswith("simulation blow-up: object 'block'") for d in details)
     assert records[2]["success"] and records[2]["failure_detail"] is None
     table = markdown({**report, "task": TASK, "policy": "expert", "seed": 0, "num_envs": 1, "query_every": 1,
                       "env_steps_per_s": 0, "heldout": {"checked": False}, "episode_records": records})
