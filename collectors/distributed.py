@@ -8,6 +8,9 @@ collect without waiting for instructions; ``RPCCollector`` drives the workers by
 ``torch.distributed.rpc`` instead. Workers are started by TorchRL's launcher:
 ``"mp"`` (processes on this machine, rank 0 at ``localhost``), ``"submitit"`` (SLURM jobs on
 other machines) or ``"submitit_delayed"``. docs/SCALING.md has the commands.
+``kind="ray"`` is TorchRL's ``RayCollector`` instead: one Ray actor per worker, on the Ray cluster
+at ``ray_address`` or, by default, a local one started on loopback (no dashboard, a small object
+store), shut down with the collector.
 
 Worker ``w`` either plays free episodes (``seeds[w]``) or the episode indices ``schedules[w]``
 (each reset with ``episode_seed(index, seed)``, as collection and the evaluator do, so a
@@ -25,7 +28,11 @@ from nativemem_rl.envs.maniskill_env import ManiSkillEnv
 
 from .policies import make_policy
 
-KINDS = ("distributed", "distributed-sync", "rpc")
+KINDS = ("distributed", "distributed-sync", "rpc", "ray")
+# a local Ray cluster on loopback: nothing listens beyond this machine, no dashboard, a small object store
+RAY_LOCAL_INIT = {"address": None, "_node_ip_address": "127.0.0.1", "include_dashboard": False,
+                  "object_store_memory": 128 * 1024**2, "ignore_reinit_error": True, "log_to_driver": True,
+                  "configure_logging": False}
 LAUNCHERS = ("mp", "submitit", "submitit_delayed")
 
 
@@ -66,7 +73,8 @@ def make_distributed_collector(task: str, *, workers: int = 2, policy="expert", 
                                total_frames: int = -1, kind: str = "distributed", sync: bool = True,
                                launcher: str = "mp", backend: str = "gloo", tcp_port: int | None = None,
                                seed: int = 0, schedules: list[list[int]] | None = None, obs_mode: str = "rgb",
-                               image_size: int = 64, **collector_kwargs):
+                               image_size: int = 64, ray_address: str | None = None, ray_init: dict | None = None,
+                               **collector_kwargs):
     """A TorchRL distributed collector of ``workers`` worker nodes, one single-env collector on each.
 
     Args:
@@ -80,13 +88,15 @@ def make_distributed_collector(task: str, *, workers: int = 2, policy="expert", 
             ``sync=False`` hands out batches first-come first-served) or ``"distributed-sync"``
             (``DistributedSyncCollector``, with its per-worker buffers fixed, see ``_sync_collector_class``) or ``"rpc"`` (``RPCCollector``, torch.distributed.rpc over
             TensorPipe; batches ``[workers, frames_per_batch // workers]`` with ``sync=True``).
+            ``"ray"`` (``RayCollector``: one Ray actor per worker; with ``sync=True`` the batch is
+            ``[workers, frames_per_batch // workers]``).
         launcher, backend, tcp_port: TorchRL's; rank 0 listens on ``tcp_port`` (and the TCPStore on
-            ``tcp_port + 1`` for ``"distributed"``).
+            ``tcp_port + 1`` for ``"distributed"``). Not used by ``"ray"``.
+        ray_address, ray_init: ``"ray"`` only: the cluster to join (default: start a local one with
+            ``RAY_LOCAL_INIT``, ``num_cpus=workers``), and more ``ray.init`` kwargs.
         seed: worker ``w`` is seeded ``seed + w`` (free episodes) or plays ``schedules[w]`` with
             episode seeds of ``seed``.
     """
-    from torchrl.collectors.distributed import DistributedCollector, RPCCollector
-
     checks = [("workers", workers, workers >= 1, ">= 1"), ("kind", kind, kind in KINDS, f"one of {list(KINDS)}"),
               ("launcher", launcher, launcher in LAUNCHERS, f"one of {list(LAUNCHERS)}"),
               ("frames_per_batch", frames_per_batch, frames_per_batch >= workers, f">= workers ({workers})"),
@@ -100,6 +110,12 @@ def make_distributed_collector(task: str, *, workers: int = 2, policy="expert", 
     make_envs = [functools.partial(_worker_env, task, seed if schedules else seed + w,
                                    schedules[w] if schedules else None, env_kwargs) for w in range(workers)]
     policy_factory = functools.partial(_worker_policy, policy, task, seed)
+    if kind == "ray":
+        return _ray_collector(make_envs, policy_factory, workers=workers, frames_per_batch=frames_per_batch,
+                              total_frames=total_frames, sync=sync, ray_address=ray_address, ray_init=ray_init,
+                              **collector_kwargs)
+    from torchrl.collectors.distributed import DistributedCollector, RPCCollector
+
     common = dict(policy_factory=policy_factory, frames_per_batch=frames_per_batch, total_frames=total_frames,
                   launcher=launcher, backend=backend, tcp_port=tcp_port, **collector_kwargs)
     if kind == "distributed":
@@ -109,4 +125,19 @@ def make_distributed_collector(task: str, *, workers: int = 2, policy="expert", 
     return _sync_collector_class()(make_envs, **common)
 
 
-__all__ = ["make_distributed_collector", "KINDS", "LAUNCHERS"]
+def _ray_collector(make_envs, policy_factory, *, workers: int, frames_per_batch: int, total_frames: int, sync: bool,
+                   ray_address: str | None, ray_init: dict | None, **collector_kwargs):
+    try:
+        import ray  # noqa: F401
+    except ImportError as err:
+        raise ImportError(f"kind='ray' needs ray ({err}): pip install ray") from err
+    from torchrl.collectors.distributed import RayCollector
+
+    init = dict(RAY_LOCAL_INIT, num_cpus=workers) if ray_address is None else {"address": ray_address}
+    init.update(ray_init or {})
+    return RayCollector(make_envs, policy_factory=policy_factory, frames_per_batch=frames_per_batch,
+                        total_frames=total_frames, sync=sync, ray_init_config=init,
+                        remote_configs={"num_cpus": 1}, **collector_kwargs)
+
+
+__all__ = ["make_distributed_collector", "KINDS", "LAUNCHERS", "RAY_LOCAL_INIT"]

@@ -83,3 +83,12 @@ if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
 else
   say "nativemem_rl already installed: ok"
 fi
+
+# MIKASA-Robo-VLA (envs/suites/mikasa.py): its own pins (torch 2.2, numpy 1.23, gymnasium 0.29) conflict
+# with this stack, so the package alone, plus colorama, which its wrappers import.
+if ! "$PY" -c 'import mikasa_robo_suite, colorama' 2>/dev/null; then
+  say "installing mikasa-robo-suite==1.0.0 (no dependencies) and colorama"
+  "$PY" -m pip install -q --no-deps mikasa-robo-suite==1.0.0 colorama 2>&1 | { grep -v "^WARNING: Location" || true; }
+else
+  say "mikasa-robo-suite already installed: ok"
+fi
