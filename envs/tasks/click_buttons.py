@@ -60,6 +60,7 @@ class ClickButtonsEnv(MemoryTaskEnv):
     """
 
     BASE_STEPS = 240
+    TASK_STATE = ("button_xy", "order")
     DELAYS_PER_EPISODE = 3
 
     def _load_scene(self, options: dict):
@@ -71,9 +72,13 @@ class ClickButtonsEnv(MemoryTaskEnv):
             self.table_scene.initialize(env_idx)
             self._init_progress(env_idx)
             place_buttons(self, env_idx)
-            for i in env_idx.tolist():
-                names = [BUTTON_NAMES[j] for j in self.order[i].tolist()]
-                self.instructions[i] = f"press the {names[0]}, then the {names[1]}, then the {names[2]} button"
+            self._task_state_restored(env_idx)
+
+    def _task_state_restored(self, env_idx: torch.Tensor) -> None:
+        """The instruction names the order (also after ``set_state_dict`` restored another episode's)."""
+        for i in env_idx.tolist():
+            names = [BUTTON_NAMES[j] for j in self.order[i].tolist()]
+            self.instructions[i] = f"press the {names[0]}, then the {names[1]}, then the {names[2]} button"
 
     def _after_control_step(self):
         self._sync_from_sim()

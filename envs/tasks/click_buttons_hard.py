@@ -48,6 +48,7 @@ class ClickButtonsHardEnv(MemoryTaskEnv):
     """
 
     BASE_STEPS = 240 + CUE_STEPS
+    TASK_STATE = ("button_xy", "order")  # the light show follows from order and elapsed_steps
     DELAYS_PER_EPISODE = 3
 
     def _load_scene(self, options: dict):

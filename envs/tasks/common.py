@@ -5,6 +5,26 @@ camera, controlled with ``pd_ee_delta_pos``. Besides ``success``/``fail`` the
 task records its own progress (stage reached, presses made, original pad, ...)
 in batched tensors, so a closed-loop expert can read it as privileged state and
 label any state a learner visits.
+
+That progress is part of the env state: ``get_state_dict()`` returns ManiSkill's
+physics state (``"actors"``, ``"articulations"``) plus a ``"task"`` entry, one
+float32 tensor ``[num_envs, d]`` per name of ``task_state_names()``: the control
+step (``elapsed_steps``, which the waits' clocks count from), the shared progress
+(``stage_reached``, ``failed``, ``last_event_step``, ``was_pressing``, and
+``grasped`` where the task grasps anything) and the task's own ``TASK_STATE``
+(its layout and recorded progress: whatever ``evaluate()``,
+``privileged_state()`` and the expert read that the physics does not hold). ``set_state_dict()`` restores both, for all sub-envs or those in
+``env_idx`` (rows of the given tensors, as ManiSkill's physics state takes them),
+on the CPU and the GPU sim alike. The flat vector of ``get_state()`` is the
+physics part followed by the task part (names in order, each flattened), and
+``set_state()`` takes such a vector back (a physics-only vector restores the
+physics alone). Restoring the state at step t and calling ``evaluate()`` gives
+step t's outcome, so an episode's states replay it exactly.
+
+``grasped`` holds ``agent.is_grasping`` of each of ``_graspables()`` as of the
+last control step: it reads the contacts of the last physics step, which a
+restored state does not bring back, so the task records the flags there and
+its privileged state reads them.
 """
 
 from __future__ import annotations
@@ -62,6 +82,9 @@ class MemoryTaskEnv(BaseEnv):
     BASE_STEPS = 200
     DELAYS_PER_EPISODE = 1
     NUM_STAGES = 3  # the last stage is success
+    #: the task's own per-env tensors (attribute names) in the "task" state; see the module docstring
+    TASK_STATE: tuple[str, ...] = ()
+    _PROGRESS_STATE = ("stage_reached", "failed", "last_event_step", "was_pressing")
 
     def __init__(self, *args, robot_uids="panda_wristcam", robot_init_qpos_noise=0.02,
                  delay_steps: int = 0, table: str = "plain", **kwargs):
@@ -158,6 +181,71 @@ class MemoryTaskEnv(BaseEnv):
             self.scene._reset_mask = mask
             self.scene._gpu_apply_all()
 
+    # -- the task part of the env state --------------------------------------
+    def task_state_names(self) -> tuple[str, ...]:
+        grasped = ("grasped",) if self._graspables() else ()
+        return ("elapsed_steps", *self._PROGRESS_STATE, *grasped, *self.TASK_STATE)
+
+    def _task_tensor(self, name: str) -> torch.Tensor:
+        return self._elapsed_steps if name == "elapsed_steps" else getattr(self, name)
+
+    def get_task_state(self) -> dict:
+        """{name: float32 [num_envs, d]} of ``task_state_names()`` (empty before the first reset)."""
+        if not hasattr(self, "stage_reached"):
+            return {}
+        n = self.num_envs
+        return {name: self._task_tensor(name).reshape(n, -1).to(torch.float32).clone()
+                for name in self.task_state_names()}
+
+    def set_task_state(self, state: dict, env_idx: torch.Tensor | None = None) -> None:
+        """Restore ``get_task_state()``'s tensors (rows: all sub-envs, or those in ``env_idx``)."""
+        rows = slice(None) if env_idx is None else torch.as_tensor(env_idx, device=self.device).long()
+        missing = [name for name in self.task_state_names() if name not in state]
+        if missing:
+            raise KeyError(f"{type(self).__name__}: task state lacks {missing}")
+        for name in self.task_state_names():
+            current = self._task_tensor(name)
+            value = torch.as_tensor(state[name], device=self.device)
+            value = value.reshape(-1, *current.shape[1:])
+            if current.dtype == torch.bool:
+                value = value > 0.5
+            elif not current.dtype.is_floating_point:
+                value = value.round()
+            current[rows] = value.to(current.dtype)
+        self._task_state_restored(torch.arange(self.num_envs) if env_idx is None else torch.as_tensor(env_idx))
+
+    def _task_state_restored(self, env_idx: torch.Tensor) -> None:
+        """Hook after ``set_task_state``: rebuild what derives from the restored tensors (e.g. instructions)."""
+
+    def get_state_dict(self):
+        state = super().get_state_dict()
+        task = self.get_task_state()
+        if task:
+            state["task"] = task
+        return state
+
+    def set_state_dict(self, state: dict, env_idx: torch.Tensor = None):
+        super().set_state_dict(state, env_idx)
+        if "task" in state:
+            self.set_task_state(state["task"], env_idx)
+
+    def task_state_width(self) -> int:
+        return sum(v.shape[-1] for v in self.get_task_state().values())
+
+    def set_state(self, state, env_idx: torch.Tensor = None):
+        """A flat vector of ``get_state()`` (physics, then task); a physics-only vector sets the physics."""
+        state = torch.as_tensor(state, device=self.device)
+        if state.ndim == 1:
+            state = state[None]
+        super().set_state(state, env_idx)
+        full = sum(v.shape[-1] for v in _leaves(self._init_raw_state))
+        width = self.task_state_width()
+        if width and state.shape[-1] == full:
+            tail, task = state[:, full - width:], {}
+            for name, value in self.get_task_state().items():
+                task[name], tail = tail[:, :value.shape[-1]], tail[:, value.shape[-1]:]
+            self.set_task_state(task, env_idx)
+
     # -- bookkeeping ---------------------------------------------------------
     def _init_progress(self, env_idx: torch.Tensor):
         """(Re)set the per-env progress tensors of the sub-envs in env_idx."""
@@ -167,11 +255,24 @@ class MemoryTaskEnv(BaseEnv):
             self.failed = torch.zeros(n, dtype=torch.bool, device=self.device)
             self.last_event_step = torch.zeros(n, dtype=torch.long, device=self.device)
             self.was_pressing = torch.zeros(n, dtype=torch.bool, device=self.device)
+            self.grasped = torch.zeros(n, len(self._graspables()), dtype=torch.bool, device=self.device)
             self.instructions = [""] * n
         self.stage_reached[env_idx] = 0
         self.failed[env_idx] = False
         self.last_event_step[env_idx] = 0
         self.was_pressing[env_idx] = False
+        self.grasped[env_idx] = False  # the episode starts with the gripper open, away from everything
+
+    def _graspables(self) -> list:
+        """The actors whose grasp the task and its expert read (order of ``grasped``'s columns)."""
+        return []
+
+    def _refresh_grasped(self) -> torch.Tensor:
+        """From ``_after_control_step``: [B, K] ``is_grasping`` of ``_graspables()``, recorded as ``grasped``."""
+        objs = self._graspables()
+        if objs:
+            self.grasped = torch.stack([self.agent.is_grasping(o) for o in objs], -1)
+        return self.grasped
 
     def _tcp_over(self, xy: torch.Tensor) -> torch.Tensor:
         """[B, N] bool: the TCP is inside each of N button footprints [B, N, 2], pressing."""
@@ -236,6 +337,17 @@ class MemoryTaskEnv(BaseEnv):
 
     def compute_normalized_dense_reward(self, obs, action, info):
         return self.compute_dense_reward(obs, action, info) / 3.0
+
+
+def _leaves(state: dict) -> list[torch.Tensor]:
+    """The tensors of a nested state dict, in the order ``flatten_state_dict`` lays them out."""
+    out = []
+    for value in state.values():
+        if isinstance(value, dict):
+            out += _leaves(value)
+        else:
+            out.append(value if value.ndim > 1 else value[:, None])
+    return out
 
 
 def resting_on(obj_pos: torch.Tensor, pad_xy: torch.Tensor, grasped: torch.Tensor) -> torch.Tensor:

@@ -65,6 +65,8 @@ class GroceryCheckoutEnv(MemoryTaskEnv):
     """
 
     BASE_STEPS = 300
+    TASK_STATE = ("slot_xy", "tray_xy", "scanner_xy", "scanned", "in_zone", "all_home", "trip_scanned",
+                  "last_scan_step", "lamp_lit")
     DELAYS_PER_EPISODE = 3
 
     def _build_item(self, i: int):
@@ -156,17 +158,21 @@ class GroceryCheckoutEnv(MemoryTaskEnv):
         return torch.cat([xy, z[:, None]], -1)
 
     def _item_state(self):
-        """([B, N, 3] positions, [B, N] grasped, [B, N] resting in the tray)."""
+        """([B, N, 3] positions, [B, N] grasped as of the last control step, [B, N] resting in the tray)."""
         pos = torch.stack([it.pose.p for it in self.items], 1)
-        grasped = torch.stack([self.agent.is_grasping(it) for it in self.items], -1)
+        grasped = self.grasped.clone()
         half = torch.tensor([item_half_height(i) for i in range(len(ITEMS))], device=self.device)
         inside = ((pos[..., :2] - self.tray_xy[:, None]).abs()
                   <= torch.tensor(TRAY_HALF[:2], device=self.device)).all(-1)
         low = pos[..., 2] <= 2 * TRAY_HALF[2] + half + 0.01
         return pos, grasped, inside & low & ~grasped
 
+    def _graspables(self) -> list:
+        return list(self.items)
+
     def _after_control_step(self):
         self._sync_from_sim()
+        self._refresh_grasped()
         pos, grasped, home = self._item_state()
         step = self.elapsed_steps.to(torch.long)
         zone = (((pos[..., :2] - self.scanner_xy[:, None]).abs() <= SCANNER_HALF).all(-1)

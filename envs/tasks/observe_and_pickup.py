@@ -66,6 +66,7 @@ class ObserveAndPickupEnv(MemoryTaskEnv):
 
     NUM_STAGES = 2
     BASE_STEPS = 170 + DISPLAY_STEPS
+    TASK_STATE = ("target_kind", "slot_of_kind", "bin_xy")
     DELAYS_PER_EPISODE = 1
 
     def __init__(self, *args, num_kinds: int = 3, **kwargs):
@@ -144,6 +145,9 @@ class ObserveAndPickupEnv(MemoryTaskEnv):
                 self.instructions[i] = ("look at the object on the stand, then put the matching object "
                                         "from the table into the bin")
 
+    def _graspables(self) -> list:
+        return list(self.candidates)
+
     @staticmethod
     def _kind_q(kind: int):
         return UPRIGHT_Q if KINDS[kind][3] == "cylinder" else (1.0, 0.0, 0.0, 0.0)
@@ -163,7 +167,7 @@ class ObserveAndPickupEnv(MemoryTaskEnv):
                 p[:, 2] = torch.where(hide, HIDDEN_Z, p[:, 2])
                 moves.append((copy, p, self._kind_q(i)))
             self._move_actors(moves)
-        grasped = torch.stack([self.agent.is_grasping(c) for c in self.candidates], -1)  # [B, K]
+        grasped = self._refresh_grasped()  # [B, K]
         rows = torch.arange(self.num_envs, device=self.device)
         right = grasped[rows, self.target_kind]
         wrong = (grasped & (torch.arange(self.num_kinds, device=self.device) != self.target_kind[:, None])).any(-1)
@@ -180,7 +184,7 @@ class ObserveAndPickupEnv(MemoryTaskEnv):
         return {
             **self._robot_privileged(),
             "object_pos": torch.stack([c.pose.p for c in self.candidates], 1).clone(),
-            "object_grasped": torch.stack([self.agent.is_grasping(c) for c in self.candidates], -1),
+            "object_grasped": self.grasped.clone(),
             "object_half_height": torch.tensor([kind_half_height(i) for i in range(self.num_kinds)],
                                                device=self.device).expand(self.num_envs, -1).clone(),
             "target_kind": self.target_kind[:, None].clone(),

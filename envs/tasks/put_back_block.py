@@ -52,6 +52,7 @@ class PutBackBlockEnv(MemoryTaskEnv):
     """
 
     BASE_STEPS = 260
+    TASK_STATE = ("pad_xy", "centre_xy", "button_xy", "original_pad")
     DELAYS_PER_EPISODE = 1
 
     def __init__(self, *args, num_pads: int = 3, **kwargs):
@@ -103,9 +104,12 @@ class PutBackBlockEnv(MemoryTaskEnv):
                 self.instructions[i] = ("move the block to the centre pad, press the button, "
                                         "then put the block back on the pad it came from")
 
+    def _graspables(self) -> list:
+        return [self.block]
+
     def _after_control_step(self):
         self._sync_from_sim()
-        grasped = self.agent.is_grasping(self.block)
+        grasped = self._refresh_grasped()[:, 0]
         block = self.block.pose.p
         on_centre = resting_on(block, self.centre_xy[:, None], grasped)[:, 0]
         on_pad = resting_on(block, self.pad_xy, grasped)  # [B, K]
@@ -124,7 +128,7 @@ class PutBackBlockEnv(MemoryTaskEnv):
         return {
             **self._robot_privileged(),
             "block_pos": self.block.pose.p.clone(),
-            "block_grasped": self.agent.is_grasping(self.block)[:, None],
+            "block_grasped": self.grasped.clone(),
             "pad_xy": self.pad_xy.clone(),
             "centre_xy": self.centre_xy.clone(),
             "button_xy": self.button_xy.clone(),

@@ -73,6 +73,7 @@ class SwapBlocksEnv(MemoryTaskEnv):
     """
 
     BASE_STEPS = 250
+    TASK_STATE = ("pad_xy", "start_pad", "resting_pads", "still_steps", "prev_tcp")
     # four waits at decision points, and the hold-still judgement, which lasts longer than one
     DELAYS_PER_EPISODE = 5
 
@@ -119,9 +120,12 @@ class SwapBlocksEnv(MemoryTaskEnv):
                 self.instructions[i] = ("swap the red and the blue block's pads using the free pad, "
                                         "then return home and hold still")
 
+    def _graspables(self) -> list:
+        return list(self.blocks)
+
     def _block_pads(self):
-        """([B, 2] long pad under each block or -1, [B, 2] bool grasped)."""
-        grasped = torch.stack([self.agent.is_grasping(blk) for blk in self.blocks], -1)
+        """([B, 2] long pad under each block or -1, [B, 2] bool grasped as of the last control step)."""
+        grasped = self.grasped.clone()
         pads = []
         for n, blk in enumerate(self.blocks):
             on = resting_on(blk.pose.p, self.pad_xy, grasped[:, n])  # [B, 3]
@@ -130,6 +134,7 @@ class SwapBlocksEnv(MemoryTaskEnv):
 
     def _after_control_step(self):
         self._sync_from_sim()
+        self._refresh_grasped()
         pads, grasped = self._block_pads()
         settled_blocks = (pads >= 0).all(-1) & (pads[:, 0] != pads[:, 1]) & ~grasped.any(-1)
         # A move is done when both blocks rest on pads in a new placement.
