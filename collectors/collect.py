@@ -32,7 +32,7 @@ from nativemem_rl.envs import SCENE_LABEL_KEY, scene_labels, strip_privileged
 from nativemem_rl.envs.factory import make_scheduled_env
 from nativemem_rl.envs.maniskill_env import check_task, episode_seed, invalid_reason
 from .fields import from_dict
-from .mcap_episodes import EpisodeFileError, read_metadata, write_episode
+from .mcap_episodes import SIM_STATE_KEY, EpisodeFileError, read_metadata, write_episode
 from .policies import SAMPLING, SCRIPTED, is_checkpoint, make_policy
 
 EPISODE_FILE = re.compile(r"^episode_(\d{6})\.mcap$")
@@ -262,6 +262,8 @@ def _collect_pass(cfg: CollectConfig, run: _Run, out: Path, todo: list[int], res
             labels = scene_labels(trajectory.get("privileged"))
             if labels.shape[-1]:  # where things are at each step: a training label, never a policy input
                 episode.set(SCENE_LABEL_KEY, labels)
+            for root in ((), ("next",)):  # the env state of every frame, so the episode can be replayed
+                episode.set((*root, *SIM_STATE_KEY), trajectory.get((*root, "privileged", "sim_state")))
             success = bool(episode["next", "success"][-1])
             write_episode(episode_path(out, index), episode, {
                 "task": cfg.task, "episode_index": index, "seed": episode_seed(index, cfg.seed),

@@ -15,7 +15,18 @@ topic                  schema                     content
 /task/step             google.protobuf.Struct     stage, success, fail, done flags after reset
                                                   (t=0) and each step's outcome and reward
 /task/events           foxglove.Log               instruction, stage changes, success/fail
+/sim/state             google.protobuf.BytesValue the env state, frames 0..T (if any; see below)
 =====================  =========================  =====================================
+
+``/sim/state`` holds, per frame, ``env.get_state()`` of the simulator (ManiSkill's
+flat state vector: 13 numbers per non-static actor (pose, velocities), then each
+articulation's root pose, velocities, qpos and qvel; a memory task appends its
+progress, ``envs/tasks/common.py``) as little-endian float32 bytes, ``sim_state_dim``
+(metadata) of them. ``env.set_state(vector)`` of an env made with the episode's
+task and ``env_kwargs`` restores that moment, physics and progress alike, so the
+file can be replayed or re-rendered (``collectors/replay.py``). It is read back as
+``("sim", "state")`` (and ``("next", "sim", "state")``); files written without it
+read as before, without that key.
 
 Frame ``t`` is logged at simulation time ``t / control_freq``; the outcome of
 step ``t`` at the time of frame ``t + 1``. The episode metadata (task id, seed,
@@ -39,6 +50,7 @@ import torch
 from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
 from foxglove_schemas_protobuf.Log_pb2 import Log
 from google.protobuf.struct_pb2 import Struct
+from google.protobuf.wrappers_pb2 import BytesValue
 from mcap.exceptions import McapError
 from mcap.reader import NonSeekingReader
 from mcap.well_known import MessageEncoding
@@ -52,10 +64,12 @@ CAMERA_TOPICS = {("observation", "image"): "/camera/base", ("observation", "wris
 STATE_TOPIC, ACTION_TOPIC, EXPERT_TOPIC = "/robot/state", "/action", "/expert/action"
 SCENE_TOPIC, SCENE_KEY = "/label/scene", ("label", "scene")
 STEP_TOPIC, EVENT_TOPIC = "/task/step", "/task/events"
+SIM_STATE_TOPIC, SIM_STATE_KEY = "/sim/state", ("sim", "state")
 SCHEMAS = {
     "/camera/base": "foxglove.CompressedImage", "/camera/wrist": "foxglove.CompressedImage",
     STATE_TOPIC: "google.protobuf.Struct", ACTION_TOPIC: "google.protobuf.Struct",
     EXPERT_TOPIC: "google.protobuf.Struct", SCENE_TOPIC: "google.protobuf.Struct", STEP_TOPIC: "google.protobuf.Struct", EVENT_TOPIC: "foxglove.Log",
+    SIM_STATE_TOPIC: "google.protobuf.BytesValue",
 }
 REQUIRED_TOPICS = (STATE_TOPIC, ACTION_TOPIC, STEP_TOPIC, EVENT_TOPIC)
 STEP_FIELDS = {"reward": torch.float32, "stage": torch.int64, "success": torch.bool, "fail": torch.bool,
@@ -160,6 +174,12 @@ def write_episode(path: str | Path, episode: TensorDictBase, meta: dict, *, imag
         if SCENE_KEY in keys:
             for t, labels in enumerate(episode.get(SCENE_KEY)):
                 put(SCENE_TOPIC, Struct, _struct(scene=labels.double()), t)
+        sim_state_dim = None
+        if SIM_STATE_KEY in keys:
+            sim = torch.cat([episode.get(SIM_STATE_KEY), episode.get(("next", *SIM_STATE_KEY))[-1:]])
+            sim_state_dim = sim.shape[-1]
+            for t, state in enumerate(sim.float().cpu().numpy().astype("<f4")):
+                put(SIM_STATE_TOPIC, BytesValue, BytesValue(value=state.tobytes()), t)
         nxt = episode.get("next")
         # message 0 is the state after reset (root of step 0), message t+1 the outcome of step t
         first = {k: episode.get(k)[0].reshape(()).item() if k in episode.keys() else 0 for k in STEP_FIELDS}
@@ -186,7 +206,7 @@ def write_episode(path: str | Path, episode: TensorDictBase, meta: dict, *, imag
         # what this file holds wins over ``meta`` (which may be the metadata of an episode read back)
         full_meta = {"packages": package_versions(), **meta, "format_version": FORMAT_VERSION, "length": length,
                      "image_format": image_format, "views": [CAMERA_TOPICS[k] for k in CAMERA_TOPICS if k in keys],
-                     "topics": sorted(channels)}
+                     "topics": sorted(channels), **({"sim_state_dim": sim_state_dim} if sim_state_dim else {})}
         writer.add_metadata("episode", {k: json.dumps(v) for k, v in full_meta.items()})
         writer.finish()
         stream.flush()
@@ -295,6 +315,8 @@ def _episode_from_messages(path: Path, messages: dict, meta: dict) -> TensorDict
         counts[EXPERT_TOPIC] = len(messages[EXPERT_TOPIC]) + 1
     if SCENE_TOPIC in messages:
         counts[SCENE_TOPIC] = len(messages[SCENE_TOPIC]) + 1
+    if SIM_STATE_TOPIC in messages:
+        counts[SIM_STATE_TOPIC] = len(messages[SIM_STATE_TOPIC])
     bad = {t: c for t, c in counts.items() if c != length + 1}
     if bad:
         raise EpisodeFileError(path, f"message counts {bad} do not match {length} steps")
@@ -324,6 +346,15 @@ def _episode_from_messages(path: Path, messages: dict, meta: dict) -> TensorDict
         td.set(("expert", "action"), vectors(EXPERT_TOPIC, "action"))
     if SCENE_TOPIC in messages:
         td.set(SCENE_KEY, vectors(SCENE_TOPIC, "scene"))
+    if SIM_STATE_TOPIC in messages:
+        dim = meta.get("sim_state_dim")
+        if any(len(m.value) != 4 * dim for m in messages[SIM_STATE_TOPIC]) if isinstance(dim, int) else True:
+            raise EpisodeFileError(path, f"channel {SIM_STATE_TOPIC}: messages are not {dim!r} float32 numbers each "
+                                         "(metadata sim_state_dim)")
+        sim = torch.from_numpy(np.stack([np.frombuffer(m.value, dtype="<f4") for m in messages[SIM_STATE_TOPIC]])
+                               .astype(np.float32))
+        td.set(SIM_STATE_KEY, sim[:-1])
+        nxt.set(SIM_STATE_KEY, sim[1:])
     for name, dtype in STEP_FIELDS.items():
         values = torch.tensor([m[name] for m in messages[STEP_TOPIC]], dtype=torch.float64).to(dtype)
         nxt.set(name, values[1:].reshape(length, 1))

@@ -197,6 +197,8 @@ class ManiSkillEnv(EnvBase):
         priv["invalid"] = Binary(n=1, shape=(*b, 1), dtype=torch.bool, device=dev)
         priv["object_speed"] = Unbounded(shape=(*b, 1), device=dev)
         priv["object_distance"] = Unbounded(shape=(*b, 1), device=dev)
+        # the whole env state (ManiSkill's get_state(); a memory task appends its progress): an episode replays from it
+        priv["sim_state"] = Unbounded(shape=(*b, self.base.get_state().shape[-1]), device=dev)
         self.observation_spec = Composite(
             observation=Composite(obs, shape=b, device=dev),
             privileged=Composite(priv, shape=b, device=dev),
@@ -282,6 +284,7 @@ class ManiSkillEnv(EnvBase):
         out[("observation", "state")] = self._proprio()
         for k, v in self._privileged().items():
             out[("privileged", k)] = v
+        out[("privileged", "sim_state")] = self.base.get_state().float()
         success = info.get("success", torch.zeros(n, dtype=torch.bool, device=self.device))
         fail = info.get("fail", torch.zeros(n, dtype=torch.bool, device=self.device))
         stage = info.get("stage", success.long())

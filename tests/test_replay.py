@@ -5,7 +5,11 @@ import pytest
 import torch
 from torchrl.envs.utils import step_mdp
 
-from nativemem_rl.envs import MEMORY_TASKS, make_env, make_expert
+from nativemem_rl.collectors.collect import CollectConfig, collect
+from nativemem_rl.collectors.mcap_episodes import (SIM_STATE_KEY, SIM_STATE_TOPIC, EpisodeFileError, read_episode,
+                                                   write_episode)
+from nativemem_rl.collectors.replay import render_dataset, replay_episode, stored_outcomes
+from nativemem_rl.envs import MEMORY_TASKS, make_env, make_expert, strip_privileged
 
 
 def _moment(env, expert, td):
@@ -59,3 +63,65 @@ def test_restored_state_brings_back_the_progress_of_its_moment(task):
         base.set_state(flat)
         _assert_same(moment, _moment(env, expert, td), f"{task} stage {stage} (flat state)")
     env.close()
+
+
+@pytest.mark.parametrize("task", MEMORY_TASKS)
+def test_a_stored_episode_replays_its_stages_and_success_step_by_step(task, tmp_path):
+    collect(CollectConfig(task=task, episodes=1, out=str(tmp_path), obs_mode="state", progress=False))
+    path = tmp_path / "episode_000000.mcap"
+    episode, meta = read_episode(path)
+    states = episode.get(SIM_STATE_KEY)
+    assert states.dtype == torch.float32 and meta["sim_state_dim"] == states.shape[-1]
+    assert SIM_STATE_TOPIC in meta["topics"]
+    stored = stored_outcomes(episode)
+    assert bool(stored["success"][-1]) and len(set(stored["stage"].tolist())) > 2, f"{task}: {stored}"
+    replayed = replay_episode(path)
+    for key in stored:
+        bad = (stored[key] != replayed[key]).nonzero().reshape(-1).tolist()
+        assert not bad, f"{task}: replayed {key} differs from the stored one at frames {bad[:10]}"
+
+
+def _short_episode(task, steps, image_size=64):
+    env = make_env(task, obs_mode="rgb", image_size=image_size, seed=3)
+    rollout = env.rollout(steps, make_expert(task))[0]
+    env.close()
+    episode = strip_privileged(rollout.exclude("episode_index"))
+    for root in ((), ("next",)):
+        episode.set((*root, *SIM_STATE_KEY), rollout.get((*root, "privileged", "sim_state")))
+    meta = {"task": task, "env_kwargs": {"obs_mode": "rgb", "image_size": image_size}, "control_freq": 20,
+            "instruction": rollout["language_instruction"][0]}
+    return rollout, episode, meta
+
+
+def test_files_without_states_stay_readable_and_are_refused_by_replay_and_render(tmp_path):
+    _, episode, meta = _short_episode("ClickButtons-v1", 3)
+    (tmp_path / "old").mkdir()
+    old = write_episode(tmp_path / "old" / "episode_000000.mcap",
+                        episode.exclude(SIM_STATE_KEY[0], ("next", SIM_STATE_KEY[0])), meta)
+    td, read_meta = read_episode(old)
+    assert SIM_STATE_KEY not in td.keys(include_nested=True) and "sim_state_dim" not in read_meta
+    assert torch.equal(td["observation", "image"], episode["observation", "image"])
+    for call in (lambda: replay_episode(old), lambda: render_dataset(old.parent, tmp_path / "new", image_size=32)):
+        with pytest.raises(EpisodeFileError, match="episode_000000.mcap.*no /sim/state"):
+            call()
+    assert not (tmp_path / "new").exists()
+
+
+def test_rerendering_at_the_same_size_gives_the_stored_frames_and_copies_the_rest(tmp_path):
+    rollout, episode, meta = _short_episode("PutBackBlock-v1", 6)
+    (tmp_path / "src").mkdir()
+    write_episode(tmp_path / "src" / "episode_000000.mcap", episode, meta)
+    same = render_dataset(tmp_path / "src", tmp_path / "same", image_size=64)[0]
+    small = render_dataset(tmp_path / "src", tmp_path / "small", image_size=32)[0]
+    original, _ = read_episode(tmp_path / "src" / "episode_000000.mcap")
+    again, again_meta = read_episode(same)
+    for key in [("observation", "image"), ("observation", "wrist_image")]:
+        for root in ((), ("next",)):
+            diff = (again[(*root, *key)].float() - original[(*root, *key)].float()).abs()
+            assert diff.max() <= 2, f"{key}: re-rendered frames differ by up to {diff.max()}"
+    for key in [("observation", "state"), "action", SIM_STATE_KEY, ("next", "stage"), ("next", "success")]:
+        assert torch.equal(again[key], original[key]), key
+    assert again_meta["rendered_from"] == "episode_000000.mcap" and again_meta["instruction"] == meta["instruction"]
+    shrunk, small_meta = read_episode(small)
+    assert shrunk["observation", "image"].shape[-2:] == (32, 32) and small_meta["env_kwargs"]["image_size"] == 32
+    assert torch.equal(shrunk[SIM_STATE_KEY], original[SIM_STATE_KEY])
