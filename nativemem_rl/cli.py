@@ -63,8 +63,8 @@ def collect_cmd(args) -> int:
 
 
 def dataset_cmd(args) -> int:
-    """Inspect an MCAP episode folder or build its TensorDict memmap cache (a rebuild reads only the added and
-    changed files)."""
+    """Inspect an MCAP episode folder, build its TensorDict memmap cache (a rebuild reads only the added and
+    changed files) or render its episodes anew from their stored states (render --out NEW --image-size S)."""
     from dataclasses import asdict
 
     from nativemem_rl.collectors.dataset import build_cache, dataset_info, format_info
@@ -74,7 +74,13 @@ def dataset_cmd(args) -> int:
         print(json.dumps(report, indent=2) if args.json else format_info(report))
         return 0
     if not args.out:
-        raise SystemExit("dataset build needs --out CACHE")
+        raise SystemExit(f"dataset {args.action} needs --out FOLDER")
+    if args.action == "render":  # new episode files with frames rendered from the stored states
+        from nativemem_rl.collectors.replay import render_dataset
+
+        written = render_dataset(args.dir, args.out, image_size=args.image_size)
+        print(f"rendered {len(written)} episode(s) at {args.image_size}x{args.image_size} into {args.out}")
+        return 0
     result = build_cache(args.dir, args.out, skip_bad=args.skip_bad, force=args.force)
     if args.json:
         print(json.dumps(asdict(result), indent=2))
@@ -363,9 +369,10 @@ def build_parser() -> argparse.ArgumentParser:
     add_schedule_flags(p, default=None)
     p.set_defaults(func=collect_cmd)
     p = sub.add_parser("dataset", help=dataset_cmd.__doc__, description=dataset_cmd.__doc__)
-    p.add_argument("action", choices=["info", "build"])
+    p.add_argument("action", choices=["info", "build", "render"])
     p.add_argument("dir", help="folder of episode_*.mcap files")
-    p.add_argument("--out", help="cache folder (build)")
+    p.add_argument("--out", help="cache folder (build), new episode folder (render)")
+    p.add_argument("--image-size", type=int, default=64, help="render: camera resolution of the new frames")
     p.add_argument("--skip-bad", action="store_true", help="list and skip unreadable files instead of failing")
     p.add_argument("--force", action="store_true",
                    help="build: read every episode file again (by default only added and changed files are read)")

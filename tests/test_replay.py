@@ -112,7 +112,10 @@ def test_rerendering_at_the_same_size_gives_the_stored_frames_and_copies_the_res
     (tmp_path / "src").mkdir()
     write_episode(tmp_path / "src" / "episode_000000.mcap", episode, meta)
     same = render_dataset(tmp_path / "src", tmp_path / "same", image_size=64)[0]
-    small = render_dataset(tmp_path / "src", tmp_path / "small", image_size=32)[0]
+    from nativemem_rl.cli import main
+
+    assert main(["dataset", "render", str(tmp_path / "src"), "--out", str(tmp_path / "small"), "--image-size", "32"]) == 0
+    small = tmp_path / "small" / "episode_000000.mcap"
     original, _ = read_episode(tmp_path / "src" / "episode_000000.mcap")
     again, again_meta = read_episode(same)
     for key in [("observation", "image"), ("observation", "wrist_image")]:
