@@ -62,6 +62,9 @@ def test_restored_state_brings_back_the_progress_of_its_moment(task):
         base.set_state_dict(saved[max(saved)][0])  # away again, then back through the flat vector
         base.set_state(flat)
         _assert_same(moment, _moment(env, expert, td), f"{task} stage {stage} (flat state)")
+        base.set_state_dict(saved[max(saved)][0])  # and for the sub-envs named (the rows given)
+        base.set_state_dict(state, env_idx=torch.tensor([0]))
+        _assert_same(moment, _moment(env, expert, td), f"{task} stage {stage} (env_idx)")
     env.close()
 
 

@@ -13,12 +13,15 @@ class ScriptedExpert(TensorDictModuleBase):
     """Closed-loop expert: each action is computed from the current privileged state.
 
     The task records its own progress (stage, original pad, presses), so the expert
-    keeps no episode state and can label any state a learner reaches.
+    keeps no episode state and can label any state a learner reaches; after
+    ``env.set_state_dict`` (which restores that progress too) its next action is
+    the one of the restored moment.
 
     ``memory_free=True`` gives the same expert denied the recorded progress that the
     current scene does not show: at each decision point it draws a uniform guess
     (kept until the next decision point), which is what a policy acting on the
-    current state alone can do at best.
+    current state alone can do at best. That guess is the expert's, not the env's:
+    a restored state keeps the current guess until the next decision point.
     """
 
     #: privileged fields this expert reads
