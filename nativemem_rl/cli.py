@@ -69,8 +69,8 @@ def _some(names: list[str], shown: int = 3) -> str:
 
 
 def dataset_cmd(args) -> int:
-    """Inspect an MCAP episode folder or build its TensorDict memmap cache (a rebuild reads only the added and
-    changed files)."""
+    """Inspect an MCAP episode folder, build its TensorDict memmap cache (a rebuild reads only the added and
+    changed files) or render its episodes anew from their stored states (render --out NEW --image-size S)."""
     from dataclasses import asdict
 
     from nativemem_rl.collectors.dataset import build_cache, dataset_info, format_info
@@ -84,7 +84,13 @@ def dataset_cmd(args) -> int:
 
         return export_cmd(args)
     if not args.out:
-        raise SystemExit("dataset build needs --out CACHE")
+        raise SystemExit(f"dataset {args.action} needs --out FOLDER")
+    if args.action == "render":  # new episode files with frames rendered from the stored states
+        from nativemem_rl.collectors.replay import render_dataset
+
+        written = render_dataset(args.dir, args.out, image_size=args.image_size)
+        print(f"rendered {len(written)} episode(s) at {args.image_size}x{args.image_size} into {args.out}")
+        return 0
     result = build_cache(args.dir, args.out, skip_bad=args.skip_bad, force=args.force)
     if args.json:
         print(json.dumps(asdict(result), indent=2))
@@ -379,11 +385,12 @@ def build_parser() -> argparse.ArgumentParser:
     add_schedule_flags(p, default=None)
     p.set_defaults(func=collect_cmd)
     p = sub.add_parser("dataset", help=dataset_cmd.__doc__, description=dataset_cmd.__doc__)
-    p.add_argument("action", choices=["info", "build", "export"])
+    p.add_argument("action", choices=["info", "build", "export", "render"])
     p.add_argument("dir", help="folder of episode_*.mcap files (build: or a LeRobotDataset v3 folder)")
     p.add_argument("dest", nargs="?", help="export: the new dataset folder")
     p.add_argument("--format", choices=["lerobot"], default="lerobot", help="export: LeRobotDataset v3.0")
-    p.add_argument("--out", help="cache folder (build)")
+    p.add_argument("--out", help="cache folder (build), new episode folder (render)")
+    p.add_argument("--image-size", type=int, default=64, help="render: camera resolution of the new frames")
     p.add_argument("--skip-bad", action="store_true", help="list and skip unreadable files instead of failing")
     p.add_argument("--force", action="store_true",
                    help="build: read every episode file again (by default only added and changed files are read)")
