@@ -29,6 +29,7 @@ from nativemem_rl.envs.factory import make_scheduled_env
 from nativemem_rl.envs.maniskill_env import check_task, episode_seed, invalid_reason
 from nativemem_rl.memory import MemoryTokens
 
+from .folder_lock import lock_folder
 from .mcap_episodes import EpisodeFileError, read_metadata, write_episode
 from .policies import SAMPLING, SCRIPTED, is_checkpoint, load_learned, make_policy
 
@@ -180,7 +181,11 @@ def _same_setting(recorded, wanted) -> bool:
 
 def collect(cfg: CollectConfig) -> CollectResult:
     out = Path(cfg.out)
-    out.mkdir(parents=True, exist_ok=True)
+    with lock_folder(out, f"nativemem collect {cfg.task}"):  # one writer per folder: a second one refuses
+        return _collect_into(cfg, out)
+
+
+def _collect_into(cfg: CollectConfig, out: Path) -> CollectResult:
     existing = completed_indices(out, cfg)
     if existing and not cfg.resume:
         raise FileExistsError(f"{out} already holds {len(existing)} episode(s); pass --resume to complete the set "

@@ -38,6 +38,7 @@ from torchrl.data import SliceSampler, TensorDictReplayBuffer, TensorStorage
 from torchrl.data.replay_buffers.samplers import RandomSampler
 from torchrl.envs import Transform
 
+from .folder_lock import LOCK_FILE, lock_folder
 from .mcap_episodes import EpisodeFileError, read_episode, read_metadata
 
 MANIFEST = "manifest.json"
@@ -128,7 +129,7 @@ def _key_name(key: str | tuple[str, ...]) -> str:
 
 def _cache_contents(out: Path) -> set[str]:
     """What a build may replace in ``out``: its manifest, its storage folder and the token caches."""
-    return {MANIFEST, STORAGE_DIR} | {p.name for p in out.glob(TOKEN_CACHES)}
+    return {MANIFEST, STORAGE_DIR, LOCK_FILE} | {p.name for p in out.glob(TOKEN_CACHES)}
 
 
 def check_cache_folder(src: Path, out: Path) -> None:
@@ -140,7 +141,7 @@ def check_cache_folder(src: Path, out: Path) -> None:
                          f"(e.g. {src.parent / (src.name + '_cache')})")
     if out.exists() and not out.is_dir():
         raise ValueError(f"--out {out} is a file, not a cache folder")
-    if not out.is_dir() or not any(out.iterdir()):
+    if not out.is_dir() or not any(p.name != LOCK_FILE for p in out.iterdir()):
         return
     if not (out / MANIFEST).is_file():
         raise ValueError(f"--out {out} is a folder with other files and not a dataset cache (no {MANIFEST}); "
@@ -228,6 +229,12 @@ def build_cache(src: str | Path, out: str | Path, *, skip_bad: bool = False, for
     src, out = Path(src), Path(out)
     files = episode_files(src)
     check_cache_folder(src, out)
+    with lock_folder(out, "nativemem dataset build"):  # one writer per folder: a second build refuses
+        check_cache_folder(src, out)  # again: another build may have written it meanwhile
+        return _build_locked(src, out, files, skip_bad=skip_bad, force=force)
+
+
+def _build_locked(src: Path, out: Path, files: list[Path], *, skip_bad: bool, force: bool) -> BuildResult:
     sums = {p.name: sha256(p) for p in files}
     old = json.loads((out / MANIFEST).read_text()) if (out / MANIFEST).is_file() else None
     old_sums = {f["name"]: f["sha256"] for f in old["files"]} if old else {}

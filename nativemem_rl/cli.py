@@ -349,7 +349,9 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-USER_ERRORS = (ValueError, KeyError, TypeError, FileExistsError, FileNotFoundError)
+from nativemem_rl.collectors.folder_lock import FolderInUseError  # noqa: E402 - light (fcntl, os)
+
+USER_ERRORS = (ValueError, KeyError, TypeError, FileExistsError, FileNotFoundError, FolderInUseError)
 
 
 def main(argv=None) -> int:

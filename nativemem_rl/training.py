@@ -469,8 +469,10 @@ def train(cfg: TrainConfig, *, evaluate: Evaluate | None = None, given_model: di
 
     ``stop_after`` ends the run early after that many total steps, as a kill would (used by tests)."""
     from .collectors.dataset import EpisodeDataset
+    from .collectors.folder_lock import lock_folder
 
     out = Path(cfg.run.out)
+    _lock = lock_folder(out, f"nativemem train stage {cfg.stage.stage}")  # noqa: F841 - held until train returns
     threads = torch.get_num_threads()
     torch.set_num_threads(cfg.run.threads)
     try:
