@@ -8,6 +8,12 @@ A checkpoint is a folder::
 
 Loading checks the format and version, then every tensor's presence and shape
 against the model the config builds; a mismatch names the tensor.
+
+``config.json`` (written last) records the SHA-256 of ``model.safetensors`` and
+``vocabulary.json`` under ``"sha256"``; loading checks both before reading them, so
+a damaged or altered file is an error naming it (safetensors itself checks only the
+header, not the tensor bytes). A checkpoint written before checksums were recorded
+(no ``"sha256"``) still loads, with a warning that it cannot be verified.
 """
 
 from __future__ import annotations
@@ -15,6 +21,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import warnings
 from pathlib import Path
 
 import torch
@@ -29,6 +36,7 @@ from .policy import NativeMemPolicy
 
 FORMAT, VERSION = "nativemem-checkpoint", 1
 WEIGHTS, CONFIG, VOCABULARY = "model.safetensors", "config.json", "vocabulary.json"
+CHECKED = (WEIGHTS, VOCABULARY)  # the files whose SHA-256 config.json records
 
 
 class CheckpointError(ValueError):
@@ -69,9 +77,38 @@ def save_checkpoint(folder: str | Path, policy: NativeMemPolicy, tokenizer: Memo
         meta["tokenizer_pool"] = tokenizer.pool
     _write(folder / WEIGHTS, lambda p: save_file(tensors, str(p), metadata={"format": FORMAT,
                                                                             "version": str(VERSION)}))
-    _write(folder / CONFIG, lambda p: p.write_text(json.dumps(meta, indent=2)))
     _write(folder / VOCABULARY, lambda p: policy.vocabulary.save(p))
+    meta["sha256"] = {name: file_sha256(folder / name) for name in CHECKED}
+    _write(folder / CONFIG, lambda p: p.write_text(json.dumps(meta, indent=2)))  # last: it vouches for the others
     return folder
+
+
+def file_sha256(path: Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def verify_files(folder: str | Path, meta: dict, names=None) -> None:
+    """Check the files of a checkpoint against the SHA-256 its config.json records; a mismatch names the file.
+    A checkpoint without recorded checksums (written by an older version) is loaded with a warning."""
+    folder = Path(folder)
+    sums = meta.get("sha256")
+    if sums is None:
+        warnings.warn(f"{folder / CONFIG} records no checksums (an older checkpoint): its files are not verified",
+                      stacklevel=3)
+        return
+    for name in names or CHECKED:
+        path = folder / name
+        if name not in sums:
+            raise CheckpointError(f"{folder / CONFIG} records no checksum of {name}")
+        if not path.is_file():
+            raise CheckpointError(f"{path} is missing")
+        if file_sha256(path) != sums[name]:
+            raise CheckpointError(f"{path} is damaged or was altered: its SHA-256 differs from the one recorded "
+                                  f"in {folder / CONFIG} when it was saved")
 
 
 def read_tensors(path: str | Path) -> dict[str, torch.Tensor]:
@@ -138,7 +175,8 @@ def load_checkpoint(folder: str | Path) -> tuple[NativeMemPolicy, MemoryTokenize
         vocabulary = Vocabulary.load(folder / VOCABULARY)
     except (KeyError, TypeError, ValueError, OSError) as err:
         raise CheckpointError(f"{folder}: {err}") from err
-    tensors = read_tensors(folder / WEIGHTS)
+    tensors = read_tensors(folder / WEIGHTS)  # refuses anything but safetensors before the checksum is looked at
+    verify_files(folder, meta)
     policy = NativeMemPolicy(config, vocabulary)
     load_weights(policy, tensors, "policy", source=str(folder / WEIGHTS))
     tokenizer = None

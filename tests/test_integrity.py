@@ -55,3 +55,36 @@ def test_a_second_writer_into_a_held_folder_refuses_naming_the_pid_and_a_dead_ho
     finally:
         again.kill()
         again.wait()
+
+
+def test_flipped_bytes_in_the_weights_are_an_error_naming_the_file_and_an_old_checkpoint_still_loads(tmp_path):
+    import json
+    import warnings
+
+    from safetensors.torch import load_file
+
+    from nativemem_rl.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+    from tiny_models import tiny_policy
+
+    folder = save_checkpoint(tmp_path / "ckpt", tiny_policy())
+    weights = folder / "model.safetensors"
+    data = bytearray(weights.read_bytes())
+    middle = len(data) // 2
+    data[middle:middle + 256] = bytes(b ^ 0xFF for b in data[middle:middle + 256])
+    weights.write_bytes(bytes(data))
+    load_file(str(weights))  # safetensors alone reads the damaged file without complaint
+    with pytest.raises(CheckpointError, match=r"model\.safetensors is damaged or was altered"):
+        load_checkpoint(folder)
+    vocab = folder / "vocabulary.json"
+    save_checkpoint(folder, tiny_policy())
+    vocab.write_text(vocab.read_text().replace("red", "rod"))
+    with pytest.raises(CheckpointError, match=r"vocabulary\.json is damaged"):
+        load_checkpoint(folder)
+    save_checkpoint(folder, tiny_policy())
+    meta = json.loads((folder / "config.json").read_text())
+    del meta["sha256"]  # as written before checksums were recorded
+    (folder / "config.json").write_text(json.dumps(meta))
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        load_checkpoint(folder)
+    assert any("records no checksums" in str(w.message) for w in caught)
