@@ -24,6 +24,10 @@ topics written) is an MCAP metadata record named ``episode``. Chunks carry their
 CRC and the data section its own (which covers the metadata record); a file that
 is damaged, crafted or incomplete in any way is refused by ``read_episode`` with
 an ``EpisodeFileError`` naming it (tests/test_fuzz_mcap.py, docs/RELIABILITY.md).
+
+The same episode and metadata give the same bytes in every process: messages are
+serialized deterministically (a Struct's fields sorted), the times come from the
+step index, and the metadata keys and JSON values are sorted.
 """
 
 from __future__ import annotations
@@ -137,7 +141,10 @@ def write_episode(path: str | Path, episode: TensorDictBase, meta: dict, *, imag
 
         def put(topic, cls, msg, step):
             t = _ns(step, freq)
-            writer.add_message(channel(topic, cls), log_time=t, publish_time=t, data=msg.SerializeToString())
+            # deterministic: a Struct's fields (a protobuf map) in sorted order, not in the process's hash order,
+            # so the same episode gives the same bytes in every process (a rebuild sees it unchanged)
+            writer.add_message(channel(topic, cls), log_time=t, publish_time=t,
+                               data=msg.SerializeToString(deterministic=True))
 
         keys = episode.keys(include_nested=True)
         for key, topic in CAMERA_TOPICS.items():
@@ -187,7 +194,7 @@ def write_episode(path: str | Path, episode: TensorDictBase, meta: dict, *, imag
         full_meta = {"packages": package_versions(), **meta, "format_version": FORMAT_VERSION, "length": length,
                      "image_format": image_format, "views": [CAMERA_TOPICS[k] for k in CAMERA_TOPICS if k in keys],
                      "topics": sorted(channels)}
-        writer.add_metadata("episode", {k: json.dumps(v) for k, v in full_meta.items()})
+        writer.add_metadata("episode", {k: json.dumps(full_meta[k], sort_keys=True) for k in sorted(full_meta)})
         writer.finish()
         stream.flush()
         os.fsync(stream.fileno())

@@ -88,3 +88,18 @@ def test_flipped_bytes_in_the_weights_are_an_error_naming_the_file_and_an_old_ch
         warnings.simplefilter("always")
         load_checkpoint(folder)
     assert any("records no checksums" in str(w.message) for w in caught)
+
+
+COLLECT_SAME = ("import sys; from nativemem_rl.collectors.collect import CollectConfig, collect; "
+                "collect(CollectConfig(task='PutBackBlock-v1', episodes=2, out=sys.argv[1], image_size=32, "
+                "progress=False, task_kwargs={'max_episode_steps': 6}))")
+
+
+def test_the_same_episodes_collected_twice_are_byte_identical_files(tmp_path):
+    # two processes: a protobuf map's order follows the process's string hashing, which differs per process
+    for run in ("a", "b"):
+        subprocess.run([sys.executable, "-c", COLLECT_SAME, str(tmp_path / run)], check=True, timeout=300)
+    names = sorted(p.name for p in (tmp_path / "a").glob("episode_*.mcap"))
+    assert names == ["episode_000000.mcap", "episode_000001.mcap"]
+    for name in names:
+        assert (tmp_path / "a" / name).read_bytes() == (tmp_path / "b" / name).read_bytes(), name
