@@ -147,7 +147,7 @@ def pipeline_cmd(args) -> int:
     from nativemem_rl.pipeline import stage_root
 
     report = run_pipeline(args.task, args.preset, out, progress=not args.no_progress, overrides=args.overrides,
-                          variant=args.variant, episodes=args.episodes)
+                          variant=args.variant, episodes=args.episodes, restart_from=args.restart_from)
     print(Path(stage_root(Path(out), args.variant), "pipeline.md").read_text())
     print(json.dumps(report))
     return 0
@@ -296,6 +296,9 @@ def add_training_verbs(sub) -> None:
                    help="ablation of stages 1-2: nativemem | no-stage1 | unfrozen-vla | sparse-0.5hz "
                         "(shares the demos, cache and stage 0 of --out; stages in <out>/variants/<name>)")
     p.add_argument("overrides", nargs="*", metavar="key=value", help="applied to every stage, e.g. run.threads=2")
+    p.add_argument("--restart-from", choices=["stage0", "stage1", "stage2"],
+                   help="train this stage and the later ones anew (their old folders are kept as stageN.replaced-K); "
+                        "a finished stage trained with other settings is otherwise refused")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=pipeline_cmd)
 

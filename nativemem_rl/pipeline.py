@@ -6,6 +6,15 @@ only when an episode file changed), a stage's ``out/stageN/model`` checkpoint
 marked complete, and the token cache tagged with the stage 1 tokenizer's hash.
 An interrupted stage resumes from its newest checkpoint.
 
+A finished stage counts as done only if it was trained with the settings of
+this run: a rerun with other overrides (``model.width=64``) or another preset is
+refused before anything runs, naming the first differing key with its old and
+new value (``run.*`` apart from ``run.seed``, and the pipeline's own paths
+``data.cache``/``stage.init`` are not compared, so a moved run folder is still
+done). ``restart_from="stage1"`` (``--restart-from``) trains that stage and the
+later ones anew: their old folders are renamed to ``stageN.replaced-K``, never
+deleted (an evaluation report inside one stays there).
+
 Stage configs are ``configs/train/stage{0,1,2}.yaml`` with the preset's
 ``key=value`` overrides on top (then the caller's), so the YAML files stay the
 single description of a stage. Presets:
@@ -119,6 +128,61 @@ def collect_settings(preset: str, out: Path, overrides=(), episodes: int | None 
     return {**settings, "episodes": episodes}
 
 
+RESTART = ("stage0", "stage1", "stage2")
+NOT_COMPARED = {("data", "cache"), ("stage", "init")}  # the pipeline's own layout, not a setting
+
+
+def _settings(config: dict) -> dict:
+    """A stage's train config as the pipeline compares it: what decides the model, not where or how it ran."""
+    out = {k: ({n: v for n, v in section.items() if (k, n) not in NOT_COMPARED} if isinstance(section, dict)
+               else section) for k, section in config.items() if k != "run"}
+    out["run"] = {"seed": config.get("run", {}).get("seed")}
+    return out
+
+
+def _difference(now: dict, saved: dict, prefix: str = "") -> str | None:
+    for key in sorted(set(now) | set(saved)):
+        x, y = now.get(key), saved.get(key)
+        if isinstance(x, dict) and isinstance(y, dict):
+            found = _difference(x, y, f"{prefix}{key}.")
+            if found:
+                return found
+        elif x != y:
+            return f"{prefix}{key} (was {y!r}, now {x!r})"
+    return None
+
+
+def stage_difference(cfg, model: Path) -> str | None:
+    """The first setting in which the finished stage at ``model`` differs from ``cfg``; None if none."""
+    from .checkpoint import read_meta
+    from .train_config import TrainConfig
+
+    saved = read_meta(model).get("extra", {}).get("train_config")
+    if not saved:
+        return "train_config (not recorded in its checkpoint)"
+    saved, now = TrainConfig.from_dict(saved).to_dict(), cfg.to_dict()
+    if cfg.stage.init:  # a stage started from a checkpoint takes that checkpoint's model
+        now["model"] = saved.get("model", {})
+    elif not now["model"].get("scene_dim"):  # sized from the data when training starts
+        now["model"]["scene_dim"] = saved.get("model", {}).get("scene_dim", 0)
+    return _difference(_settings(now), _settings(saved))
+
+
+def _set_aside(folder: Path) -> Path:
+    """Rename a stage folder out of the way (``stageN.replaced-K``) so the stage starts anew; nothing is deleted.
+    The folder's lock is taken first: a training still writing into it is refused, not moved under its feet."""
+    from .collectors.folder_lock import lock_folder
+
+    k = 1
+    while folder.with_name(f"{folder.name}.replaced-{k}").exists():
+        k += 1
+    target = folder.with_name(f"{folder.name}.replaced-{k}")
+    with lock_folder(folder, "nativemem pipeline --restart-from"):
+        folder.rename(target)
+    print(f"[pipeline] {folder.name}: started anew; the previous one is kept in {target}")
+    return target
+
+
 def write_untrained_stage1(cfg) -> Path:
     """The "w/o stage 1" row: stage 0's VLA + a mean-pooling tokenizer over a copy of its encoder, untrained."""
     from .checkpoint import load_checkpoint, save_checkpoint
@@ -136,8 +200,9 @@ def write_untrained_stage1(cfg) -> Path:
 
 
 def run_pipeline(task: str, preset: str, out: str | Path, *, progress: bool = True, overrides=(),
-                 variant: str = "nativemem", episodes: int | None = None) -> dict:
-    """-> a report dict (also written to ``<stages>/pipeline.json`` and ``.md``; see ``VARIANTS``)."""
+                 variant: str = "nativemem", episodes: int | None = None, restart_from: str | None = None) -> dict:
+    """-> a report dict (also written to ``<stages>/pipeline.json`` and ``.md``; see ``VARIANTS``);
+    ``restart_from``: ``"stage0"``, ``"stage1"`` or ``"stage2"``, train that stage and the later ones anew."""
     from .collectors.collect import CollectConfig, collect
     from .collectors.dataset import build_cache
     from .token_cache import write_token_cache
@@ -147,8 +212,23 @@ def run_pipeline(task: str, preset: str, out: str | Path, *, progress: bool = Tr
         raise ValueError(f"--preset must be one of {sorted(PRESETS)}, got {preset!r}")
     if variant not in VARIANTS:
         raise ValueError(f"--variant must be one of {sorted(VARIANTS)}, got {variant!r}")
+    if restart_from is not None and restart_from not in RESTART:
+        raise ValueError(f"--restart-from must be one of {list(RESTART)}, got {restart_from!r}")
     out = Path(out)
     root = stage_root(out, variant)
+    first_new = RESTART.index(restart_from) if restart_from else 3
+    configs = {stage: stage_config(stage, preset, out, _stage_extra(task, stage) + list(overrides), variant)
+               for stage in (0, 1, 2)}
+    for stage, (cfg, _) in configs.items():  # before anything runs: a finished stage must match this run
+        done = completed_model(cfg.run.out)
+        diff = stage_difference(cfg, done) if done is not None and stage < first_new else None
+        if diff:
+            raise ValueError(f"{cfg.run.out} was trained with other settings: {diff}; pass --restart-from "
+                             f"stage{stage} to train stage{stage} and the later stages anew (the old ones are "
+                             "kept, renamed), or use another --out")
+    for stage in range(first_new, 3):
+        if Path(configs[stage][0].run.out).exists():
+            _set_aside(Path(configs[stage][0].run.out))
     out.mkdir(parents=True, exist_ok=True)
     steps, began = [], time.perf_counter()
 
@@ -174,10 +254,7 @@ def run_pipeline(task: str, preset: str, out: str | Path, *, progress: bool = Tr
                    tokenizer_hash=cached["tokenizer_hash"], computed_rows=cached["computed_rows"],
                    reused_rows=cached["reused_rows"])
         t0 = time.perf_counter()
-        extra = []
-        if stage == 1 and task.split("-v")[0] == "GroceryCheckout":
-            extra = ["data.exclude_tasks=[]"]  # a GroceryCheckout-only run has nothing else to learn from
-        cfg, raw = stage_config(stage, preset, out, extra + list(overrides), variant)
+        cfg, raw = configs[stage]
         cfg.run.progress = progress
         done = completed_model(cfg.run.out)
         if stage == 1 and VARIANTS[variant].get("skip_stage1") and not done:
@@ -200,6 +277,12 @@ def run_pipeline(task: str, preset: str, out: str | Path, *, progress: bool = Tr
     lines.append(f"\ntotal {report['seconds']} s; final model {report['model']}")
     (root / "pipeline.md").write_text("\n".join(lines) + "\n")
     return report
+
+
+def _stage_extra(task: str, stage: int) -> list[str]:
+    if stage == 1 and task.split("-v")[0] == "GroceryCheckout":
+        return ["data.exclude_tasks=[]"]  # a GroceryCheckout-only run has nothing else to learn from
+    return []
 
 
 __all__ = ["PRESETS", "VARIANTS", "collect_settings", "run_pipeline", "stage_config"]

@@ -103,3 +103,38 @@ def test_the_same_episodes_collected_twice_are_byte_identical_files(tmp_path):
     assert names == ["episode_000000.mcap", "episode_000001.mcap"]
     for name in names:
         assert (tmp_path / "a" / name).read_bytes() == (tmp_path / "b" / name).read_bytes(), name
+
+
+def test_a_pipeline_rerun_with_other_settings_is_refused_naming_the_key_and_restart_from_trains_anew(
+        tiny_run, tmp_path, capsys, monkeypatch):
+    import json
+    import shutil
+
+    from nativemem_rl.pipeline import PRESETS
+    from nativemem_rl.training import completed_model
+
+    out = tmp_path / "run"
+    shutil.copytree(tiny_run, out)  # a moved run folder is still a finished run
+    kept = [out / "pipeline.json", out / "stage0" / "model" / "model.safetensors",
+            out / "stage2" / "model" / "model.safetensors"]
+    before = {p: p.read_bytes() for p in kept}
+    argv = ["pipeline", "--task", TASK, "--preset", "tiny", "--out", str(out), "--no-progress"]
+    capsys.readouterr()
+    assert main(argv + ["model.width=64", "optim.lr=1e-2"]) == 2
+    err = capsys.readouterr().err
+    assert "stage0 was trained with other settings: model.width (was 32, now 64)" in err, err
+    assert "--restart-from stage0" in err and len(err.splitlines()) == 1
+    assert main(argv + ["--restart-from", "stage2", "optim.lr=1e-2"]) == 2  # stage 0 and 1 are kept: still refused
+    assert "optim.lr (was 0.003, now 0.01)" in capsys.readouterr().err
+    assert {p: p.read_bytes() for p in kept} == before and not list(out.glob("stage*.replaced-*"))
+    monkeypatch.setitem(PRESETS["tiny"]["stages"], 2, ["optim.steps=6", "data.capacity=6"])  # stage 2 only
+    assert main(argv) == 2
+    assert "stage2 was trained with other settings: optim.steps (was 20, now 6)" in capsys.readouterr().err
+    assert main(argv + ["--restart-from", "stage2"]) == 0
+    report = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert {s["step"]: s["skipped"] for s in report["steps"]} == {
+        "collect": True, "dataset": True, "stage0": True, "stage1": True, "cache-tokens": True, "stage2": False}
+    assert completed_model(out / "stage2") and json.loads((out / "stage2" / "result.json").read_text())["steps"] == 6
+    old = out / "stage2.replaced-1" / "model" / "model.safetensors"  # the old stage 2, kept, not deleted
+    assert old.read_bytes() == before[kept[2]]
+    assert (out / "stage0" / "model" / "model.safetensors").read_bytes() == before[kept[1]]
