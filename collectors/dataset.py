@@ -39,7 +39,7 @@ from torchrl.data.replay_buffers.samplers import RandomSampler
 from torchrl.envs import Transform
 
 from .folder_lock import LOCK_FILE, lock_folder
-from .mcap_episodes import EpisodeFileError, read_episode, read_metadata
+from .mcap_episodes import EpisodeFileError, check_episode, read_episode
 
 MANIFEST = "manifest.json"
 STORAGE_DIR = "storage"
@@ -57,9 +57,22 @@ REUSE_FIELDS = {"instruction", "keys", "scene_width"}
 
 def episode_files(src: str | Path) -> list[Path]:
     src = Path(src)
+    if src.is_file():
+        raise NotADirectoryError(f"dataset folder {src} is a file; give the folder of episode_*.mcap files")
     if not src.is_dir():
         raise FileNotFoundError(f"dataset folder {src} does not exist")
     return sorted(src.glob("episode_*.mcap"))
+
+
+def no_episodes(src: Path, skipped: list[str] = ()) -> ValueError:
+    """The error of a folder with no readable episode file: says whether it holds none, names .mcap files of
+    another name (only ``episode_*.mcap`` are read), or counts the bad ones."""
+    others = sorted(p.name for p in src.glob("*.mcap") if not p.name.startswith("episode_"))
+    named = (f"; {', '.join(others[:5])}{', ...' if len(others) > 5 else ''} "
+             f"{'is' if len(others) == 1 else 'are'} not named episode_*.mcap and not read") if others else ""
+    if skipped:
+        return ValueError(f"{src}: no readable episode files ({len(skipped)} bad, e.g. {skipped[0]}){named}")
+    return ValueError(f"{src}: no episode files (episode_*.mcap) in this folder{named}")
 
 
 def sha256(path: Path) -> str:
@@ -71,18 +84,27 @@ def sha256(path: Path) -> str:
 
 
 def dataset_info(src: str | Path, *, skip_bad: bool = False) -> dict:
-    """Episodes, success rate, lengths, frames and size, per task (metadata only, fast)."""
+    """Episodes, success rate, lengths, frames and size, per task. Every file is validated as a build reads it
+    (all records CRC-checked, channels and message counts; images not decoded): a bad file is an error naming it,
+    or with ``skip_bad`` listed in ``bad_files`` and left out of the numbers. A folder without a readable
+    ``episode_*.mcap`` is an error naming it (and any ``.mcap`` file of another name)."""
     tasks: dict[str, list] = {}
     bad = []
-    for path in episode_files(src):
+    src = Path(src)
+    files = episode_files(src)
+    if not files:
+        raise no_episodes(src)
+    for path in files:
         try:
-            meta = read_metadata(path)
+            meta = check_episode(path)
         except EpisodeFileError as err:
             if not skip_bad:
                 raise
             bad.append(str(err))
             continue
         tasks.setdefault(meta["task"], []).append((meta, path.stat().st_size))
+    if not tasks:
+        raise no_episodes(src, bad)
     report = {"folder": str(src), "tasks": {}, "bad_files": bad}
     for task, items in sorted(tasks.items()):
         lengths = [m["length"] for m, _ in items]
@@ -228,10 +250,19 @@ def build_cache(src: str | Path, out: str | Path, *, skip_bad: bool = False, for
     """Build or update the cache of ``src`` at ``out``; ``force``: read every file, even when up to date."""
     src, out = Path(src), Path(out)
     files = episode_files(src)
+    if not files:
+        raise no_episodes(src)
     check_cache_folder(src, out)
-    with lock_folder(out, "nativemem dataset build"):  # one writer per folder: a second build refuses
-        check_cache_folder(src, out)  # again: another build may have written it meanwhile
-        return _build_locked(src, out, files, skip_bad=skip_bad, force=force)
+    created = not out.exists()
+    try:
+        with lock_folder(out, "nativemem dataset build"):  # one writer per folder: a second build refuses
+            check_cache_folder(src, out)  # again: another build may have written it meanwhile
+            return _build_locked(src, out, files, skip_bad=skip_bad, force=force)
+    except BaseException:
+        if created and out.is_dir() and [p.name for p in out.iterdir()] == [LOCK_FILE]:
+            (out / LOCK_FILE).unlink(missing_ok=True)  # a failed first build leaves no folder behind
+            out.rmdir()
+        raise
 
 
 def _build_locked(src: Path, out: Path, files: list[Path], *, skip_bad: bool, force: bool) -> BuildResult:
@@ -263,7 +294,7 @@ def _build_locked(src: Path, out: Path, files: list[Path], *, skip_bad: bool, fo
             continue
         episodes.append((path, td, meta))
     if not episodes:
-        raise ValueError(f"{src}: no readable episode files" + (f" (skipped {len(skipped)})" if skipped else ""))
+        raise no_episodes(src, skipped)
     common = [k for k in STEP_KEYS if all(_key_name(k) in meta["keys"] for _, _, meta in episodes)]
     instructions = sorted({meta.get("instruction", "") for _, _, meta in episodes})
     rows, entries, start = [], [], 0

@@ -222,7 +222,16 @@ def read_episode(path: str | Path) -> tuple[TensorDict, dict]:
     Anything that is not a whole, well-formed episode raises ``EpisodeFileError`` naming the
     file and the problem; no other exception type escapes for a bad file.
     """
-    path = Path(path)
+    return _read(Path(path), images=True)
+
+
+def check_episode(path: str | Path) -> dict:
+    """Validate a whole episode file as ``read_episode`` does (every record read and CRC-checked, schemas,
+    channels, message counts and vectors checked) without decoding its images; -> its metadata."""
+    return _read(Path(path), images=False)[1]
+
+
+def _read(path: Path, *, images: bool) -> tuple[TensorDict, dict]:
     if not path.is_file():
         raise EpisodeFileError(path, "no such file")
     messages: dict[str, list] = {}
@@ -255,7 +264,7 @@ def read_episode(path: str | Path) -> tuple[TensorDict, dict]:
         raise EpisodeFileError(path, "episode metadata record missing")
     meta = _parse_metadata(path, meta_raw)
     try:
-        return _episode_from_messages(path, messages, meta), meta
+        return _episode_from_messages(path, messages, meta, images=images), meta
     except EpisodeFileError:
         raise
     except Exception as err:  # noqa: BLE001 - well-formed records, malformed content (a crafted file)
@@ -279,7 +288,7 @@ def _parse_metadata(path: Path, raw: dict) -> dict:
     return meta
 
 
-def _episode_from_messages(path: Path, messages: dict, meta: dict) -> TensorDict:
+def _episode_from_messages(path: Path, messages: dict, meta: dict, *, images: bool = True) -> TensorDict:
     views = meta.get("views", [])
     if not isinstance(views, list) or any(v not in CAMERA_TOPICS.values() for v in views):
         raise EpisodeFileError(path, f"metadata views {views!r} are not a list of {list(CAMERA_TOPICS.values())}")
@@ -315,7 +324,7 @@ def _episode_from_messages(path: Path, messages: dict, meta: dict) -> TensorDict
     td = TensorDict({}, batch_size=[length])
     nxt = TensorDict({}, batch_size=[length])
     for key, topic in CAMERA_TOPICS.items():
-        if topic in views:
+        if topic in views and images:
             frames = [_decode_image(m, path, topic) for m in messages[topic]]
             sizes = sorted({tuple(f.shape) for f in frames})
             if len(sizes) != 1:

@@ -354,7 +354,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 from nativemem_rl.collectors.folder_lock import FolderInUseError  # noqa: E402 - light (fcntl, os)
 
-USER_ERRORS = (ValueError, KeyError, TypeError, FileExistsError, FileNotFoundError, FolderInUseError)
+USER_ERRORS = (ValueError, KeyError, TypeError, FileExistsError, FileNotFoundError, NotADirectoryError,
+               FolderInUseError)
 
 
 def main(argv=None) -> int:

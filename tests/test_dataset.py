@@ -353,3 +353,34 @@ def test_history_indices_by_hand():
     index, mask = history_indices(rows, torch.tensor([0, 100]), every=5, capacity=3)
     assert index.tolist() == [[0, -1, -1], [0, 5, -1], [100, 115, 120]]
     assert mask.tolist() == [[True, False, False], [True, True, False], [True, True, True]]
+
+
+def test_info_validates_every_file_and_names_an_empty_or_misnamed_folder(demos, tmp_path, capsys):
+    folder = tmp_path / "mixed"
+    shutil.copytree(demos, folder)
+    bad_copies(demos, folder)
+    with pytest.raises(EpisodeFileError, match="episode_000100.mcap.*truncated"):
+        dataset_info(folder)
+    report = dataset_info(folder, skip_bad=True)
+    assert report["tasks"][TASK]["episodes"] == 3 and len(report["bad_files"]) == 5
+    assert all(any(f"episode_00010{i}.mcap" in b for b in report["bad_files"]) for i in range(5))
+    assert main(["dataset", "info", str(folder)]) == 2
+    assert "episode_000100.mcap" in capsys.readouterr().err
+    assert main(["dataset", "info", str(folder), "--skip-bad"]) == 0
+    assert capsys.readouterr().out.count("skipped bad file") == 5
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    for argv in (["dataset", "info", str(empty)], ["dataset", "build", str(empty), "--out", str(tmp_path / "c")]):
+        assert main(argv) == 2
+        err = capsys.readouterr().err
+        assert f"{empty}: no episode files (episode_*.mcap)" in err and len(err.splitlines()) == 1, err
+    shutil.copy(sorted(demos.glob("episode_*.mcap"))[0], empty / "demo_0.mcap")
+    assert main(["dataset", "info", str(empty)]) == 2
+    assert "demo_0.mcap is not named episode_*.mcap" in capsys.readouterr().err
+    only_bad = tmp_path / "only_bad"
+    only_bad.mkdir()
+    shutil.copy(folder / "episode_000100.mcap", only_bad)
+    assert main(["dataset", "info", str(only_bad), "--skip-bad"]) == 2
+    assert "no readable episode files (1 bad, e.g." in capsys.readouterr().err
+    assert main(["dataset", "info", str(folder / "episode_000000.mcap")]) == 2
+    assert "is a file; give the folder" in capsys.readouterr().err

@@ -30,6 +30,7 @@ def test_a_second_writer_into_a_held_folder_refuses_naming_the_pid_and_a_dead_ho
         tmp_path, capsys):
     folder, src = tmp_path / "held", tmp_path / "src"
     src.mkdir()
+    (src / "episode_000000.mcap").write_bytes(b"never read: the lock refuses first")
     holder = _holder(folder)
     try:
         commands = {"collect": ["collect", "--task", TASK, "--episodes", "1", "--out", str(folder)],
