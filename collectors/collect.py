@@ -103,11 +103,11 @@ class CollectConfig:
     @classmethod
     def from_yaml(cls, path: str | Path, **overrides) -> "CollectConfig":
         """YAML keys map 1:1 onto the fields; unknown keys or wrong types name the key."""
-        import yaml
-
         from nativemem_rl.config import from_dict
 
-        values = yaml.safe_load(Path(path).read_text()) or {}
+        from .yaml_errors import read_yaml_file
+
+        values = read_yaml_file(path, "collect config") or {}
         if not isinstance(values, dict):
             raise ValueError(f"{path}: expected a mapping of CollectConfig fields")
         try:

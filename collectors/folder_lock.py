@@ -52,18 +52,32 @@ class FolderLock:
         self.release()
 
 
+def make_folder(folder: str | Path) -> Path:
+    """``mkdir -p``; a folder the OS refuses (no permission, read-only, a file in the way) is one clear
+    ``ValueError`` naming it and the reason."""
+    folder = Path(folder)
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise ValueError(f"cannot create the folder {folder}: {err.strerror or err}"
+                         + (f" ({err.filename})" if err.filename and str(err.filename) != str(folder) else "")) from err
+    return folder
+
+
 def lock_folder(folder: str | Path, what: str) -> FolderLock:
     """Hold ``folder`` for this process until ``release()`` (or the end of a ``with`` block, or the object's
     collection, or the process's end); raises ``FolderInUseError`` naming the holder's pid if another process
     holds it."""
-    folder = Path(folder)
-    folder.mkdir(parents=True, exist_ok=True)
+    folder = make_folder(folder)
     key = str(folder.resolve())
     if key in _held:
         _held[key][1] += 1
         return FolderLock(folder)
     path = folder / LOCK_FILE
-    fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
+    try:
+        fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
+    except OSError as err:
+        raise ValueError(f"cannot write into the folder {folder}: {err.strerror or err}") from err
     try:
         fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
     except BlockingIOError:

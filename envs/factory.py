@@ -7,7 +7,7 @@ import time
 
 from torchrl.envs import EnvBase, ParallelEnv
 
-from .maniskill_env import ManiSkillEnv
+from .maniskill_env import ManiSkillEnv, check_views
 from .rendering import resolve_sim_backend
 
 
@@ -77,6 +77,7 @@ def make_env(task: str, *, num_envs: int = 1, obs_mode: str = "rgb", image_size:
     """
     if num_envs < 1:
         raise ValueError(f"num_envs must be >= 1, got {num_envs}")
+    check_views(views)  # before tuple(): a bare string would become its characters
     kwargs = dict(obs_mode=obs_mode, image_size=image_size, views=tuple(views), sim_backend=sim_backend,
                   render_backend=render_backend, **task_kwargs)
     if num_envs == 1 or resolve_sim_backend(sim_backend) != "physx_cpu":

@@ -58,7 +58,10 @@ MAX_RESET_SEED = 2**32 - 1  # numpy's RandomState, which ManiSkill seeds with it
 def episode_seed(index: int, seed: int = 0) -> int:
     """The reset seed of episode ``index`` of a collection started with ``seed``."""
     value = seed * SEED_STRIDE + index
-    if not 0 <= value <= MAX_RESET_SEED:
+    if not 0 <= index <= MAX_RESET_SEED:
+        raise ValueError(f"episode {index}: episode indices run 0..2**32-1 (each gets its own reset seed); "
+                         f"collect at most {MAX_RESET_SEED + 1} episodes")
+    if not 0 <= seed <= (MAX_RESET_SEED - index) // SEED_STRIDE:
         raise ValueError(f"seed {seed}, episode {index}: reset seed {value} is outside 0..2**32-1; "
                          f"use a collection seed <= {(MAX_RESET_SEED - index) // SEED_STRIDE}")
     return value
@@ -68,6 +71,12 @@ def registered_max_steps(task: str) -> int:
     from mani_skill.utils.registration import REGISTERED_ENVS
 
     return REGISTERED_ENVS[task].max_episode_steps or 500
+
+
+def check_views(views) -> None:
+    """A list of view names: a bare string (``views="base"``) would be read as its characters."""
+    if isinstance(views, (str, bytes)):
+        raise ValueError(f"views={views!r} is a string; give a list of views, e.g. views=[{views!r}]")
 
 
 def check_task(task: str) -> None:
@@ -121,7 +130,8 @@ class ManiSkillEnv(EnvBase):
                  seed: int | None = None, unbatched: bool = False, max_episode_steps: int | None = None,
                  episode_schedule=None, frame_every: int = 1, nonfinite_action: str = "raise",
                  max_object_speed: float = MAX_OBJECT_SPEED, workspace_radius: float = WORKSPACE_RADIUS, **task_kwargs):
-        self.validate_args(task, obs_mode=obs_mode, views=views, nonfinite_action=nonfinite_action)
+        self.validate_args(task, obs_mode=obs_mode, views=views, nonfinite_action=nonfinite_action,
+                           image_size=image_size)
         if unbatched and num_envs != 1:
             raise ValueError("unbatched=True needs num_envs=1")
         self.task = task
@@ -171,9 +181,12 @@ class ManiSkillEnv(EnvBase):
 
     @staticmethod
     def validate_args(task: str, *, obs_mode: str = "rgb", views=("base", "wrist"), nonfinite_action: str = "raise",
-                      **_) -> None:
+                      image_size: int = 64, **_) -> None:
         """Fail early, naming the bad value, before any simulator is started."""
         check_task(task)
+        if isinstance(image_size, bool) or not isinstance(image_size, int) or image_size < 1:
+            raise ValueError(f"image_size={image_size!r}: must be a positive integer (square camera resolution)")
+        check_views(views)
         if nonfinite_action not in NONFINITE_ACTIONS:
             raise ValueError(f"unknown nonfinite_action {nonfinite_action!r}; choose one of {NONFINITE_ACTIONS}")
         if obs_mode not in OBS_MODES:
@@ -322,7 +335,11 @@ class ManiSkillEnv(EnvBase):
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         n = self.base.num_envs
-        action = tensordict.get("action").reshape(n, ACTION_DIM)
+        action = tensordict.get("action")
+        if action.numel() != n * ACTION_DIM or action.shape[-1] != ACTION_DIM:
+            raise ValueError(f"{self.task}: action of shape {list(action.shape)}; this env takes "
+                             f"{[*self.batch_size, ACTION_DIM]} (batch {list(self.batch_size)}, {ACTION_DIM} values)")
+        action = action.reshape(n, ACTION_DIM)
         nonfinite = ~torch.isfinite(action).all(-1)
         if nonfinite.any():
             if self.nonfinite_action == "raise":

@@ -18,6 +18,7 @@ from pathlib import Path
 
 import yaml
 
+from .collectors.yaml_errors import read_yaml_file, yaml_problem
 from .config import NativeMemConfig, from_dict
 
 STAGES = (0, 1, 2)
@@ -176,7 +177,10 @@ def parse_override(text: str) -> tuple[list[str], object]:
     parts = key.strip().split(".")
     if len(parts) != 2 or not all(parts):
         raise KeyError(f"override {text!r}: key must be section.field (e.g. optim.lr), got {key!r}")
-    value = yaml.safe_load(raw) if raw.strip() else ""
+    try:
+        value = yaml.safe_load(raw) if raw.strip() else ""
+    except yaml.YAMLError as err:
+        raise ValueError(f"override {text!r}: the value is not valid YAML ({yaml_problem(err)})") from err
     if isinstance(value, str) and _looks_numeric(value):  # YAML 1.1 reads "1e-4" as a string
         value = float(value)
     return parts, value
@@ -199,10 +203,7 @@ def apply_overrides(values: dict, overrides: list[str]) -> dict:
 
 
 def read_yaml(path: str | Path) -> dict:
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"config file {path} does not exist")
-    values = yaml.safe_load(path.read_text()) or {}
+    values = read_yaml_file(path) or {}
     if not isinstance(values, dict):
         raise ValueError(f"{path}: expected a mapping of sections (model, data, optim, stage, run)")
     return values

@@ -139,3 +139,65 @@ def test_a_pipeline_rerun_with_other_settings_is_refused_naming_the_key_and_rest
     old = out / "stage2.replaced-1" / "model" / "model.safetensors"  # the old stage 2, kept, not deleted
     assert old.read_bytes() == before[kept[2]]
     assert (out / "stage0" / "model" / "model.safetensors").read_bytes() == before[kept[1]]
+
+
+def _env_error(**kwargs):
+    from nativemem_rl.envs import make_env
+
+    make_env(TASK, **kwargs)
+
+
+def _wrong_action_shape():
+    import torch
+
+    from nativemem_rl.envs import make_env
+
+    env = make_env(TASK, obs_mode="state", seed=0)
+    try:
+        td = env.reset()
+        td["action"] = torch.zeros(1, 3)
+        env.step(td)
+    finally:
+        env.close()
+
+
+BAD_YAML = "task: PutBackBlock-v1\nepisodes: [1, 2\n"
+
+
+@pytest.mark.parametrize("case,expected", [
+    ("image_size=0", "image_size=0: must be a positive integer"),
+    ("image_size=64.5", "image_size=64.5: must be a positive integer"),
+    ("views=base", "views='base' is a string; give a list of views"),
+    ("action shape", "action of shape [1, 3]; this env takes [1, 4]"),
+    ("train bad.yaml", "bad.yaml: not valid YAML ("),
+    ("collect bad.yaml", "bad.yaml: not valid YAML ("),
+    ("train override", "override 'optim.lr=[': the value is not valid YAML"),
+    ("collect --out /sys", "cannot create the folder /sys/nativemem_test/demos: Operation not permitted"),
+    ("collect --episodes 1e14", "collect at most 4294967296 episodes"),
+    ("dataset info FILE", "is a file; give the folder of episode_*.mcap files"),
+])
+def test_bad_values_are_one_clear_line_naming_the_value(case, expected, tmp_path, capsys):
+    bad = tmp_path / "bad.yaml"
+    bad.write_text(BAD_YAML)
+    afile = tmp_path / "notes.txt"
+    afile.write_text("x")
+    api = {"image_size=0": lambda: _env_error(image_size=0), "image_size=64.5": lambda: _env_error(image_size=64.5),
+           "views=base": lambda: _env_error(views="base"), "action shape": _wrong_action_shape}
+    cli = {"train bad.yaml": ["train", "--config", str(bad)],
+           "collect bad.yaml": ["collect", "--config", str(bad)],
+           "train override": ["train", "--config", str(ROOT / "configs/train/stage0.yaml"), "optim.lr=["],
+           "collect --out /sys": ["collect", "--task", TASK, "--episodes", "1", "--out", "/sys/nativemem_test/demos"],
+           "collect --episodes 1e14": ["collect", "--task", TASK, "--episodes", str(10 ** 14), "--out",
+                                       str(tmp_path / "demos")],
+           "dataset info FILE": ["dataset", "info", str(afile)]}
+    if case in api:
+        with pytest.raises(ValueError) as err:
+            api[case]()
+        message = str(err.value)
+    else:
+        capsys.readouterr()
+        assert main(cli[case]) == 2
+        message = capsys.readouterr().err
+        assert len(message.strip().splitlines()) == 1 and "Traceback" not in message, message
+    assert expected in message, message
+    assert "<=" not in message or "-" not in message.split("<=")[-1][:3], message  # no negative seed advised
