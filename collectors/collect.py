@@ -13,8 +13,11 @@ resume neither replays it (its seed would blow up again) nor leaves a gap.
 from __future__ import annotations
 
 import json
+import multiprocessing
 import os
 import re
+import signal
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -224,7 +227,14 @@ def _collect_pass(cfg: CollectConfig, out: Path, todo: list[int], result: Collec
     collector = Collector(env, policy, frames_per_batch=64 * workers, total_frames=-1, trajs_per_batch=1,
                           traj_format="cat", auto_register_policy_transforms=False,
                           exploration_type=SAMPLING[cfg.sampling])
-    wanted, unscheduled = set(todo), 0
+    wanted, unscheduled, interrupted = set(todo), 0, False
+
+    def on_ctrl_c(signum, frame):  # the workers ignore SIGINT: end them before anything waits on them
+        _terminate_workers(env)
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGINT, on_ctrl_c) if threading.current_thread() is threading.main_thread() \
+        else None
     try:
         for trajectory in collector:
             result.env_steps += trajectory.shape[0]
@@ -261,10 +271,27 @@ def _collect_pass(cfg: CollectConfig, out: Path, todo: list[int], result: Collec
                             steps_per_s=f"{result.env_steps / (time.perf_counter() - start):.1f}")
             if not wanted:
                 break
+    except KeyboardInterrupt:  # Ctrl-C: the written episodes are complete files; the workers hold nothing to keep
+        interrupted = True
+        _terminate_workers(env)
+        raise
     finally:
-        collector.shutdown()
-        if not env.is_closed:
-            env.close()
+        if previous is not None:
+            signal.signal(signal.SIGINT, previous)
+        if not interrupted:  # after a Ctrl-C the process ends: a polite close of the ended workers only waits
+            collector.shutdown()
+            if not env.is_closed:
+                env.close()
+
+
+def _terminate_workers(env) -> None:
+    """End the env worker processes at once (closing them politely mid-step takes ~10 s): this process's
+    multiprocessing children, which during a collection are the ParallelEnv workers."""
+    workers = [w for w in multiprocessing.active_children() if w.is_alive()]
+    for worker in workers:
+        worker.terminate()
+    for worker in workers:
+        worker.join(timeout=5)
 
 
 def _record_invalid(cfg: CollectConfig, out: Path, index: int, trajectory, result: CollectResult) -> None:

@@ -125,6 +125,17 @@ def write_episode(path: str | Path, episode: TensorDictBase, meta: dict, *, imag
     freq = float(meta.get("control_freq", 20))
     length = episode.shape[0]
     tmp = path.with_name(f".{path.name}.tmp")
+    try:
+        _write_file(tmp, episode, meta, freq, length, image_format, jpeg_quality)
+    except BaseException:  # an interrupted or failed write leaves no partial file behind
+        tmp.unlink(missing_ok=True)
+        raise
+    os.replace(tmp, path)
+    return path
+
+
+def _write_file(tmp: Path, episode: TensorDictBase, meta: dict, freq: float, length: int, image_format: str,
+                jpeg_quality: int) -> None:
     with open(tmp, "wb") as stream:
         # enable_data_crcs: the metadata and header records sit outside the chunks, whose own CRCs
         # do not cover them; without the data-section CRC a flipped byte there is read silently.
@@ -198,8 +209,6 @@ def write_episode(path: str | Path, episode: TensorDictBase, meta: dict, *, imag
         writer.finish()
         stream.flush()
         os.fsync(stream.fileno())
-    os.replace(tmp, path)
-    return path
 
 
 def _decode_image(msg, path, topic) -> torch.Tensor:

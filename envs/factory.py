@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import functools
+import multiprocessing
+import signal
 import time
 
 from torchrl.envs import EnvBase, ParallelEnv
@@ -63,6 +65,10 @@ class WorkerEnvs(ParallelEnv):
 
 
 def _worker(task: str, kwargs: dict) -> ManiSkillEnv:
+    if multiprocessing.parent_process() is not None:
+        # A Ctrl-C reaches the whole process group: the parent alone handles it and closes its workers (a worker
+        # interrupted on its own would die mid-step, print its traceback and make the parent wait on it).
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
     return ManiSkillEnv(task, num_envs=1, unbatched=True, **kwargs)
 
 

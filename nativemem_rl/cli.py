@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -51,7 +52,19 @@ def collect_cmd(args) -> int:
         if missing:
             raise SystemExit(f"nativemem collect: {', '.join(missing)} required (or --config FILE)")
         cfg = CollectConfig(**given)
-    result = collect(cfg)
+    try:
+        result = collect(cfg)
+    except KeyboardInterrupt:
+        from nativemem_rl.collectors.collect import EPISODE_FILE
+
+        kept = sum(1 for p in Path(cfg.out).glob("episode_*.mcap") if EPISODE_FILE.match(p.name))
+        print(f"\nnativemem collect: interrupted; the {kept} complete episode file(s) in {cfg.out} are kept (no partial "
+              f"file); complete the set with the same command and --resume", file=sys.stderr)
+        # End now: the files are complete and synced, the workers ended and the folder lock goes with the process;
+        # the interpreter's exit would wait ~10 s more on the ended workers' pipe threads.
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(130)
     args.out = cfg.out
     report = {"out": args.out, "written": len(result.written), "already_there": result.skipped_existing,
               "successes": result.successes, "env_steps": result.env_steps,

@@ -201,3 +201,33 @@ def test_bad_values_are_one_clear_line_naming_the_value(case, expected, tmp_path
         assert len(message.strip().splitlines()) == 1 and "Traceback" not in message, message
     assert expected in message, message
     assert "<=" not in message or "-" not in message.split("<=")[-1][:3], message  # no negative seed advised
+
+
+def test_ctrl_c_during_collect_ends_with_one_line_and_keeps_complete_files(tmp_path):
+    from nativemem_rl.collectors.mcap_episodes import read_metadata
+
+    out, cfg = tmp_path / "demos", tmp_path / "collect.yaml"
+    cfg.write_text(f"task: {TASK}\nepisodes: 40\nworkers: 2\nimage_size: 32\nprogress: false\n"
+                   "task_kwargs: {max_episode_steps: 10}\n")
+    proc = subprocess.Popen([sys.executable, "-m", "nativemem_rl.cli", "collect", "--config", str(cfg), "--out",
+                             str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)  # its own process group, as a terminal's Ctrl-C reaches it
+    deadline = time.monotonic() + 600
+    while not list(out.glob("episode_*.mcap")) and proc.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert proc.poll() is None, proc.communicate()
+    began = time.monotonic()
+    os.killpg(proc.pid, signal.SIGINT)  # the parent and its env workers, as Ctrl-C does
+    stdout, stderr = proc.communicate(timeout=60)
+    seconds = time.monotonic() - began
+    assert proc.returncode == 130 and "Traceback" not in stderr, stderr
+    assert seconds < 45, seconds  # measured 9.5-25 s on the loaded 2-core machine; the goal is a few seconds
+    # the resource tracker (its own process) still notes the ended workers' semaphores, which it then frees
+    lines = [line for line in stderr.splitlines() if line.strip() and "resource_tracker" not in line
+             and "warnings.warn(" not in line]
+    assert len(lines) == 1 and "interrupted" in lines[0] and "--resume" in lines[0], stderr
+    assert seconds < 45, seconds  # measured 9.5-25 s on the loaded 2-core machine; the goal is a few seconds
+    files = sorted(out.glob("episode_*.mcap"))
+    assert files and not list(out.glob(".*.tmp")) and f"the {len(files)} complete episode file(s)" in lines[0]
+    for path in files:
+        read_metadata(path)
