@@ -17,8 +17,11 @@ trained with (``behaviour`` records that schedule in every episode, and a resume
 from __future__ import annotations
 
 import json
+import multiprocessing
 import os
 import re
+import signal
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -32,6 +35,7 @@ from nativemem_rl.envs import SCENE_LABEL_KEY, scene_labels, strip_privileged
 from nativemem_rl.envs.factory import make_scheduled_env
 from nativemem_rl.envs.maniskill_env import check_task, episode_seed, invalid_reason
 from .fields import from_dict
+from .folder_lock import lock_folder
 from .mcap_episodes import SIM_STATE_KEY, EpisodeFileError, read_metadata, write_episode
 from .policies import SAMPLING, SCRIPTED, is_checkpoint, make_policy
 from .video import write_episode_video
@@ -110,9 +114,9 @@ class CollectConfig:
     @classmethod
     def from_yaml(cls, path: str | Path, **overrides) -> "CollectConfig":
         """YAML keys map 1:1 onto the fields; unknown keys or wrong types name the key."""
-        import yaml
+        from .yaml_errors import read_yaml_file
 
-        values = yaml.safe_load(Path(path).read_text()) or {}
+        values = read_yaml_file(path, "collect config") or {}
         if not isinstance(values, dict):
             raise ValueError(f"{path}: expected a mapping of CollectConfig fields")
         old = sorted(set(values) & set(SCHEDULE_KEYS))
@@ -201,7 +205,11 @@ def collect(cfg: CollectConfig, *, learned=None, env_transform: Transform | None
                          "(or hand in learned= and env_transform=)")
     run = _Run(learned, env_transform, dict(behaviour or {}))
     out = Path(cfg.out)
-    out.mkdir(parents=True, exist_ok=True)
+    with lock_folder(out, f"nativemem collect {cfg.task}"):  # one writer per folder: a second one refuses
+        return _collect_into(cfg, run, out)
+
+
+def _collect_into(cfg: CollectConfig, run: "_Run", out: Path) -> CollectResult:
     existing = completed_indices(out, cfg, run.behaviour)
     if existing and not cfg.resume:
         raise FileExistsError(f"{out} already holds {len(existing)} episode(s); pass --resume to complete the set "
@@ -246,7 +254,14 @@ def _collect_pass(cfg: CollectConfig, run: _Run, out: Path, todo: list[int], res
     collector = Collector(env, policy, frames_per_batch=64 * workers, total_frames=-1, trajs_per_batch=1,
                           traj_format="cat", auto_register_policy_transforms=False,
                           exploration_type=SAMPLING[cfg.sampling])
-    wanted, unscheduled = set(todo), 0
+    wanted, unscheduled, interrupted = set(todo), 0, False
+
+    def on_ctrl_c(signum, frame):  # the workers ignore SIGINT: end them before anything waits on them
+        _terminate_workers(env)
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGINT, on_ctrl_c) if threading.current_thread() is threading.main_thread() \
+        else None
     try:
         for trajectory in collector:
             result.env_steps += trajectory.shape[0]
@@ -287,10 +302,27 @@ def _collect_pass(cfg: CollectConfig, run: _Run, out: Path, todo: list[int], res
                             steps_per_s=f"{result.env_steps / (time.perf_counter() - start):.1f}")
             if not wanted:
                 break
+    except KeyboardInterrupt:  # Ctrl-C: the written episodes are complete files; the workers hold nothing to keep
+        interrupted = True
+        _terminate_workers(env)
+        raise
     finally:
-        collector.shutdown()
-        if not env.is_closed:
-            env.close()
+        if previous is not None:
+            signal.signal(signal.SIGINT, previous)
+        if not interrupted:  # after a Ctrl-C the process ends: a polite close of the ended workers only waits
+            collector.shutdown()
+            if not env.is_closed:
+                env.close()
+
+
+def _terminate_workers(env) -> None:
+    """End the env worker processes at once (closing them politely mid-step takes ~10 s): this process's
+    multiprocessing children, which during a collection are the ParallelEnv workers."""
+    workers = [w for w in multiprocessing.active_children() if w.is_alive()]
+    for worker in workers:
+        worker.terminate()
+    for worker in workers:
+        worker.join(timeout=5)
 
 
 def _record_invalid(cfg: CollectConfig, out: Path, index: int, trajectory, result: CollectResult,

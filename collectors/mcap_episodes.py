@@ -35,6 +35,10 @@ topics written) is an MCAP metadata record named ``episode``. Chunks carry their
 CRC and the data section its own (which covers the metadata record); a file that
 is damaged, crafted or incomplete in any way is refused by ``read_episode`` with
 an ``EpisodeFileError`` naming it (tests/test_fuzz_mcap.py, docs/RELIABILITY.md).
+
+The same episode and metadata give the same bytes in every process: messages are
+serialized deterministically (a Struct's fields sorted), the times come from the
+step index, and the metadata keys and JSON values are sorted.
 """
 
 from __future__ import annotations
@@ -135,6 +139,17 @@ def write_episode(path: str | Path, episode: TensorDictBase, meta: dict, *, imag
     freq = float(meta.get("control_freq", 20))
     length = episode.shape[0]
     tmp = path.with_name(f".{path.name}.tmp")
+    try:
+        _write_file(tmp, episode, meta, freq, length, image_format, jpeg_quality)
+    except BaseException:  # an interrupted or failed write leaves no partial file behind
+        tmp.unlink(missing_ok=True)
+        raise
+    os.replace(tmp, path)
+    return path
+
+
+def _write_file(tmp: Path, episode: TensorDictBase, meta: dict, freq: float, length: int, image_format: str,
+                jpeg_quality: int) -> None:
     with open(tmp, "wb") as stream:
         # enable_data_crcs: the metadata and header records sit outside the chunks, whose own CRCs
         # do not cover them; without the data-section CRC a flipped byte there is read silently.
@@ -151,7 +166,10 @@ def write_episode(path: str | Path, episode: TensorDictBase, meta: dict, *, imag
 
         def put(topic, cls, msg, step):
             t = _ns(step, freq)
-            writer.add_message(channel(topic, cls), log_time=t, publish_time=t, data=msg.SerializeToString())
+            # deterministic: a Struct's fields (a protobuf map) in sorted order, not in the process's hash order,
+            # so the same episode gives the same bytes in every process (a rebuild sees it unchanged)
+            writer.add_message(channel(topic, cls), log_time=t, publish_time=t,
+                               data=msg.SerializeToString(deterministic=True))
 
         keys = episode.keys(include_nested=True)
         for key, topic in CAMERA_TOPICS.items():
@@ -207,12 +225,10 @@ def write_episode(path: str | Path, episode: TensorDictBase, meta: dict, *, imag
         full_meta = {"packages": package_versions(), **meta, "format_version": FORMAT_VERSION, "length": length,
                      "image_format": image_format, "views": [CAMERA_TOPICS[k] for k in CAMERA_TOPICS if k in keys],
                      "topics": sorted(channels), **({"sim_state_dim": sim_state_dim} if sim_state_dim else {})}
-        writer.add_metadata("episode", {k: json.dumps(v) for k, v in full_meta.items()})
+        writer.add_metadata("episode", {k: json.dumps(full_meta[k], sort_keys=True) for k in sorted(full_meta)})
         writer.finish()
         stream.flush()
         os.fsync(stream.fileno())
-    os.replace(tmp, path)
-    return path
 
 
 def _decode_image(msg, path, topic) -> torch.Tensor:
@@ -235,7 +251,16 @@ def read_episode(path: str | Path) -> tuple[TensorDict, dict]:
     Anything that is not a whole, well-formed episode raises ``EpisodeFileError`` naming the
     file and the problem; no other exception type escapes for a bad file.
     """
-    path = Path(path)
+    return _read(Path(path), images=True)
+
+
+def check_episode(path: str | Path) -> dict:
+    """Validate a whole episode file as ``read_episode`` does (every record read and CRC-checked, schemas,
+    channels, message counts and vectors checked) without decoding its images; -> its metadata."""
+    return _read(Path(path), images=False)[1]
+
+
+def _read(path: Path, *, images: bool) -> tuple[TensorDict, dict]:
     if not path.is_file():
         raise EpisodeFileError(path, "no such file")
     messages: dict[str, list] = {}
@@ -268,7 +293,7 @@ def read_episode(path: str | Path) -> tuple[TensorDict, dict]:
         raise EpisodeFileError(path, "episode metadata record missing")
     meta = _parse_metadata(path, meta_raw)
     try:
-        return _episode_from_messages(path, messages, meta), meta
+        return _episode_from_messages(path, messages, meta, images=images), meta
     except EpisodeFileError:
         raise
     except Exception as err:  # noqa: BLE001 - well-formed records, malformed content (a crafted file)
@@ -292,7 +317,7 @@ def _parse_metadata(path: Path, raw: dict) -> dict:
     return meta
 
 
-def _episode_from_messages(path: Path, messages: dict, meta: dict) -> TensorDict:
+def _episode_from_messages(path: Path, messages: dict, meta: dict, *, images: bool = True) -> TensorDict:
     views = meta.get("views", [])
     if not isinstance(views, list) or any(v not in CAMERA_TOPICS.values() for v in views):
         raise EpisodeFileError(path, f"metadata views {views!r} are not a list of {list(CAMERA_TOPICS.values())}")
@@ -330,7 +355,7 @@ def _episode_from_messages(path: Path, messages: dict, meta: dict) -> TensorDict
     td = TensorDict({}, batch_size=[length])
     nxt = TensorDict({}, batch_size=[length])
     for key, topic in CAMERA_TOPICS.items():
-        if topic in views:
+        if topic in views and images:
             frames = [_decode_image(m, path, topic) for m in messages[topic]]
             sizes = sorted({tuple(f.shape) for f in frames})
             if len(sizes) != 1:

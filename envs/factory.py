@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import functools
+import multiprocessing
+import signal
 import time
 
 from torchrl.envs import EnvBase, ParallelEnv
 
-from .maniskill_env import ManiSkillEnv
+from .maniskill_env import ManiSkillEnv, check_views
 from .rendering import resolve_sim_backend
 
 
@@ -63,6 +65,10 @@ class WorkerEnvs(ParallelEnv):
 
 
 def _worker(task: str, kwargs: dict) -> ManiSkillEnv:
+    if multiprocessing.parent_process() is not None:
+        # A Ctrl-C reaches the whole process group: the parent alone handles it and closes its workers (a worker
+        # interrupted on its own would die mid-step, print its traceback and make the parent wait on it).
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
     return ManiSkillEnv(task, num_envs=1, unbatched=True, **kwargs)
 
 
@@ -77,6 +83,7 @@ def make_env(task: str, *, num_envs: int = 1, obs_mode: str = "rgb", image_size:
     """
     if num_envs < 1:
         raise ValueError(f"num_envs must be >= 1, got {num_envs}")
+    check_views(views)  # before tuple(): a bare string would become its characters
     kwargs = dict(obs_mode=obs_mode, image_size=image_size, views=tuple(views), sim_backend=sim_backend,
                   render_backend=render_backend, **task_kwargs)
     if num_envs == 1 or resolve_sim_backend(sim_backend) != "physx_cpu":

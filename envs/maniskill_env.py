@@ -80,7 +80,10 @@ MAX_RESET_SEED = 2**32 - 1  # numpy's RandomState, which ManiSkill seeds with it
 def episode_seed(index: int, seed: int = 0) -> int:
     """The reset seed of episode ``index`` of a collection started with ``seed``."""
     value = seed * SEED_STRIDE + index
-    if not 0 <= value <= MAX_RESET_SEED:
+    if not 0 <= index <= MAX_RESET_SEED:
+        raise ValueError(f"episode {index}: episode indices run 0..2**32-1 (each gets its own reset seed); "
+                         f"collect at most {MAX_RESET_SEED + 1} episodes")
+    if not 0 <= seed <= (MAX_RESET_SEED - index) // SEED_STRIDE:
         raise ValueError(f"seed {seed}, episode {index}: reset seed {value} is outside 0..2**32-1; "
                          f"use a collection seed <= {(MAX_RESET_SEED - index) // SEED_STRIDE}")
     return value
@@ -122,6 +125,12 @@ def check_assets(task: str) -> None:
 def _no_download_prompt(message):
     raise FileNotFoundError(f"{message.split(' Would you like')[0]} Download them with "
                             "`.venv/bin/python -m mani_skill.utils.download_asset <asset id> -y`")
+
+
+def check_views(views) -> None:
+    """A list of view names: a bare string (``views="base"``) would be read as its characters."""
+    if isinstance(views, (str, bytes)):
+        raise ValueError(f"views={views!r} is a string; give a list of views, e.g. views=[{views!r}]")
 
 
 def check_task(task: str) -> None:
@@ -189,7 +198,8 @@ class ManiSkillEnv(EnvBase):
                  max_object_speed: float = MAX_OBJECT_SPEED, workspace_radius: float = WORKSPACE_RADIUS,
                  control_mode: str | None = None, reward_mode: str | None = None, wrappers=(),
                  suite: str | None = None, reset_seed_base: int | None = None, **task_kwargs):
-        self.validate_args(task, obs_mode=obs_mode, views=views, nonfinite_action=nonfinite_action, suite=suite)
+        self.validate_args(task, obs_mode=obs_mode, views=views, nonfinite_action=nonfinite_action,
+                           image_size=image_size, suite=suite)
         if suite is not None:
             from .suites import suite_env_kwargs
 
@@ -264,13 +274,16 @@ class ManiSkillEnv(EnvBase):
 
     @staticmethod
     def validate_args(task: str, *, obs_mode: str = "rgb", views=("base", "wrist"), nonfinite_action: str = "raise",
-                      suite: str | None = None, **_) -> None:
+                      image_size: int = 64, suite: str | None = None, **_) -> None:
         """Fail early, naming the bad value, before any simulator is started."""
         if suite is not None:
             from .suites import suite_env_kwargs
 
             suite_env_kwargs(suite, task)  # registers the suite's tasks and checks the id
         check_task(task)
+        if isinstance(image_size, bool) or not isinstance(image_size, int) or image_size < 1:
+            raise ValueError(f"image_size={image_size!r}: must be a positive integer (square camera resolution)")
+        check_views(views)
         check_assets(task)
         if nonfinite_action not in NONFINITE_ACTIONS:
             raise ValueError(f"unknown nonfinite_action {nonfinite_action!r}; choose one of {NONFINITE_ACTIONS}")
@@ -486,7 +499,11 @@ class ManiSkillEnv(EnvBase):
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         n = self.base.num_envs
         dim = self.action_dim
-        action = tensordict.get("action").reshape(n, dim)
+        action = tensordict.get("action")
+        if action.numel() != n * dim or action.shape[-1] != dim:
+            raise ValueError(f"{self.task}: action of shape {list(action.shape)}; this env takes "
+                             f"{[*self.batch_size, dim]} (batch {list(self.batch_size)}, {dim} values)")
+        action = action.reshape(n, dim)
         nonfinite = ~torch.isfinite(action).all(-1)
         if nonfinite.any():
             if self.nonfinite_action == "raise":

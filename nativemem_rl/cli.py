@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -52,8 +53,20 @@ def collect_cmd(args) -> int:
         if missing:
             raise SystemExit(f"nativemem collect: {', '.join(missing)} required (or --config FILE)")
         cfg = CollectConfig(**given)
-    result = collect(cfg, capacity=args.capacity, update_every=args.update_every,
-                     override_schedule=args.override_schedule)
+    try:
+        result = collect(cfg, capacity=args.capacity, update_every=args.update_every,
+                         override_schedule=args.override_schedule)
+    except KeyboardInterrupt:
+        from nativemem_rl.collectors.collect import EPISODE_FILE
+
+        kept = sum(1 for p in Path(cfg.out).glob("episode_*.mcap") if EPISODE_FILE.match(p.name))
+        print(f"\nnativemem collect: interrupted; the {kept} complete episode file(s) in {cfg.out} are kept (no partial "
+              f"file); complete the set with the same command and --resume", file=sys.stderr)
+        # End now: the files are complete and synced, the workers ended and the folder lock goes with the process;
+        # the interpreter's exit would wait ~10 s more on the ended workers' pipe threads.
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(130)
     args.out = cfg.out
     report = {"out": args.out, "written": len(result.written), "already_there": result.skipped_existing,
               "successes": result.successes, "env_steps": result.env_steps,
@@ -167,7 +180,7 @@ def pipeline_cmd(args) -> int:
     from nativemem_rl.pipeline import stage_root
 
     report = run_pipeline(args.task, args.preset, out, progress=not args.no_progress, overrides=args.overrides,
-                          variant=args.variant, episodes=args.episodes)
+                          variant=args.variant, episodes=args.episodes, restart_from=args.restart_from)
     print(Path(stage_root(Path(out), args.variant), "pipeline.md").read_text())
     print(json.dumps(report))
     return 0
@@ -347,6 +360,9 @@ def add_training_verbs(sub) -> None:
                    help="ablation of stages 1-2: nativemem | no-stage1 | unfrozen-vla | sparse-0.5hz "
                         "(shares the demos, cache and stage 0 of --out; stages in <out>/variants/<name>)")
     p.add_argument("overrides", nargs="*", metavar="key=value", help="applied to every stage, e.g. run.threads=2")
+    p.add_argument("--restart-from", choices=["stage0", "stage1", "stage2"],
+                   help="train this stage and the later ones anew (their old folders are kept as stageN.replaced-K); "
+                        "a finished stage trained with other settings is otherwise refused")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=pipeline_cmd)
 
@@ -445,7 +461,10 @@ def add_diag_verb(sub) -> None:
     names.choices["state-bc"].set_defaults(func=diag_cmd)
 
 
-USER_ERRORS = (ValueError, KeyError, TypeError, FileExistsError, FileNotFoundError)
+from nativemem_rl.collectors.folder_lock import FolderInUseError  # noqa: E402 - light (fcntl, os)
+
+USER_ERRORS = (ValueError, KeyError, TypeError, FileExistsError, FileNotFoundError, NotADirectoryError,
+               FolderInUseError)
 
 
 def main(argv=None) -> int:

@@ -567,8 +567,10 @@ def _resume_state(cfg: TrainConfig, resume_from: Path, ranks: Ranks) -> dict:
 def _train(cfg: TrainConfig, ranks: Ranks, rank_device: torch.device | None, *, evaluate: Evaluate | None,
            given_model: dict | None, stop_after: int | None) -> dict:
     from .collectors.dataset import EpisodeDataset
+    from .collectors.folder_lock import lock_folder
 
     out = Path(cfg.run.out)
+    _lock = lock_folder(out, f"nativemem train stage {cfg.stage.stage}")  # noqa: F841 - held until train returns
     threads = torch.get_num_threads()
     torch.set_num_threads(cfg.run.threads)
     try:
