@@ -128,7 +128,7 @@ def test_a_pipeline_rerun_with_other_settings_is_refused_naming_the_key_and_rest
     assert main(argv + ["--restart-from", "stage2", "optim.lr=1e-2"]) == 2  # stage 0 and 1 are kept: still refused
     assert "optim.lr (was 0.003, now 0.01)" in capsys.readouterr().err
     assert {p: p.read_bytes() for p in kept} == before and not list(out.glob("stage*.replaced-*"))
-    monkeypatch.setitem(PRESETS["tiny"]["stages"], 2, ["optim.steps=6", "data.capacity=6"])  # stage 2 only
+    monkeypatch.setitem(PRESETS["tiny"]["stages"], 2, ["optim.steps=6", "memory.capacity=6"])  # stage 2 only
     assert main(argv) == 2
     assert "stage2 was trained with other settings: optim.steps (was 20, now 6)" in capsys.readouterr().err
     assert main(argv + ["--restart-from", "stage2"]) == 0
