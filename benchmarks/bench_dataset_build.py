@@ -28,8 +28,8 @@ from pathlib import Path
 import torch
 from tqdm import tqdm
 
-from nativemem_rl import bench
 from nativemem_rl.collectors.dataset import MANIFEST, EpisodeDataset, build_cache, episode_files
+from nativemem_rl.tools import bench
 
 
 def same_cache(cache: Path, reference: Path) -> bool:

@@ -24,7 +24,7 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from nativemem_rl import bench
+from nativemem_rl.tools import bench
 
 SHADERS = {"stock minimal": "0", "without BRDF table": "1"}
 CHILD = """

@@ -17,7 +17,7 @@ sequence from the last measured T) is over ``--dense-max-call-s`` is skipped
 with the reason. Also timed: NativeMEM reading a preallocated queue of
 ``max(T)`` slots with T filled, the layout ``MemoryTokens`` keeps online.
 Peak memory: one call per T in a fresh worker process per model
-(``nativemem_rl.bench.PeakMemory``).
+(``nativemem_rl.tools.bench.PeakMemory``).
 """
 
 from __future__ import annotations
@@ -32,7 +32,7 @@ import torch
 from tensordict import TensorDict
 from tqdm import tqdm
 
-from nativemem_rl import bench
+from nativemem_rl.tools import bench
 
 FULL_LENGTHS = (0, 25, 50, 100, 200, 500, 1000, 2000, 5000)
 QUICK_LENGTHS = (0, 25, 100)

@@ -18,11 +18,11 @@ import time
 import torch
 from tensordict import TensorDict
 
-from nativemem_rl.config import NativeMemConfig
-from nativemem_rl.language import Vocabulary
-from nativemem_rl.losses import ActionLoss, Stage1MemoryLoss, Stage2FinetuneLoss
-from nativemem_rl.memory_tokenizer import MemoryTokenizer
-from nativemem_rl.policy import NativeMemPolicy
+from nativemem_rl.model.config import NativeMemConfig
+from nativemem_rl.model.language import Vocabulary
+from nativemem_rl.model.memory_tokenizer import MemoryTokenizer
+from nativemem_rl.model.policy import NativeMemPolicy
+from nativemem_rl.train.losses import ActionLoss, Stage1MemoryLoss, Stage2FinetuneLoss
 
 
 def count(params) -> int:

@@ -30,10 +30,10 @@ from pathlib import Path
 import torch
 from tqdm import tqdm
 
-from nativemem_rl import bench
 from nativemem_rl.collectors.collect import CollectConfig, collect
 from nativemem_rl.collectors.dataset import EpisodeDataset, build_cache, episode_files
-from nativemem_rl.token_cache import read_token_cache, write_token_cache
+from nativemem_rl.tools import bench
+from nativemem_rl.train.token_cache import read_token_cache, write_token_cache
 
 
 def source_episodes(args, work: Path) -> list[Path]:
@@ -51,11 +51,11 @@ def source_episodes(args, work: Path) -> list[Path]:
 
 def untrained_stage1(cache: Path, out: Path) -> Path:
     """The cpu-small model at the dataset's image size, with a fresh memory tokenizer."""
-    from nativemem_rl.checkpoint import save_checkpoint
-    from nativemem_rl.language import Vocabulary
-    from nativemem_rl.memory_tokenizer import MemoryTokenizer
-    from nativemem_rl.pipeline import stage_config
-    from nativemem_rl.policy import NativeMemPolicy
+    from nativemem_rl.eval.pipeline import stage_config
+    from nativemem_rl.model.checkpoint import save_checkpoint
+    from nativemem_rl.model.language import Vocabulary
+    from nativemem_rl.model.memory_tokenizer import MemoryTokenizer
+    from nativemem_rl.model.policy import NativeMemPolicy
 
     dataset = EpisodeDataset(cache)
     size = dataset.data.get(("observation", "image")).shape[-1]

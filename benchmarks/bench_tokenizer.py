@@ -27,8 +27,8 @@ import torch
 from tensordict import TensorDict
 from tqdm import tqdm
 
-from nativemem_rl import bench
-from nativemem_rl.memory import MemoryTokens
+from nativemem_rl.memory.tokens import MemoryTokens
+from nativemem_rl.tools import bench
 
 HISTORY = 200
 

@@ -5,7 +5,7 @@
                                             [--capacities 16,64,256] [--windows 1,2,4,8,16] [--json out.json]
 
 CPU-default model, AdamW, synthetic dataset rows (uint8 frames of both views,
-and a q̂ cache of every row), batches assembled with ``nativemem_rl.batches``
+and a q̂ cache of every row), batches assembled with ``nativemem_rl.train.batches``
 exactly as the trainer does, so a step = batch assembly + forward + backward +
 optimizer step:
   stage 2, cached      ``Stage2FinetuneLoss`` reading ``capacity`` cached q̂ slots per sample
@@ -25,9 +25,9 @@ import torch
 from tensordict import TensorDict
 from tqdm import tqdm
 
-from nativemem_rl import bench
-from nativemem_rl.batches import cached_memory, history_frames, history_steps
-from nativemem_rl.losses import Stage1MemoryLoss, Stage2FinetuneLoss
+from nativemem_rl.tools import bench
+from nativemem_rl.train.batches import cached_memory, history_frames, history_steps
+from nativemem_rl.train.losses import Stage1MemoryLoss, Stage2FinetuneLoss
 
 ROWS = 512  # plus room for the longest history
 EVERY = 4  # memory.update_every of the stage configs

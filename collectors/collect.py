@@ -10,7 +10,7 @@ blow-up) is never stored as a demonstration: index ``i`` gets
 resume neither replays it (its seed would blow up again) nor leaves a gap.
 
 Collectors load no models: a checkpoint policy comes in as ``collect(cfg, learned=..., env_transform=...,
-behaviour=...)``, built by ``nativemem_rl.rollouts.collect`` with the memory queue the checkpoint was
+behaviour=...)``, built by ``nativemem_rl.eval.rollouts.collect`` with the memory queue the checkpoint was
 trained with (``behaviour`` records that schedule in every episode, and a resume compares it).
 """
 
@@ -192,7 +192,7 @@ def collect(cfg: CollectConfig, *, learned=None, env_transform: Transform | None
     (see ``policies.FirstActionOfChunk``), ``env_transform`` what it needs in the env (its memory queue), and
     ``behaviour`` (JSON) what else decides its actions, recorded in every episode and checked on resume."""
     if is_checkpoint(cfg.policy) and learned is None:
-        raise ValueError(f"collect: policy {cfg.policy!r} is a checkpoint; collect it with nativemem_rl.rollouts.collect "
+        raise ValueError(f"collect: policy {cfg.policy!r} is a checkpoint; collect it with nativemem_rl.eval.rollouts.collect "
                          "(or hand in learned= and env_transform=)")
     run = _Run(learned, env_transform, dict(behaviour or {}))
     out = Path(cfg.out)

@@ -43,7 +43,7 @@ from .mcap_episodes import EpisodeFileError, read_episode, read_metadata
 MANIFEST = "manifest.json"
 STORAGE_DIR = "storage"
 CACHE_VERSION = 2  # 2: the rows memory-mapped once (1: a replay buffer's dump, loaded by copying it)
-# Token caches (nativemem_rl.token_cache) survive a rebuild: stale then, they are updated episode by episode.
+# Token caches (nativemem_rl.train.token_cache) survive a rebuild: stale then, they are updated episode by episode.
 TOKEN_CACHES = "tokens_*.safetensors"
 SCENE_KEY = ("label", "scene")
 # What a learner reads per step; next-step images are the next row's images.

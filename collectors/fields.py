@@ -1,7 +1,7 @@
 """Dataclasses from plain dicts (YAML, JSON): unknown keys and wrong types are errors that name the key.
 
 Shared by every config of the project (``CollectConfig`` here, the model and train configs in
-``nativemem_rl.config``), so it sits in the lowest layer that has configs.
+``nativemem_rl.model.config``), so it sits in the lowest layer that has configs.
 """
 
 from __future__ import annotations

@@ -117,7 +117,7 @@ def is_checkpoint(name: str) -> bool:
 def make_policy(name: str, task: str, action_spec, *, seed: int = 0, expert_labels: bool = False,
                 noise_std: float = 0.0, beta: float = 0.0, learned=None):
     """``expert`` | ``memory-free`` | ``random`` | a checkpoint folder, whose loaded policy the caller
-    hands in as ``learned`` (collectors load no models: ``nativemem_rl.rollouts`` does).
+    hands in as ``learned`` (collectors load no models: ``nativemem_rl.eval.rollouts`` does).
 
     ``noise_std`` > 0 makes the expert a ``NoisyExpert``; ``beta`` > 0 mixes the expert into a
     checkpoint policy (``BetaMixture``); ``expert_labels`` stores the clean expert action."""
@@ -132,7 +132,7 @@ def make_policy(name: str, task: str, action_spec, *, seed: int = 0, expert_labe
     elif is_checkpoint(name):
         if learned is None:
             raise ValueError(f"policy {name!r} is a checkpoint: its loaded policy must be handed in as learned= "
-                             "(nativemem_rl.rollouts.collect does it)")
+                             "(nativemem_rl.eval.rollouts.collect does it)")
         policy = learned
         if beta > 0:
             policy = BetaMixture(policy, make_expert(task, seed=seed), beta, seed=seed)

@@ -16,7 +16,7 @@ from pathlib import Path
 import torch
 from tensordict import TensorDict
 
-from nativemem_rl.checkpoint import lineage, load_checkpoint, save_checkpoint
+from nativemem_rl.model.checkpoint import lineage, load_checkpoint, save_checkpoint
 
 
 def _same_weights(a: torch.nn.Module | None, b: torch.nn.Module | None) -> bool:

@@ -9,7 +9,7 @@ import pytest  # noqa: E402
 @pytest.fixture(scope="session")
 def tiny_run(tmp_path_factory):
     """The tiny pipeline on PutBackBlock-v1 (noisy-expert demos with expert labels -> stage 0/1/2), run once."""
-    from nativemem_rl.pipeline import run_pipeline
+    from nativemem_rl.eval.pipeline import run_pipeline
 
     out = tmp_path_factory.mktemp("tiny_run")
     run_pipeline("PutBackBlock-v1", "tiny", out, progress=False)

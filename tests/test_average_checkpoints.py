@@ -7,11 +7,11 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
-from nativemem_rl.checkpoint import load_checkpoint, read_meta, save_checkpoint
-from nativemem_rl.config import NativeMemConfig
-from nativemem_rl.language import Vocabulary
-from nativemem_rl.memory_tokenizer import MemoryTokenizer
-from nativemem_rl.policy import NativeMemPolicy
+from nativemem_rl.model.checkpoint import load_checkpoint, read_meta, save_checkpoint
+from nativemem_rl.model.config import NativeMemConfig
+from nativemem_rl.model.language import Vocabulary
+from nativemem_rl.model.memory_tokenizer import MemoryTokenizer
+from nativemem_rl.model.policy import NativeMemPolicy
 
 SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "average_checkpoints.py"
 spec = importlib.util.spec_from_file_location("average_checkpoints", SCRIPT)

@@ -7,10 +7,10 @@ import math
 
 import torch
 
+from nativemem_rl.baselines.dense_history import DenseHistoryLoss, DenseHistoryPolicy
 from nativemem_rl.cli import main
-from nativemem_rl.dense_history import DenseHistoryLoss, DenseHistoryPolicy
-from nativemem_rl.language import Vocabulary
-from nativemem_rl.policy import NativeMemPolicy
+from nativemem_rl.model.language import Vocabulary
+from nativemem_rl.model.policy import NativeMemPolicy
 from tiny_models import one_thread  # noqa: F401  (module fixture)
 from tiny_models import INSTRUCTIONS, random_batch, tiny_config
 

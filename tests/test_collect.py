@@ -14,10 +14,10 @@ from google.protobuf.struct_pb2 import Struct
 from mcap.reader import make_reader
 
 from nativemem_rl.collectors.collect import CollectConfig
-from nativemem_rl.rollouts import collect  # scripted policies as collectors.collect; checkpoints with their schedule
 from nativemem_rl.collectors.mcap_episodes import EpisodeFileError, read_episode, read_metadata, write_episode
 from nativemem_rl.envs import make_env, make_expert, strip_privileged
 from nativemem_rl.envs.maniskill_env import episode_seed
+from nativemem_rl.eval.rollouts import collect  # scripted policies as collectors.collect; checkpoints with their schedule
 
 TASK = "PutBackBlock-v1"
 
@@ -149,11 +149,11 @@ def test_expert_labels_at_the_states_a_random_policy_visits(tmp_path):
 
 def _untrained_checkpoint(path):
     """A small NativeMEM policy and tokenizer, untrained (seeded), saved as a checkpoint folder."""
-    from nativemem_rl.checkpoint import save_checkpoint
-    from nativemem_rl.config import NativeMemConfig
-    from nativemem_rl.language import Vocabulary
-    from nativemem_rl.memory_tokenizer import MemoryTokenizer
-    from nativemem_rl.policy import NativeMemPolicy
+    from nativemem_rl.model.checkpoint import save_checkpoint
+    from nativemem_rl.model.config import NativeMemConfig
+    from nativemem_rl.model.language import Vocabulary
+    from nativemem_rl.model.memory_tokenizer import MemoryTokenizer
+    from nativemem_rl.model.policy import NativeMemPolicy
 
     torch.manual_seed(0)
     cfg = NativeMemConfig(image_size=64, patch_size=16, vision_width=32, vision_depth=1, vision_heads=2, width=32,

@@ -12,10 +12,10 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from nativemem_rl.checkpoint import load_checkpoint, weights_hash
 from nativemem_rl.collectors.dataset import EpisodeDataset, build_cache
 from nativemem_rl.collectors.mcap_episodes import write_episode
-from nativemem_rl.pipeline import TINY_MODEL
+from nativemem_rl.eval.pipeline import TINY_MODEL
+from nativemem_rl.model.checkpoint import load_checkpoint, weights_hash
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs" / "train"
 TORCHRUN = Path(sys.executable).with_name("torchrun")
@@ -110,7 +110,7 @@ def test_ddp_with_target_expert_trains_on_the_expert_labels(caches, on_actions, 
 
 
 def test_without_torchrun_the_error_says_how_to_start_it(monkeypatch):
-    from nativemem_rl.ddp import init_from_env
+    from nativemem_rl.train.ddp import init_from_env
 
     for key in ("RANK", "WORLD_SIZE", "MASTER_ADDR", "MASTER_PORT"):
         monkeypatch.delenv(key, raising=False)

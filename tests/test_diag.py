@@ -1,4 +1,4 @@
-"""``nativemem diag state-bc`` (``nativemem_rl/diag.py``): behaviour cloning from privileged state, on real
+"""``nativemem diag state-bc`` (``nativemem_rl/tools/diag.py``): behaviour cloning from privileged state, on real
 state-mode episodes."""
 
 import json
@@ -10,8 +10,8 @@ from tensordict import TensorDict
 
 from nativemem_rl.collectors.policies import LABEL_KEY
 
-from nativemem_rl import diag
 from nativemem_rl.cli import main as cli_main
+from nativemem_rl.tools import diag
 TASK = "PutBackBlock-v1"
 
 

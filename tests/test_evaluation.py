@@ -10,12 +10,13 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
-from nativemem_rl.checkpoint import read_meta
 from nativemem_rl.cli import main
 from nativemem_rl.collectors.mcap_episodes import read_metadata
 from nativemem_rl.envs.maniskill_env import episode_seed
-from nativemem_rl.evaluation import (ChunkPolicy, EvalConfig, StepPolicy, compare, evaluate, run_episodes, stuck_runs,
-                                     stuck_since, wilson_interval)
+from nativemem_rl.eval.episodes import ChunkPolicy, StepPolicy, run_episodes, stuck_runs, stuck_since
+from nativemem_rl.eval.evaluation import EvalConfig, evaluate
+from nativemem_rl.eval.report import compare, wilson_interval
+from nativemem_rl.model.checkpoint import read_meta
 
 TASK = "PutBackBlock-v1"
 # DAgger's rollouts and evaluations in this process: each env worker is a fresh Python that imports torch and
@@ -113,7 +114,7 @@ def test_stuck_since_counts_control_steps_of_chunked_frames():
 
 
 def test_chunks_run_query_every_steps_per_policy_query(tiny_run):
-    from nativemem_rl.checkpoint import load_checkpoint
+    from nativemem_rl.model.checkpoint import load_checkpoint
 
     policy, _, _ = load_checkpoint(tiny_run / "stage0" / "model")
     chunked = ChunkPolicy(policy.eval(), query_every=3)
@@ -124,7 +125,7 @@ def test_chunks_run_query_every_steps_per_policy_query(tiny_run):
 
 
 def test_deterministic_sampling_repeats_an_episode_and_random_sampling_does_not(tiny_run):
-    from nativemem_rl.checkpoint import load_checkpoint
+    from nativemem_rl.model.checkpoint import load_checkpoint
 
     policy, _, _ = load_checkpoint(tiny_run / "stage0" / "model")
     chunked = ChunkPolicy(policy.eval(), query_every=4)
@@ -259,8 +260,8 @@ def test_dagger_aggregates_labelled_rollouts_and_fine_tunes(tiny_run, tmp_path, 
 
 
 def test_dagger_continues_a_memory_free_stage0_policy_by_stage0(tiny_run, tmp_path):
-    from nativemem_rl.checkpoint import read_meta
-    from nativemem_rl.dagger import DaggerConfig
+    from nativemem_rl.eval.dagger import DaggerConfig
+    from nativemem_rl.model.checkpoint import read_meta
 
     with pytest.raises(ValueError, match="got stage 1, tokenizer True"):
         DaggerConfig(policy=str(tiny_run / "stage1" / "model"), task=TASK, out=str(tmp_path / "refused"))
@@ -285,7 +286,7 @@ def test_dagger_continues_a_memory_free_stage0_policy_by_stage0(tiny_run, tmp_pa
 
 
 def test_experiment_reuses_only_a_report_of_the_same_policy_episodes_seed_sampling_and_time_limit(tmp_path):
-    from nativemem_rl.experiment import _cached_eval
+    from nativemem_rl.eval.experiment import _cached_eval
 
     run = tmp_path / "run"
     (run / "stage2" / "model").mkdir(parents=True)
@@ -313,7 +314,7 @@ def test_experiment_reuses_only_a_report_of_the_same_policy_episodes_seed_sampli
 
 
 def test_the_results_file_keeps_its_hand_written_text_around_the_generated_table(tmp_path):
-    from nativemem_rl.experiment import write_marked_section
+    from nativemem_rl.eval.experiment import write_marked_section
 
     path = tmp_path / "RESULTS.md"
     path.write_text("# Results\n\nWritten by hand.")
@@ -336,7 +337,7 @@ def test_the_results_file_keeps_its_hand_written_text_around_the_generated_table
 def test_table4_experiment_trains_each_ablation_and_writes_the_table(tiny_run, tmp_path, capfd):
     import shutil
 
-    from nativemem_rl.checkpoint import read_meta
+    from nativemem_rl.model.checkpoint import read_meta
 
     out = tmp_path / "experiment"
     shutil.copytree(tiny_run, out / TASK, symlinks=True)  # the plain run is done: only the variants train
@@ -378,7 +379,7 @@ def test_table4_experiment_trains_each_ablation_and_writes_the_table(tiny_run, t
 
 
 def test_trainer_periodic_evaluation_uses_the_evaluator(tiny_run, tmp_path, capfd):
-    from nativemem_rl.pipeline import PRESETS
+    from nativemem_rl.eval.pipeline import PRESETS
 
     tiny = PRESETS["tiny"]
     out = tmp_path / "stage0"

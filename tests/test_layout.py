@@ -114,7 +114,7 @@ def describe(component, graph, where) -> str:
 def test_the_graph_sees_the_known_edges():
     """The walk finds imports at every depth and through relative and package-dir names."""
     graph, _ = import_graph()
-    assert "nativemem_rl.collectors.dataset" in graph["nativemem_rl.token_cache"]  # function-level, relative
+    assert "nativemem_rl.collectors.dataset" in graph["nativemem_rl.train.token_cache"]  # function-level, relative
     assert "nativemem_rl.envs.factory" in graph["nativemem_rl.collectors.collect"]  # absolute, package-dir name
     assert "nativemem_rl.envs.tasks.common" in graph["nativemem_rl.envs.experts.base"]  # two levels up
 

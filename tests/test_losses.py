@@ -4,14 +4,14 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from nativemem_rl.batches import loss_batch
 from nativemem_rl.collectors.dataset import EpisodeDataset, build_cache, history_indices, step_buffer
 from nativemem_rl.collectors.mcap_episodes import write_episode
-from nativemem_rl.language import Vocabulary
-from nativemem_rl.losses import ActionLoss, Stage1MemoryLoss, Stage2FinetuneLoss, tokenize_history
-from nativemem_rl.memory import MemoryTokens
-from nativemem_rl.memory_tokenizer import MemoryTokenizer
-from nativemem_rl.policy import Memory
+from nativemem_rl.memory.tokens import MemoryTokens
+from nativemem_rl.model.language import Vocabulary
+from nativemem_rl.model.memory_tokenizer import MemoryTokenizer
+from nativemem_rl.model.policy import Memory
+from nativemem_rl.train.batches import loss_batch
+from nativemem_rl.train.losses import ActionLoss, Stage1MemoryLoss, Stage2FinetuneLoss, tokenize_history
 from tiny_models import one_thread  # noqa: F401  (module fixture)
 from tiny_models import INSTRUCTIONS, fit, random_batch, tiny_policy
 

@@ -7,7 +7,7 @@ from torchrl.envs import TransformedEnv
 from torchrl.envs.utils import check_env_specs, step_mdp
 
 from nativemem_rl.envs import make_env, make_expert
-from nativemem_rl.memory import MemoryTokens
+from nativemem_rl.memory.tokens import MemoryTokens
 
 TASK = "ClickButtons-v1"
 

@@ -9,13 +9,13 @@ from tensordict import NonTensorStack, TensorDict
 from tensordict.nn import InteractionType, set_interaction_type
 from torchrl.modules.vla import VLAWrapperBase
 
-from nativemem_rl.checkpoint import CheckpointError, load_checkpoint, save_checkpoint, weights_hash
-from nativemem_rl.config import NativeMemConfig
-from nativemem_rl.language import Vocabulary
-from nativemem_rl.memory import MemoryTokens
-from nativemem_rl.memory_tokenizer import MemoryTokenizer
-from nativemem_rl.policy import Memory
-from nativemem_rl.vision import VisionEncoder
+from nativemem_rl.memory.tokens import MemoryTokens
+from nativemem_rl.model.checkpoint import CheckpointError, load_checkpoint, save_checkpoint, weights_hash
+from nativemem_rl.model.config import NativeMemConfig
+from nativemem_rl.model.language import Vocabulary
+from nativemem_rl.model.memory_tokenizer import MemoryTokenizer
+from nativemem_rl.model.policy import Memory
+from nativemem_rl.model.vision import VisionEncoder
 from tiny_models import one_thread  # noqa: F401  (module fixture)
 from tiny_models import INSTRUCTIONS, random_batch, tiny_config, tiny_policy
 
@@ -103,7 +103,7 @@ def test_layout_token_adds_one_token_per_view_that_reads_every_patch():
 
 
 def test_random_shift_moves_each_image_by_at_most_pad_pixels():
-    from nativemem_rl.batches import random_shift
+    from nativemem_rl.train.batches import random_shift
 
     images = torch.zeros(16, 2, 3, 16, 16, dtype=torch.uint8)
     images[..., 7, 7] = 255  # one dot per image
@@ -118,7 +118,7 @@ def test_random_shift_moves_each_image_by_at_most_pad_pixels():
 
 
 def test_state_dropout_zeroes_the_state_of_about_that_fraction_of_samples():
-    from nativemem_rl.batches import augment
+    from nativemem_rl.train.batches import augment
 
     batch = TensorDict({("observation", "state"): torch.ones(2000, 5)}, batch_size=[2000])
     out = augment(batch.clone(), [], state_dropout=0.3, generator=torch.Generator().manual_seed(0))

@@ -8,12 +8,13 @@ from pathlib import Path
 import pytest
 import torch
 
-import nativemem_rl.training as training
-from nativemem_rl.checkpoint import read_tensors, weights_hash
-from nativemem_rl.pipeline import TINY_MODEL
-from nativemem_rl.stepper import NonFiniteTrainingError
-from nativemem_rl.train_config import load_train_config
-from nativemem_rl.training import latest_checkpoint, train
+import nativemem_rl.train.trainer as training
+from nativemem_rl.eval.pipeline import TINY_MODEL
+from nativemem_rl.model.checkpoint import read_tensors, weights_hash
+from nativemem_rl.train.checkpointing import latest_checkpoint
+from nativemem_rl.train.config import load_train_config
+from nativemem_rl.train.stepper import NonFiniteTrainingError
+from nativemem_rl.train.trainer import train
 from test_ddp import synthetic_cache
 from tiny_models import one_thread  # noqa: F401  (module fixture)
 
@@ -100,7 +101,7 @@ def test_train_logs_the_loss_to_tensorboard_next_to_the_csv(cache, tmp_path):
 @pytest.mark.timeout(300)
 def test_a_version_1_trainer_state_still_resumes_exactly(cache, tmp_path):
     """Checkpoints written before the Trainer's state went through Trainer.state_dict() resume as before."""
-    from nativemem_rl.training import STATE_FILE
+    from nativemem_rl.train.checkpointing import STATE_FILE
 
     whole = train(config(cache, tmp_path / "whole", "run.eval_every=0"))
     train(config(cache, tmp_path / "old", "run.eval_every=0"), stop_after=6)

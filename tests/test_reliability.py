@@ -24,13 +24,14 @@ from nativemem_rl.collectors.collect import CollectConfig, collect
 from nativemem_rl.collectors.dataset import build_cache
 from nativemem_rl.collectors.mcap_episodes import EpisodeFileError, read_episode, write_episode
 from nativemem_rl.collectors.policies import make_policy
-from nativemem_rl.config import NativeMemConfig, from_dict
 from nativemem_rl.envs import make_env, make_expert
 from nativemem_rl.envs.factory import WorkerEnvs
 from nativemem_rl.envs.maniskill_env import ManiSkillEnv
-from nativemem_rl.evaluation import StepPolicy, markdown, num_stages, run_episodes, summarize
-from nativemem_rl.train_config import load_train_config
-from nativemem_rl.training import latest_checkpoint
+from nativemem_rl.eval.episodes import StepPolicy, num_stages, run_episodes
+from nativemem_rl.eval.report import markdown, summarize
+from nativemem_rl.model.config import NativeMemConfig, from_dict
+from nativemem_rl.train.checkpointing import latest_checkpoint
+from nativemem_rl.train.config import load_train_config
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIGS = ROOT / "configs" / "train"
@@ -150,7 +151,7 @@ class _Exploit:
 def test_a_crafted_trainer_state_pickle_is_refused_and_never_run(tmp_path):
     """trainer_state.pt is the one torch.load of a checkpoint: weights_only=True refuses code.
     (model.safetensors: tests/test_model.py::test_a_crafted_pickle_is_refused_and_never_run.)"""
-    from nativemem_rl.training import STATE_FILE, load_trainer_state
+    from nativemem_rl.train.checkpointing import STATE_FILE, load_trainer_state
 
     marker = tmp_path / "pwned"
     torch.save({"version": 1, "step": 3, "optimizer": _Exploit(str(marker))}, tmp_path / STATE_FILE)
@@ -215,7 +216,7 @@ def test_nonfinite_action_in_a_parallel_env_clamped_for_one_env_or_a_clear_error
 
 @pytest.mark.timeout(400)
 def test_evaluation_counts_a_nan_env_as_failed_and_the_other_env_continues():
-    from nativemem_rl import evaluation
+    from nativemem_rl.eval import episodes as evaluation
     expert = make_expert(TASK)
 
     class NanForEnv1(torch.nn.Module):
@@ -392,7 +393,7 @@ def losses(out: Path) -> list[tuple[int, str]]:
 def test_kill_minus_9_during_training_then_resume_reproduces_the_losses(tmp_path):
     (tmp_path / "demos").mkdir()
     cache = synthetic_cache(tmp_path)
-    from nativemem_rl.pipeline import TINY_MODEL
+    from nativemem_rl.eval.pipeline import TINY_MODEL
 
     def command(out):
         return [sys.executable, "-m", "nativemem_rl.cli", "train", "--config", str(CONFIGS / "stage0.yaml"),

@@ -14,12 +14,12 @@ from stable_baselines3.common.env_checker import check_env
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
 from tensordict import TensorDict
 
+from nativemem_rl.baselines.sb3_policy import SB3Policy
 from nativemem_rl.cli import main
 from nativemem_rl.envs import make_sb3_vec_env
 from nativemem_rl.envs.maniskill_env import episode_seed
 from nativemem_rl.envs.sb3 import ManiSkillGymEnv
-from nativemem_rl.evaluation import HELDOUT_SEED
-from nativemem_rl.sb3_policy import SB3Policy
+from nativemem_rl.eval.episodes import HELDOUT_SEED
 from tiny_models import one_thread  # noqa: F401  (module fixture)
 
 TASK = "PutBackBlock-v1"

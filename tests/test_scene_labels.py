@@ -13,11 +13,12 @@ from nativemem_rl.collectors.dataset import EpisodeDataset, _pad_scene_labels, b
 from nativemem_rl.collectors.mcap_episodes import read_episode, write_episode
 from nativemem_rl.envs import SCENE_LABEL_KEY, make_env, scene_labels
 from nativemem_rl.envs.privileged import scene_label_names
-from nativemem_rl.language import Vocabulary
-from nativemem_rl.losses import ActionLoss
-from nativemem_rl.pipeline import TINY_MODEL
-from nativemem_rl.train_config import load_train_config
-from nativemem_rl.training import scene_statistics, train
+from nativemem_rl.eval.pipeline import TINY_MODEL
+from nativemem_rl.model.language import Vocabulary
+from nativemem_rl.train.config import load_train_config
+from nativemem_rl.train.data_checks import scene_statistics
+from nativemem_rl.train.losses import ActionLoss
+from nativemem_rl.train.trainer import train
 
 from tiny_models import one_thread, tiny_policy  # noqa: F401  (module fixture)
 
@@ -109,7 +110,7 @@ def block_rms(policy, data) -> float:
 
 
 def test_stage0_learns_to_read_the_block_position_off_its_views_and_resumes(tiny_run, tmp_path):
-    from nativemem_rl.checkpoint import load_checkpoint
+    from nativemem_rl.model.checkpoint import load_checkpoint
 
     cache = tiny_run / "cache"  # the tiny pipeline's real rendered noisy-expert episodes, with scene labels
     data = EpisodeDataset(cache).data[:]
@@ -141,7 +142,7 @@ def test_scene_weight_on_episodes_without_labels_names_the_cache(tiny_run, tmp_p
 
 
 def test_the_progress_label_is_the_stage_reached_before_each_step(tiny_run):
-    from nativemem_rl.batches import loss_batch
+    from nativemem_rl.train.batches import loss_batch
 
     dataset = EpisodeDataset(tiny_run / "cache")
     index = torch.arange(len(dataset))
@@ -158,8 +159,8 @@ def test_the_progress_label_is_the_stage_reached_before_each_step(tiny_run):
 
 
 def test_the_progress_read_out_trains_the_tokenizer_through_the_frozen_vla_and_needs_memory():
-    from nativemem_rl.losses import Stage1MemoryLoss
-    from nativemem_rl.memory_tokenizer import MemoryTokenizer
+    from nativemem_rl.model.memory_tokenizer import MemoryTokenizer
+    from nativemem_rl.train.losses import Stage1MemoryLoss
     from tiny_models import random_batch
 
     policy = tiny_policy()
@@ -184,9 +185,9 @@ def test_scene_and_progress_read_outs_and_the_scene_token_train_through_the_pipe
         tiny_run, tmp_path, capfd):
     import shutil
 
-    from nativemem_rl.checkpoint import load_checkpoint
     from nativemem_rl.cli import main
-    from nativemem_rl.pipeline import run_pipeline
+    from nativemem_rl.eval.pipeline import run_pipeline
+    from nativemem_rl.model.checkpoint import load_checkpoint
 
     shutil.copytree(tiny_run / "demos", tmp_path / "run" / "demos")  # the same episodes, collected once
     run_pipeline(TASK, "tiny", tmp_path / "run", progress=False,

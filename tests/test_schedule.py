@@ -8,17 +8,17 @@ import json
 import pytest
 import torch
 
-from nativemem_rl.checkpoint import save_checkpoint
 from nativemem_rl.cli import main
 from nativemem_rl.collectors.collect import CollectConfig
 from nativemem_rl.collectors.mcap_episodes import read_metadata
-from nativemem_rl.config import NativeMemConfig
-from nativemem_rl.language import Vocabulary
-from nativemem_rl.memory import MemoryTokens
-from nativemem_rl.memory_tokenizer import MemoryTokenizer
-from nativemem_rl.policy import NativeMemPolicy
-from nativemem_rl.schedule import MemorySchedule
-from nativemem_rl.train_config import StageConfig, TrainConfig, load_train_config
+from nativemem_rl.memory.schedule import MemorySchedule
+from nativemem_rl.memory.tokens import MemoryTokens
+from nativemem_rl.model.checkpoint import save_checkpoint
+from nativemem_rl.model.config import NativeMemConfig
+from nativemem_rl.model.language import Vocabulary
+from nativemem_rl.model.memory_tokenizer import MemoryTokenizer
+from nativemem_rl.model.policy import NativeMemPolicy
+from nativemem_rl.train.config import StageConfig, TrainConfig, load_train_config
 
 TASK = "PutBackBlock-v1"
 STEPS = 6  # control steps per episode: every entry point only has to start its queue and update it
@@ -59,7 +59,7 @@ def rollout_config(out, policy, **kw):
 
 
 def test_collect_with_a_checkpoint_runs_its_schedule_and_records_it(checkpoint, tmp_path, queues):
-    from nativemem_rl.rollouts import collect
+    from nativemem_rl.eval.rollouts import collect
 
     collect(rollout_config(tmp_path / "a", checkpoint), capacity=6)  # a flag equal to the trained value is fine
     assert queues and set(queues) == {RAN}
@@ -71,7 +71,7 @@ def test_collect_with_a_checkpoint_runs_its_schedule_and_records_it(checkpoint, 
 
 
 def test_dagger_rollouts_run_the_checkpoint_schedule(checkpoint, tmp_path, queues, monkeypatch):
-    from nativemem_rl import dagger, rollouts
+    from nativemem_rl.eval import dagger, rollouts
 
     class Stop(Exception):
         pass
@@ -91,8 +91,8 @@ def test_dagger_rollouts_run_the_checkpoint_schedule(checkpoint, tmp_path, queue
 
 
 def test_periodic_evaluation_runs_the_train_config_schedule(checkpoint, queues):
-    from nativemem_rl.checkpoint import load_checkpoint
-    from nativemem_rl.evaluation import periodic_evaluator
+    from nativemem_rl.eval.evaluation import periodic_evaluator
+    from nativemem_rl.model.checkpoint import load_checkpoint
 
     cfg, _ = load_train_config(None, ["memory.capacity=6", "memory.update_every=3", "memory.pin_first=false"],
                                base={"stage": {"stage": 0}})
@@ -122,8 +122,8 @@ def test_eval_cli_runs_the_checkpoint_schedule_and_refuses_a_conflicting_flag(ch
 
 def test_token_cache_takes_the_checkpoint_schedule(checkpoint, tmp_path):
     from nativemem_rl.collectors.dataset import EpisodeDataset, build_cache, history_indices
-    from nativemem_rl.rollouts import collect
-    from nativemem_rl.token_cache import write_token_cache
+    from nativemem_rl.eval.rollouts import collect
+    from nativemem_rl.train.token_cache import write_token_cache
 
     collect(rollout_config(tmp_path / "demos", checkpoint))
     build_cache(tmp_path / "demos", tmp_path / "cache")

@@ -9,14 +9,16 @@ from pathlib import Path
 import pytest
 import torch
 
-from nativemem_rl.checkpoint import load_checkpoint, read_meta, read_tensors, save_checkpoint, weights_hash
 from nativemem_rl.cli import main
 from nativemem_rl.collectors.collect import CollectConfig, collect
 from nativemem_rl.collectors.dataset import EpisodeDataset, build_cache
-from nativemem_rl.pipeline import TINY_MODEL
-from nativemem_rl.token_cache import TokenCacheError, write_token_cache
-from nativemem_rl.train_config import load_train_config
-from nativemem_rl.training import completed_model, latest_checkpoint, load_trainer_state, lr_factor, train
+from nativemem_rl.eval.pipeline import TINY_MODEL
+from nativemem_rl.model.checkpoint import load_checkpoint, read_meta, read_tensors, save_checkpoint, weights_hash
+from nativemem_rl.train.checkpointing import completed_model, latest_checkpoint, load_trainer_state
+from nativemem_rl.train.config import load_train_config
+from nativemem_rl.train.hooks import lr_factor
+from nativemem_rl.train.token_cache import TokenCacheError, write_token_cache
+from nativemem_rl.train.trainer import train
 from tiny_models import one_thread  # noqa: F401  (module fixture)
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs" / "train"
@@ -199,7 +201,7 @@ def test_tiny_pipeline_end_to_end_then_skips_everything(tmp_path, capfd):
 
 
 def test_the_pipeline_renders_demonstrations_at_the_stage0_image_size(tmp_path):
-    from nativemem_rl.pipeline import PRESETS, collect_settings, run_pipeline
+    from nativemem_rl.eval.pipeline import PRESETS, collect_settings, run_pipeline
 
     assert collect_settings("cpu-small", tmp_path, []) == PRESETS["cpu-small"]["collect"]
     bigger = collect_settings("cpu-small", tmp_path, ["model.image_size=128", "model.patch_size=32"])
@@ -218,7 +220,7 @@ def test_the_pipeline_renders_demonstrations_at_the_stage0_image_size(tmp_path):
 
 
 def test_prioritized_sampling_prefers_high_loss_rows_and_resumes_exactly(cache, tmp_path):
-    from nativemem_rl.training import StepSampler
+    from nativemem_rl.train.sampler import StepSampler
 
     sampler = StepSampler(EpisodeDataset(cache), batch_size=40, every=4, capacity=4, prioritized=0.5)
     assert sampler.prioritized == 20

@@ -6,9 +6,9 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from nativemem_rl.config import NativeMemConfig
-from nativemem_rl.language import Vocabulary
-from nativemem_rl.policy import NativeMemPolicy
+from nativemem_rl.model.config import NativeMemConfig
+from nativemem_rl.model.language import Vocabulary
+from nativemem_rl.model.policy import NativeMemPolicy
 
 INSTRUCTIONS = ["press red then blue", "press blue then red", "put the block back"]
 TINY = dict(image_size=32, patch_size=16, vision_width=32, vision_depth=1, vision_heads=2, width=32, depth=2,

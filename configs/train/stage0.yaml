@@ -1,5 +1,5 @@
 # Stage 0: train the single-frame VLA (the stand-in for a pretrained pi0.5), standard + memory tasks.
-# Sections map 1:1 onto nativemem_rl.train_config (model = NativeMemConfig). Override any key on the
+# Sections map 1:1 onto nativemem_rl.train.config (model = NativeMemConfig). Override any key on the
 # command line: nativemem train --config configs/train/stage0.yaml data.cache=runs/demo/cache optim.lr=1e-4
 model:
   image_size: 64

@@ -46,9 +46,9 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.utils import NestedKey
 
-from .losses import Stage2FinetuneLoss
-from .policy import Memory, NativeMemPolicy
-from .transformer import sinusoidal
+from ..model.policy import Memory, NativeMemPolicy
+from ..model.transformer import sinusoidal
+from ..train.losses import Stage2FinetuneLoss
 
 
 class DenseHistoryPolicy(NativeMemPolicy):

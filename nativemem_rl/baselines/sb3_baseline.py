@@ -2,7 +2,7 @@
 
 PPO trains online on ``make_sb3_vec_env`` (one ManiSkill simulator per SB3 worker process), then
 the trained policy runs as a TensorDict module (reads ``("observation", "state")``, writes
-``"action"``) through ``nativemem_rl.evaluation``: the same held-out episodes, the same
+``"action"``) through ``nativemem_rl.eval.evaluation``: the same held-out episodes, the same
 success CI, stage rates and failure reasons as every other policy, written as ``OUT/eval.json``
 (``eval.md``, ``eval.png``) in the evaluator's format.
 
@@ -52,8 +52,8 @@ def train_sb3_baseline(task: str, *, steps: int, out: str | Path, algo: str = "p
     import torch
     from stable_baselines3 import PPO
 
-    from .envs.sb3 import REWARD_MODES, make_sb3_vec_env
-    from .evaluation import HELDOUT_SEED
+    from ..envs.sb3 import REWARD_MODES, make_sb3_vec_env
+    from ..eval.episodes import HELDOUT_SEED
 
     checks = [("algo", algo, algo in ALGOS, f"one of {list(ALGOS)}"), ("steps", steps, steps >= 1, ">= 1"),
               ("n_envs", n_envs, n_envs >= 1, ">= 1"), ("n_steps", n_steps, n_steps >= 2, ">= 2"),
@@ -107,25 +107,26 @@ def evaluate_sb3(model_path: str | Path, task: str, *, episodes: int, num_envs: 
     """A saved SB3 model through the evaluator's episodes and statistics; the evaluator's report format."""
     from stable_baselines3 import PPO
 
-    from . import evaluation as ev
+    from ..eval.episodes import HELDOUT_SEED, StepPolicy, num_stages, run_episodes
+    from ..eval.report import summarize, write_report
     from .sb3_policy import SB3Policy
 
-    seed = ev.HELDOUT_SEED if seed is None else seed
+    seed = HELDOUT_SEED if seed is None else seed
     model = PPO.load(str(model_path), device="cpu")
-    policy = ev.StepPolicy(SB3Policy(model))
-    records, kept, steps_per_s = ev.run_episodes(task, policy, episodes=episodes, num_envs=num_envs, seed=seed,
-                                                 obs_mode="state", progress=progress, task_kwargs=task_kwargs)
+    policy = StepPolicy(SB3Policy(model))
+    records, kept, steps_per_s = run_episodes(task, policy, episodes=episodes, num_envs=num_envs, seed=seed,
+                                              obs_mode="state", progress=progress, task_kwargs=task_kwargs)
     report = {"task": task, "policy": f"sb3-ppo:{model_path}", "seed": seed, "num_envs": num_envs,
               "kind": "sb3", "query_every": 1, "memory": False,
               # Online RL has no dataset manifest: SB3 seeds the first reset of worker i with seed + i and
               # later resets draw from ManiSkill's own episode RNG, not from episode_seed(i, eval seed).
               "heldout": {"checked": False, "reason": "online RL: no training episode seeds recorded"},
               "env_steps_per_s": round(steps_per_s, 2),
-              **ev.summarize(records, ev.num_stages(task), policy.latencies), "episode_records": records}
+              **summarize(records, num_stages(task), policy.latencies), "episode_records": records}
     if train is not None:
         report["train"] = train
     if out is not None:
-        ev.write_report(report, kept, Path(out))
+        write_report(report, kept, Path(out))
     return report
 
 

@@ -32,15 +32,16 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from .checkpoint import read_meta
-from .collectors.collect import CollectConfig
-from .collectors.dataset import build_cache, episode_files
-from .collectors.policies import SAMPLING
-from .evaluation import HELDOUT_SEED, EvalConfig, default_query_every, evaluate, time_limit
+from ..collectors.collect import CollectConfig
+from ..collectors.dataset import build_cache, episode_files
+from ..collectors.policies import SAMPLING
+from ..memory.schedule import upgrade_train_config
+from ..model.checkpoint import read_meta
+from ..train.config import TrainConfig
+from ..train.token_cache import write_token_cache
+from .episodes import HELDOUT_SEED
+from .evaluation import EvalConfig, default_query_every, evaluate, time_limit
 from .rollouts import collect
-from .schedule import upgrade_train_config
-from .token_cache import write_token_cache
-from .train_config import TrainConfig
 
 DAGGER_SEED = 2000  # iteration i collects with seed DAGGER_SEED + i (BC baseline: + 500; continued chains go on counting)
 
@@ -121,7 +122,7 @@ def _link_prefix(name: str) -> int:
 
 def _continue_config(start: str, cache: Path, out: Path, steps: int, overrides) -> TrainConfig:
     """``start``'s own stage (2, or 0 for a memory-free policy) continued from it on ``cache`` for ``steps``."""
-    from .train_config import load_train_config
+    from ..train.config import load_train_config
 
     saved = upgrade_train_config(read_meta(start)["extra"]["train_config"])  # keeps its memory schedule
     base = {k: v for k, v in saved.items() if k != "model"}
@@ -151,7 +152,8 @@ def _evaluate_once(cfg: DaggerConfig, policy: str, out: Path) -> dict:
 
 
 def _chain(cfg: DaggerConfig, name: str, label: str, seed_offset: int, demos: Path) -> list[dict]:
-    from .training import completed_model, train
+    from ..train.checkpointing import completed_model
+    from ..train.trainer import train
 
     root = Path(cfg.out) / name
     data, cache = root / "data", root / "cache"

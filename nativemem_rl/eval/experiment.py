@@ -15,8 +15,10 @@ import platform
 import sys
 from pathlib import Path
 
-from .evaluation import HELDOUT_SEED, EvalConfig, compare, evaluate, time_limit
+from .episodes import HELDOUT_SEED
+from .evaluation import EvalConfig, evaluate, time_limit
 from .pipeline import run_pipeline, stage_root
+from .report import compare
 
 # row key -> (label, pipeline variant or scripted policy name, model stage)
 ROWS = {

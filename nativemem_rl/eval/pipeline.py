@@ -33,7 +33,7 @@ import math
 import time
 from pathlib import Path
 
-from .train_config import load_train_config
+from ..train.config import load_train_config
 
 CONFIG_DIR = Path(__file__).resolve().parents[1] / "configs" / "train"
 
@@ -121,9 +121,9 @@ def collect_settings(preset: str, out: Path, overrides=(), episodes: int | None 
 
 def write_untrained_stage1(cfg) -> Path:
     """The "w/o stage 1" row: stage 0's VLA + a mean-pooling tokenizer over a copy of its encoder, untrained."""
-    from .checkpoint import load_checkpoint, save_checkpoint
-    from .memory_tokenizer import MemoryTokenizer
-    from .training import MODEL_DIR
+    from ..model.checkpoint import load_checkpoint, save_checkpoint
+    from ..model.memory_tokenizer import MemoryTokenizer
+    from ..train.checkpointing import MODEL_DIR
 
     policy, _, _ = load_checkpoint(cfg.stage.init)
     tokenizer = MemoryTokenizer.from_policy(policy, pool="mean")
@@ -138,10 +138,11 @@ def write_untrained_stage1(cfg) -> Path:
 def run_pipeline(task: str, preset: str, out: str | Path, *, progress: bool = True, overrides=(),
                  variant: str = "nativemem", episodes: int | None = None) -> dict:
     """-> a report dict (also written to ``<stages>/pipeline.json`` and ``.md``; see ``VARIANTS``)."""
-    from .collectors.collect import CollectConfig, collect
-    from .collectors.dataset import build_cache
-    from .token_cache import write_token_cache
-    from .training import completed_model, train
+    from ..collectors.collect import CollectConfig, collect
+    from ..collectors.dataset import build_cache
+    from ..train.checkpointing import completed_model
+    from ..train.token_cache import write_token_cache
+    from ..train.trainer import train
 
     if preset not in PRESETS:
         raise ValueError(f"--preset must be one of {sorted(PRESETS)}, got {preset!r}")

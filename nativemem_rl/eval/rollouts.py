@@ -9,12 +9,12 @@ collector the policy, its ``MemoryTokens`` and the schedule to record in every e
 
 from __future__ import annotations
 
-from .checkpoint import load_checkpoint
-from .collectors.collect import CollectConfig, CollectResult
-from .collectors.collect import collect as collect_episodes
-from .collectors.policies import FirstActionOfChunk, is_checkpoint
-from .memory import MemoryTokens
-from .schedule import MemorySchedule
+from ..collectors.collect import CollectConfig, CollectResult
+from ..collectors.collect import collect as collect_episodes
+from ..collectors.policies import FirstActionOfChunk, is_checkpoint
+from ..memory.schedule import MemorySchedule
+from ..memory.tokens import MemoryTokens
+from ..model.checkpoint import load_checkpoint
 
 
 def load_learned(path: str):

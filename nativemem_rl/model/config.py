@@ -10,7 +10,7 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass
 
-from .collectors.fields import from_dict
+from ..collectors.fields import from_dict
 
 VIEWS = ("image", "wrist_image")  # the camera keys ("observation", name) a VLA wrapper knows
 ACTION_HEADS = ("flow", "l1")

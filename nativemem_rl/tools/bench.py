@@ -1,11 +1,11 @@
-"""``nativemem bench``: run the efficiency benchmarks and write their tables (Markdown, JSON, PNG).
+"""What the efficiency benchmarks share, and running them for ``nativemem bench`` (``cli.tools``).
 
 The benchmarks are modules of the top-level ``benchmarks`` folder of a checkout
 (``python -m benchmarks.bench_latency``, ``bench_tokenizer``, ``bench_train``, ...),
 each runnable on its own and printing its own table; this module holds what they
-share (machine description, timers, peak-memory probes, the default model) and the
-verb that imports them by module name, runs them and renders one report of
-tables. Every number in the report is measured in that one run, and every
+share (machine description, timers, peak-memory probes, the default model) and
+imports them by module name or runs them in worker processes; ``bench_report``
+renders one report of tables and figures. Every number in the report is measured in that one run, and every
 comparison is a ratio of variants measured interleaved, because a shared
 machine's load moves absolute times around.
 
@@ -31,7 +31,7 @@ import sys
 import time
 from pathlib import Path
 
-CHECKOUT = Path(__file__).resolve().parents[1]  # the repository root, which holds benchmarks/
+CHECKOUT = Path(__file__).resolve().parents[2]  # the repository root, which holds benchmarks/
 BENCHMARKS = ("latency", "tokenizer", "train")
 INSTRUCTION = "press the red button then the blue one"
 
@@ -159,11 +159,11 @@ def default_models(device: str = "cpu", seed: int = 0):
     """(NativeMemPolicy, DenseHistoryPolicy sharing its parameters, MemoryTokenizer) at ``NativeMemConfig()``."""
     import torch
 
-    from .config import NativeMemConfig
-    from .dense_history import DenseHistoryPolicy
-    from .language import Vocabulary
-    from .memory_tokenizer import MemoryTokenizer
-    from .policy import NativeMemPolicy
+    from ..baselines.dense_history import DenseHistoryPolicy
+    from ..model.config import NativeMemConfig
+    from ..model.language import Vocabulary
+    from ..model.memory_tokenizer import MemoryTokenizer
+    from ..model.policy import NativeMemPolicy
 
     torch.manual_seed(seed)
     cfg = NativeMemConfig()
@@ -207,225 +207,5 @@ def worker(script: Path, args: list[str], timeout: float) -> dict:
     return json.loads(proc.stdout.strip().splitlines()[-1])
 
 
-# -- the `nativemem bench` verb ------------------------------------------------------------------------------
-def bench_cmd(args) -> int:
-    """Latency/memory vs history length, tokenizer cost, training throughput -> BENCHMARKS.md, JSON, PNG."""
-    from tqdm import tqdm
-
-    out = Path(args.out)
-    figures = out / "bench"
-    figures.mkdir(parents=True, exist_ok=True)
-    command = "nativemem bench" + (" --quick" if args.quick else "") + f" --out {args.out}" + (
-        f" --device {args.device}" if args.device != "cpu" else "") + (
-        f" --threads {args.threads}" if args.threads != 1 else "")
-    only = [b for b in (args.only.split(",") if args.only else BENCHMARKS)]
-    unknown = sorted(set(only) - set(BENCHMARKS))
-    if unknown:
-        raise ValueError(f"--only: unknown benchmark(s) {unknown}; choose from {list(BENCHMARKS)}")
-    import torch
-
-    torch.set_num_threads(args.threads)
-    started = time.time()
-    results = {"command": command, "quick": args.quick, "machine": machine(args.device),
-               "lscpu": _lscpu(), "started": time.strftime("%Y-%m-%d %H:%M:%S %Z", time.localtime(started))}
-    bar = tqdm(only, desc="bench", unit="benchmark", disable=not args.progress)
-    for name in bar:
-        bar.set_postfix(running=name)
-        script = load_benchmark(name)
-        script_args = script.parser().parse_args(
-            (["--quick"] if args.quick else []) + ["--device", args.device, "--threads", str(args.threads)]
-            + ([] if args.progress else ["--no-progress"]))
-        results[name] = script.run(script_args)
-        results[name]["command"] = command
-        json_path = figures / "benchmarks.json"
-        json_path.write_text(json.dumps(results, indent=2))  # what is done so far survives a later failure
-    results["seconds"] = round(time.time() - started, 1)
-    json_path.write_text(json.dumps(results, indent=2))
-    pngs = plot(results, figures)
-    md = out / "BENCHMARKS.md"
-    md.write_text(markdown(results, {k: v.relative_to(out).as_posix() for k, v in pngs.items()}))
-    print(f"wrote {md}, {json_path} and {', '.join(str(p) for p in pngs.values())} in {results['seconds']} s")
-    for name in only:
-        for t in results[name].get("targets", []):
-            print(f"target {t['name']}: {t['value']} (want {t['target']}) -> {'met' if t['met'] else 'MISSED'}")
-    return 0
-
-
-def add_bench_verb(sub) -> None:
-    p = sub.add_parser("bench", help=bench_cmd.__doc__, description=bench_cmd.__doc__)
-    p.add_argument("--quick", action="store_true", help="few history lengths and repetitions (about a minute)")
-    p.add_argument("--out", default="runs/bench", help="BENCHMARKS.md here, JSON and PNGs in OUT/bench/")
-    p.add_argument("--device", default="cpu", help="cpu or cuda")
-    p.add_argument("--threads", type=int, default=1, help="torch threads (default 1: the machine is shared)")
-    p.add_argument("--only", help=f"comma-separated subset of {','.join(BENCHMARKS)}")
-    p.add_argument("--no-progress", dest="progress", action="store_false", help="no progress bar")
-    p.set_defaults(func=bench_cmd)
-
-
-def _lscpu() -> str:
-    try:
-        out = subprocess.run(["lscpu"], capture_output=True, text=True, timeout=10).stdout
-    except (OSError, subprocess.SubprocessError):
-        return ""
-    keep = ("Architecture", "CPU(s)", "Model name", "Thread(s) per core", "Core(s) per socket", "Socket(s)",
-            "L1d cache", "L2 cache", "L3 cache", "Hypervisor vendor", "Flags")
-    lines = [line for line in out.splitlines() if line.split(":")[0].strip() in keep]
-    return "\n".join(line if not line.startswith("Flags") else line[:60] + " ..." for line in lines)
-
-
-# -- figures -----------------------------------------------------------------------------------------------
-def _caption(results: dict) -> str:
-    return f"{describe(results['machine'])}\n`{results['command']}`"
-
-
-def plot(results: dict, folder: Path) -> dict:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    pngs = {}
-    lat = results.get("latency")
-    if lat:
-        fig, (ax_t, ax_m) = plt.subplots(1, 2, figsize=(11, 4.2))
-        for key, label, style, colour in (("native", "NativeMEM (1 token / frame-view)", "o-", "C0"),
-                                          ("native_queue", f"NativeMEM, queue of {lat['capacity']} slots", "x--",
-                                           "C2"),
-                                          ("dense", "dense history (16 tokens / frame-view)", "s-", "C3")):
-            rows = [r for r in lat["rows"] if "median_ms" in r.get(key, {})]
-            if not rows:
-                continue
-            t = [max(r["T"], 1) for r in rows]
-            med = [r[key]["median_ms"] for r in rows]
-            p95 = [r[key]["p95_ms"] for r in rows]
-            ax_t.plot(t, med, style, label=label, color=colour)
-            if key != "native_queue":
-                ax_t.fill_between(t, med, p95, alpha=0.15, color=colour)
-            mem = [(max(r["T"], 1), r[key]["peak_mb"]) for r in rows if "peak_mb" in r[key]]
-            if mem and key != "native_queue":
-                ax_m.plot(*zip(*mem), style, label=label, color=colour)
-        skipped = [r["T"] for r in lat["rows"] if "skipped" in r["dense"]]
-        for ax, ylabel in ((ax_t, "action-chunk latency, ms (median; band to p95)"),
-                           (ax_m, "peak resident memory, MB (whole process)")):
-            ax.set_xscale("log")
-            ax.set_xlabel("history length T, frames x 2 views (T=0 drawn at 1)")
-            ax.set_ylabel(ylabel)
-            ax.grid(True, which="both", alpha=0.3)
-            ax.legend(fontsize=8)
-        ax_t.set_yscale("log")
-        ax_m.set_ylim(bottom=0)
-        ax_t.axhline(100, color="grey", ls=":", lw=1)
-        ax_t.text(1, 110, "100 ms", color="grey", fontsize=8)
-        if skipped:
-            ax_t.text(0.98, 0.02, f"dense skipped at T = {', '.join(map(str, skipped))} (time limit)",
-                      transform=ax_t.transAxes, ha="right", fontsize=7)
-        fig.suptitle("Inference latency and memory vs history length (cf. paper Fig. 5a)\n" + _caption(results),
-                     fontsize=8)
-        fig.tight_layout()
-        pngs["latency"] = folder / "latency_memory.png"
-        fig.savefig(pngs["latency"], dpi=110)
-        plt.close(fig)
-    tr = results.get("train")
-    if tr:
-        fig, (ax2, ax1) = plt.subplots(1, 2, figsize=(11, 4.0))
-        caps = [r["capacity"] for r in tr["stage2"]]
-        ax2.plot(caps, [r["cached"]["steps_per_s"] for r in tr["stage2"]], "o-", label="cached q̂")
-        ax2.plot(caps, [r["reencoded"]["steps_per_s"] for r in tr["stage2"]], "s-", label="re-encoded every step")
-        ax2.set_xlabel("stage 2 memory slots per sample (x 2 views)")
-        ax2.set_title("stage 2", fontsize=9)
-        ax1.plot([r["window"] for r in tr["stage1"]], [r["steps_per_s"] for r in tr["stage1"]], "o-")
-        ax1.set_xlabel("stage 1 history window (frames besides first and current)")
-        ax1.set_title("stage 1", fontsize=9)
-        for ax in (ax1, ax2):
-            ax.set_xscale("log", base=2)
-            ax.set_ylabel(f"optimizer steps/s (batch {tr['batch']})")
-            ax.grid(True, which="both", alpha=0.3)
-        ax2.legend(fontsize=8)
-        fig.suptitle("Training throughput\n" + _caption(results), fontsize=8)
-        fig.tight_layout()
-        pngs["train"] = folder / "train_throughput.png"
-        fig.savefig(pngs["train"], dpi=110)
-        plt.close(fig)
-    return pngs
-
-
-# -- the Markdown report --------------------------------------------------------------------------------------
-def _ms(entry: dict, key: str = "median_ms") -> str:
-    return f"{entry[key]:.1f}" if key in entry else "-"
-
-
-def _targets(rows: list[dict]) -> list[str]:
-    return [f"| {t['name']} | {t['value']} | {t['target']} | {'met' if t['met'] else '**missed**'} |" for t in rows]
-
-
-def markdown(results: dict, pngs: dict) -> str:
-    m = results["machine"]
-    lines = ["# Benchmarks", "",
-             "Measured by `" + results["command"] + "` on " + results["started"] + f" ({results['seconds']} s).",
-             "Machine: " + describe(m) + f"; device {m['device']}.", "",
-             "```", results.get("lscpu", ""), "```", ""]
-    targets = [t for name in BENCHMARKS if name in results for t in results[name].get("targets", [])]
-    if targets:
-        lines += ["## Targets", "", "| target | measured | wanted | |", "|---|---|---|---|", *_targets(targets), ""]
-    lat = results.get("latency")
-    if lat:
-        by_t = {r["T"]: r for r in lat["rows"]}
-        lines += ["## Latency and memory vs history length (`benchmarks.bench_latency`)", "",
-                  f"![latency and memory vs T]({pngs.get('latency', '')})", "",
-                  f"Queue: {lat['capacity']} slots. Peak memory: {lat.get('memory_method') or 'not measured'}.", "",
-                  "| T | NativeMEM tokens | NativeMEM median / p95 ms | queue median ms | dense tokens | "
-                  "dense median / p95 ms | dense / NativeMEM | NativeMEM peak (extra) MB | dense peak (extra) MB |",
-                  "|---|---|---|---|---|---|---|---|---|"]
-        for r in lat["rows"]:
-            n, d, q = r["native"], r["dense"], r.get("native_queue", {})
-            dense = f"{d['median_ms']:.1f} / {d['p95_ms']:.1f}" if "median_ms" in d else d["skipped"]
-            ratio = f"{d['median_ms'] / n['median_ms']:.1f}" if "median_ms" in d else "-"
-            nm = f"{n['peak_mb']:.0f} ({n['extra_mb']:.1f})" if "peak_mb" in n else "-"
-            dm = f"{d['peak_mb']:.0f} ({d['extra_mb']:.1f})" if "peak_mb" in d else "-"
-            lines.append(f"| {r['T']} | {r['native_tokens']} | {n['median_ms']:.1f} / {n['p95_ms']:.1f} | "
-                         f"{_ms(q)} | {r['dense_tokens']} | {dense} | {ratio} | {nm} | {dm} |")
-        lines.append("")
-        diag = [t for t in (0, 200) if t in by_t and "native_backbone" in by_t[t]]
-        if diag:
-            lines += ["| T | backbone tokens | ViT + backbone ms | action head ms (chunk - backbone) | chunk ms | "
-                      "chunk without K/V reuse ms |", "|---|---|---|---|---|---|"]
-            for t in diag:
-                r = by_t[t]
-                chunk, bb = r["native"]["median_ms"], r["native_backbone"]["median_ms"]
-                lines.append(f"| {t} | {r['native_tokens']} | {bb:.1f} | {chunk - bb:.1f} | {chunk:.1f} | "
-                             f"{r['native_no_kv_reuse']['median_ms']:.1f} |")
-            lines.append("")
-    tok = results.get("tokenizer")
-    if tok:
-        c = tok["costs"]
-        lines += ["## Memory tokenizer cost (`benchmarks.bench_tokenizer`)", "",
-                  "| work (batch 1, both views) | median ms | p95 ms |", "|---|---|---|"]
-        for key, entry in c.items():
-            lines.append(f"| {key} | {entry['median_ms']:.2f} | {entry['p95_ms']:.2f} |")
-        lines += ["", f"update / vision encoder: {tok['update_over_vision']:.2f}x", ""]
-        side = tok.get("side_by_side")
-        if side:
-            p, t = side["policy"], side["tokenizer"]
-            lines += ["| process | alone calls/s | side by side calls/s |", "|---|---|---|",
-                      f"| policy (chunk, {tok['history_frames']} frames) | {p['alone']['per_s']} | "
-                      f"{p['together']['per_s']} |",
-                      f"| memory tokenizer (update) | {t['alone']['per_s']} | {t['together']['per_s']} |", ""]
-    tr = results.get("train")
-    if tr:
-        lines += ["## Training throughput (`benchmarks.bench_train`)", "",
-                  f"![training throughput]({pngs.get('train', '')})", "",
-                  f"Batch {tr['batch']}, {tr['steps']} timed steps per variant.", "",
-                  "| stage 2 memory slots | memory tokens | frame-views re-encoded per step | cached steps/s | "
-                  "re-encoded steps/s | cached / re-encoded |", "|---|---|---|---|---|---|"]
-        for r in tr["stage2"]:
-            lines.append(f"| {r['capacity']} | {r['memory_tokens']} | {r['frame_views_encoded_per_step']} | "
-                         f"{r['cached']['steps_per_s']:.3f} | {r['reencoded']['steps_per_s']:.3f} | "
-                         f"{r['speedup']:.2f} |")
-        lines += ["", "| stage 1 window | frames per sample | frame-views tokenized per step | steps/s |",
-                  "|---|---|---|---|"]
-        for r in tr["stage1"]:
-            lines.append(f"| {r['window']} | {r['frames']} | {r['frame_views_tokenized_per_step']} | "
-                         f"{r['steps_per_s']:.3f} |")
-        lines.append("")
-    lines += ["JSON of this run: `bench/benchmarks.json`.", ""]
-    return "\n".join(lines)
+__all__ = ["CHECKOUT", "BENCHMARKS", "machine", "describe", "report", "timed", "summary_ms", "PeakMemory",
+           "default_models", "load_benchmark", "module_command", "worker"]

@@ -45,7 +45,9 @@ from torchrl.modules import MLP
 
 from nativemem_rl.collectors.policies import LABEL_KEY, make_policy
 from nativemem_rl.envs import make_expert
-from nativemem_rl.evaluation import HELDOUT_SEED, StepPolicy, num_stages, run_episodes, summarize
+from nativemem_rl.eval.episodes import HELDOUT_SEED, StepPolicy, num_stages, run_episodes
+from nativemem_rl.eval.report import summarize
+from nativemem_rl.tools.diag_args import state_bc_arguments
 
 #: privileged fields invisible in the current scene: the recorded progress, and the clock of the waits
 PROGRESS_FIELDS = ("stage", "original_pad")
@@ -261,11 +263,8 @@ def state_bc(args) -> dict:
     return report
 
 
-
 def main(argv=None) -> dict:
     """``nativemem diag state-bc`` with its options as a list, returning the report (for tests and notebooks)."""
-    from nativemem_rl.cli import state_bc_arguments
-
     parser = argparse.ArgumentParser(prog="nativemem diag state-bc", description=__doc__.split("\n\n")[0])
     state_bc_arguments(parser)
     return state_bc(parser.parse_args(argv))

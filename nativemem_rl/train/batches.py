@@ -13,7 +13,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data.vla import ACTION_CHUNK_KEY, ACTION_IS_PAD_KEY
 
-from .language import Vocabulary
+from ..model.language import Vocabulary
 
 
 TARGET_KEYS = {"action": "action", "expert": ("expert", "action")}

@@ -18,8 +18,8 @@ from pathlib import Path
 
 import yaml
 
-from .config import NativeMemConfig, from_dict
-from .schedule import MemorySchedule, renamed_key_error
+from ..memory.schedule import MemorySchedule, renamed_key_error
+from ..model.config import NativeMemConfig, from_dict
 
 STAGES = (0, 1, 2)
 

@@ -39,8 +39,8 @@ from torch import nn
 from torchrl.data.vla import ACTION_CHUNK_KEY, ACTION_IS_PAD_KEY
 from torchrl.objectives.common import LossModule
 
-from .memory_tokenizer import MemoryTokenizer
-from .policy import Memory, NativeMemPolicy
+from ..model.memory_tokenizer import MemoryTokenizer
+from ..model.policy import Memory, NativeMemPolicy
 
 
 PER_SAMPLE_KEY = ("loss", "per_sample")  # written into the input batch: each sample's detached loss

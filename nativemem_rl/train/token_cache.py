@@ -28,9 +28,9 @@ import torch
 from safetensors.torch import safe_open, save_file
 from tqdm import tqdm
 
-from .checkpoint import load_checkpoint, weights_hash
-from .memory_tokenizer import MemoryTokenizer
-from .schedule import MemorySchedule
+from ..memory.schedule import MemorySchedule
+from ..model.checkpoint import load_checkpoint, weights_hash
+from ..model.memory_tokenizer import MemoryTokenizer
 
 FORMAT = "nativemem-token-cache"
 LAYOUT_FIELDS = ("name", "sha256", "start", "length")
@@ -103,7 +103,7 @@ def write_token_cache(tokenizer_checkpoint: str | Path, dataset_cache: str | Pat
     """Tokenize every frame-view of ``dataset_cache`` with the tokenizer of a stage-1 checkpoint.
     Skips the work when a valid cache for this tokenizer and dataset is already there; updates a stale one
     (the dataset was rebuilt) by tokenizing only its new and changed episodes. ``force``: all rows anew."""
-    from .collectors.dataset import EpisodeDataset
+    from ..collectors.dataset import EpisodeDataset
 
     _, tokenizer, _ = load_checkpoint(tokenizer_checkpoint)
     if tokenizer is None:

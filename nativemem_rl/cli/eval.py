@@ -1,0 +1,121 @@
+"""``nativemem eval``, ``dagger`` and ``experiment``: held-out evaluation and what is built on it."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from .flags import add_max_episode_steps, add_schedule_flags
+
+
+def eval_cmd(args) -> int:
+    """Evaluate a policy on held-out episodes with vectorized envs: success with its 95 percent interval, stages, failures, latency."""
+    from nativemem_rl.eval.evaluation import EvalConfig, evaluate, time_limit
+
+    out = args.out or str(Path(args.policy if Path(args.policy).is_dir() else "runs") / f"eval_{args.task}")
+    cfg = EvalConfig(task=args.task, policy=args.policy, episodes=args.episodes, num_envs=args.num_envs,
+                     seed=args.seed, query_every=args.query_every, capacity=args.capacity,
+                     update_every=args.update_every, override_schedule=args.override_schedule,
+                     use_memory=not args.no_memory, sampling=args.sampling, out=out,
+                     check_heldout=not args.no_heldout_check, progress=not args.no_progress,
+                     task_kwargs=time_limit(args.max_episode_steps))
+    report = evaluate(cfg)
+    print(Path(out, "eval.md").read_text().split("\n| episode")[0])
+    print(f"written: {out}/eval.json, eval.md, eval.png, episodes.png")
+    report.pop("episode_records")
+    print(json.dumps(report))
+    return 0
+
+
+def add_eval_verbs(sub) -> None:
+    from nativemem_rl.eval.episodes import HELDOUT_SEED
+
+    p = sub.add_parser("eval", help=eval_cmd.__doc__, description=eval_cmd.__doc__)
+    p.add_argument("--policy", required=True, help="checkpoint folder, or expert | memory-free | random")
+    p.add_argument("--task", required=True, help="e.g. PutBackBlock-v1")
+    p.add_argument("--episodes", type=int, default=50, help="held-out episodes 0..N-1 of --seed (default 50)")
+    p.add_argument("--num-envs", type=int, default=2, help="env worker processes (CPU) or batched envs (GPU)")
+    p.add_argument("--seed", type=int, default=HELDOUT_SEED,
+                   help=f"evaluation collection seed (default {HELDOUT_SEED}); checked against the training seeds")
+    p.add_argument("--query-every", type=int, default=0,
+                   help="control steps per policy query, executed from the chunk (default: half the chunk)")
+    add_schedule_flags(p, default=0)
+    p.add_argument("--no-memory", action="store_true", help="run a memory checkpoint without its memory")
+    p.add_argument("--sampling", choices=["deterministic", "random"], default="deterministic",
+                   help="chunk sampling: deterministic (flow from zero noise, default) or random (from Gaussian noise)")
+    add_max_episode_steps(p)
+    p.add_argument("--no-heldout-check", action="store_true", help="skip the training-seed overlap check")
+    p.add_argument("--out", help="report folder (default <policy>/eval_<task>)")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=eval_cmd)
+    p = sub.add_parser("dagger", help=dagger_cmd.__doc__, description=dagger_cmd.__doc__)
+    p.add_argument("--policy", required=True, help="stage 2 checkpoint folder to start from, or a memory-free "
+                   "stage 0 one (continued by stage 0: the memory-free baseline trained the same way)")
+    p.add_argument("--task", required=True)
+    p.add_argument("--out", required=True, help="run folder: data/, cache/, iter_NN/, dagger.json/.md/.png")
+    p.add_argument("--iters", type=int, default=3)
+    p.add_argument("--episodes-per-iter", type=int, default=16)
+    p.add_argument("--beta", default="0.5,0.25,0",
+                   help="expert-mixing probability per iteration: comma list (last repeats) or exp:BASE")
+    p.add_argument("--steps-per-iter", type=int, default=500, help="optimizer steps per iteration")
+    p.add_argument("--eval-episodes", type=int, default=50)
+    p.add_argument("--eval-sampling", choices=["deterministic", "random"], default="deterministic",
+                   help="chunk sampling of the evaluations (see nativemem eval --sampling)")
+    p.add_argument("--eval-query-every", type=int, default=0,
+                   help="control steps per policy query in the evaluations (default: half the chunk)")
+    p.add_argument("--rollout-sampling", choices=["random", "deterministic"], default="random",
+                   help="chunk sampling of the policy in the rollouts: from Gaussian noise (random, default) or "
+                        "zero noise (deterministic, as the evaluations run it)")
+    add_max_episode_steps(p)
+    p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--bc-baseline", action="store_true",
+                   help="also run behaviour cloning with as many new (noisy-expert) labels, for the comparison plot")
+    p.add_argument("--bc-only", action="store_true",
+                   help="run only that behaviour-cloning chain (e.g. in its own --out, beside a DAgger run)")
+    p.add_argument("overrides", nargs="*", metavar="key=value", help="config overrides of the continued stage")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=dagger_cmd)
+    p = sub.add_parser("experiment", help=experiment_cmd.__doc__, description=experiment_cmd.__doc__)
+    p.add_argument("--suite", required=True, choices=["table1", "table4"],
+                   help="table1: memory-free VLA vs NativeMEM; table4: NativeMEM and its ablations")
+    p.add_argument("--tasks", nargs="+", required=True, help="e.g. PutBackBlock-v1 ClickButtons-v1")
+    p.add_argument("--preset", default="cpu-small", choices=["cpu-small", "tiny", "full"])
+    p.add_argument("--out", default="runs/experiment", help="one run folder per task inside")
+    p.add_argument("--episodes", type=int, default=50, help="held-out episodes per cell")
+    p.add_argument("--num-envs", type=int, default=2)
+    p.add_argument("--scripted", action="store_true", help="add the expert and memory-free expert reference rows")
+    add_max_episode_steps(p)
+    p.add_argument("--no-train", action="store_true", help="only evaluate the models already there")
+    p.add_argument("--results", help="also put the Markdown table in this file, between "
+                   "<!-- nativemem experiment SUITE --> markers: the rest of the file is kept")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=experiment_cmd)
+
+
+def dagger_cmd(args) -> int:
+    """DAgger: roll out a policy (beta-mixed with the expert), label every state, aggregate, fine-tune, evaluate."""
+    from nativemem_rl.eval.dagger import DaggerConfig, run_dagger
+
+    cfg = DaggerConfig(policy=args.policy, task=args.task, out=args.out, iters=args.iters,
+                       episodes_per_iter=args.episodes_per_iter, beta=args.beta, steps_per_iter=args.steps_per_iter,
+                       eval_episodes=args.eval_episodes, eval_sampling=args.eval_sampling,
+                       eval_query_every=args.eval_query_every, rollout_sampling=args.rollout_sampling, workers=args.workers,
+                       bc_baseline=args.bc_baseline, bc_only=args.bc_only, max_episode_steps=args.max_episode_steps,
+                       progress=not args.no_progress, overrides=args.overrides)
+    report = run_dagger(cfg)
+    print(Path(args.out, "dagger.md").read_text())
+    print(json.dumps(report))
+    return 0
+
+
+def experiment_cmd(args) -> int:
+    """Train (pipeline + ablation variants) and evaluate every row of a results table; write JSON/Markdown/PNG."""
+    from nativemem_rl.eval.experiment import run_experiment
+
+    table = run_experiment(args.suite, args.tasks, args.preset, args.out, episodes=args.episodes,
+                           num_envs=args.num_envs, scripted=args.scripted, train=not args.no_train,
+                           results=args.results, progress=not args.no_progress,
+                           max_episode_steps=args.max_episode_steps)
+    print(Path(args.out, f"results_{args.suite}.md").read_text())
+    print(json.dumps({k: v for k, v in table.items() if k != "rows"}))
+    return 0

@@ -1,0 +1,83 @@
+"""``nativemem bench`` (the efficiency benchmarks of ``benchmarks/``) and ``nativemem diag`` (diagnostics)."""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+from nativemem_rl.tools.bench import BENCHMARKS, load_benchmark, machine
+from nativemem_rl.tools.bench_report import lscpu, markdown, plot
+from nativemem_rl.tools.diag_args import state_bc_arguments
+
+
+def bench_cmd(args) -> int:
+    """Latency/memory vs history length, tokenizer cost, training throughput -> BENCHMARKS.md, JSON, PNG."""
+    from tqdm import tqdm
+
+    out = Path(args.out)
+    figures = out / "bench"
+    figures.mkdir(parents=True, exist_ok=True)
+    command = "nativemem bench" + (" --quick" if args.quick else "") + f" --out {args.out}" + (
+        f" --device {args.device}" if args.device != "cpu" else "") + (
+        f" --threads {args.threads}" if args.threads != 1 else "")
+    only = [b for b in (args.only.split(",") if args.only else BENCHMARKS)]
+    unknown = sorted(set(only) - set(BENCHMARKS))
+    if unknown:
+        raise ValueError(f"--only: unknown benchmark(s) {unknown}; choose from {list(BENCHMARKS)}")
+    import torch
+
+    torch.set_num_threads(args.threads)
+    started = time.time()
+    results = {"command": command, "quick": args.quick, "machine": machine(args.device),
+               "lscpu": lscpu(), "started": time.strftime("%Y-%m-%d %H:%M:%S %Z", time.localtime(started))}
+    bar = tqdm(only, desc="bench", unit="benchmark", disable=not args.progress)
+    for name in bar:
+        bar.set_postfix(running=name)
+        script = load_benchmark(name)
+        script_args = script.parser().parse_args(
+            (["--quick"] if args.quick else []) + ["--device", args.device, "--threads", str(args.threads)]
+            + ([] if args.progress else ["--no-progress"]))
+        results[name] = script.run(script_args)
+        results[name]["command"] = command
+        json_path = figures / "benchmarks.json"
+        json_path.write_text(json.dumps(results, indent=2))  # what is done so far survives a later failure
+    results["seconds"] = round(time.time() - started, 1)
+    json_path.write_text(json.dumps(results, indent=2))
+    pngs = plot(results, figures)
+    md = out / "BENCHMARKS.md"
+    md.write_text(markdown(results, {k: v.relative_to(out).as_posix() for k, v in pngs.items()}))
+    print(f"wrote {md}, {json_path} and {', '.join(str(p) for p in pngs.values())} in {results['seconds']} s")
+    for name in only:
+        for t in results[name].get("targets", []):
+            print(f"target {t['name']}: {t['value']} (want {t['target']}) -> {'met' if t['met'] else 'MISSED'}")
+    return 0
+
+
+def add_bench_verb(sub) -> None:
+    p = sub.add_parser("bench", help=bench_cmd.__doc__, description=bench_cmd.__doc__)
+    p.add_argument("--quick", action="store_true", help="few history lengths and repetitions (about a minute)")
+    p.add_argument("--out", default="runs/bench", help="BENCHMARKS.md here, JSON and PNGs in OUT/bench/")
+    p.add_argument("--device", default="cpu", help="cpu or cuda")
+    p.add_argument("--threads", type=int, default=1, help="torch threads (default 1: the machine is shared)")
+    p.add_argument("--only", help=f"comma-separated subset of {','.join(BENCHMARKS)}")
+    p.add_argument("--no-progress", dest="progress", action="store_false", help="no progress bar")
+    p.set_defaults(func=bench_cmd)
+
+
+def diag_cmd(args) -> int:
+    """Diagnostics that explain a result, each printing and writing its own report."""
+    from nativemem_rl.tools import diag
+
+    diag.state_bc(args)
+    return 0
+
+
+def add_diag_verb(sub) -> None:
+    p = sub.add_parser("diag", help=diag_cmd.__doc__, description=diag_cmd.__doc__)
+    names = p.add_subparsers(dest="diagnostic", required=True)
+    about = ("behaviour cloning from privileged state, what the demonstrations teach without vision: collects "
+             "state-mode noisy-expert episodes, fits MLPs on the fields the expert reads (with or without the "
+             "recorded progress) and evaluates them closed loop on held-out episodes")
+    state_bc_arguments(names.add_parser("state-bc", help=about, description=about))
+    names.choices["state-bc"].set_defaults(func=diag_cmd)

@@ -1,0 +1,206 @@
+"""Held-out episodes as the evaluator plays them: the policies it runs (per step, or a chunk every
+``query_every`` control steps through TorchRL's ``MultiAction``, each query timed), the episode records
+(success, stage, failure and its reason, stuck arm), and ``run_episodes`` over a TorchRL ``Collector``
+with a fixed set of episode indices (see ``evaluation`` for why not ``torchrl.collectors.Evaluator``)."""
+
+from __future__ import annotations
+
+import time
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torchrl.collectors import Collector
+from torchrl.envs import Compose, MultiAction, StepCounter, TransformedEnv
+from tqdm import tqdm
+
+from ..collectors.policies import SAMPLING
+from ..envs.factory import make_scheduled_env
+from ..envs.maniskill_env import episode_seed
+from ..memory.tokens import MemoryTokens
+
+HELDOUT_SEED = 1000  # collection seed of evaluation episodes; training collections use small seeds
+CHUNK_KEY = "action_chunk"  # the actions MultiAction executes, [*B, query_every, A]
+NONFINITE_KEY = ("eval", "nonfinite_action")
+
+
+def num_stages(task: str) -> int:
+    from mani_skill.utils.registration import REGISTERED_ENVS
+
+    if task not in REGISTERED_ENVS:
+        raise ValueError(f"unknown task {task!r}")
+    return int(getattr(REGISTERED_ENVS[task].cls, "NUM_STAGES", 1))
+
+
+# -- policies as the evaluator runs them ---------------------------------------------------------------
+class _TimedPolicy(TensorDictModuleBase):
+    """Times every query; a non-finite action is replaced by 0 (hold still) and flagged for that env only."""
+
+    query_every = 1  # control steps per query (one collector frame)
+
+    def __init__(self, policy, out_key):
+        super().__init__()
+        self.policy, self.out_key = policy, out_key
+        self.in_keys = list(getattr(policy, "in_keys", []))
+        self.out_keys = [out_key, NONFINITE_KEY]
+        self.latencies: list[float] = []
+
+    def act(self, tensordict: TensorDictBase) -> torch.Tensor:
+        return self.policy(tensordict).get("action")
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        t0 = time.perf_counter()
+        action = self.act(tensordict)
+        self.latencies.append(time.perf_counter() - t0)
+        batch = tensordict.batch_dims
+        finite = torch.isfinite(action).flatten(batch).all(-1)
+        action = torch.where(finite.reshape(*finite.shape, *[1] * (action.ndim - batch)), action,
+                             torch.zeros_like(action))
+        tensordict.set(self.out_key, action)
+        tensordict.set(NONFINITE_KEY, (~finite).reshape(*finite.shape, 1))
+        return tensordict
+
+
+class StepPolicy(_TimedPolicy):
+    """A per-step policy (writes ``"action"``), queried every control step."""
+
+    def __init__(self, policy):
+        super().__init__(policy, "action")
+
+
+class ChunkPolicy(_TimedPolicy):
+    """A chunk VLA queried every ``query_every`` steps; the first ``query_every`` actions are executed."""
+
+    def __init__(self, policy, query_every: int):
+        chunk = policy.config.chunk_size
+        if not 1 <= query_every <= chunk:
+            raise ValueError(f"query_every must be in 1..{chunk} (the chunk size), got {query_every}")
+        super().__init__(policy, CHUNK_KEY)
+        self.query_every = query_every
+
+    def act(self, tensordict: TensorDictBase) -> torch.Tensor:
+        chunk = self.policy(tensordict).get(("vla_action", "chunk"))
+        return chunk[..., : self.query_every, :].clamp(-1.0, 1.0)
+
+
+class UniformRandom(TensorDictModuleBase):
+    """Uniform actions in [-1, 1] for whatever batch the env has (the chance-level reference)."""
+
+    in_keys, out_keys = [], ["action"]
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        return tensordict.set("action", torch.rand(*tensordict.batch_size, 4) * 2 - 1)
+
+
+# -- episodes --------------------------------------------------------------------------------------------
+STILL_MM_PER_STEP = 1.0  # tool-centre motion counted as still; the experts move it ~5-25 mm per control step
+STUCK_STEPS = 20         # control steps (1 s at 20 Hz) of commanded motion without moving that make "stuck"
+MOVING_COMMAND = 0.1     # |a_xyz| above this commands motion (the experts command 0.5 when far from a goal)
+
+
+def stuck_runs(tcp: torch.Tensor, command: torch.Tensor, steps_per_frame: int = 1) -> list[tuple[int, int]]:
+    """(first control step, control steps) of every stretch in which the arm was stuck.
+
+    tcp [T+1, 3]: tool-centre positions (m) before and after each of T frames; command [T, 3]: the xyz
+    command of each frame (a frame = ``steps_per_frame`` control steps). Stuck: the tool centre moves
+    less than ``STILL_MM_PER_STEP`` per step while commanded to move, for at least ``STUCK_STEPS`` steps
+    (the arm pushes against its reach, the table or an object instead of going anywhere)."""
+    moved_mm = (tcp[1:] - tcp[:-1]).norm(dim=-1) * 1000 / steps_per_frame
+    still = (moved_mm < STILL_MM_PER_STEP) & (command.norm(dim=-1) > MOVING_COMMAND)
+    values, counts = torch.unique_consecutive(still, return_counts=True)
+    starts = counts.cumsum(0) - counts
+    return [(int(s) * steps_per_frame, int(n) * steps_per_frame) for v, s, n in zip(values, starts, counts)
+            if v and n * steps_per_frame >= STUCK_STEPS]
+
+
+def stuck_since(runs: list[tuple[int, int]], steps: int) -> int | None:
+    """The first step of the stuck run (``stuck_runs``) that lasts to the end of a ``steps``-step episode, or None."""
+    return runs[-1][0] if runs and sum(runs[-1]) == steps else None
+
+
+def _stuck(trajectory: TensorDictBase, steps_per_frame: int) -> tuple[int | None, int]:
+    """-> (``stuck_since``, control steps stuck in all) of one episode."""
+    tcp = trajectory.get(("privileged", "tcp_pos"))
+    tcp = torch.cat([tcp, trajectory.get(("next", "privileged", "tcp_pos"))[-1:]]).double()
+    chunk = trajectory.get(CHUNK_KEY, None)  # [T, k, A] executed per frame; per-step policies: "action" [T, A]
+    command = (chunk[..., :3].mean(-2) if chunk is not None else trajectory.get("action")[..., :3]).double()
+    runs = stuck_runs(tcp, command, steps_per_frame)
+    return stuck_since(runs, len(command) * steps_per_frame), sum(n for _, n in runs)
+
+
+def _episode_record(trajectory: TensorDictBase, seed: int, steps_per_frame: int) -> dict:
+    nxt = trajectory.get("next")
+    stuck, stuck_steps = _stuck(trajectory, steps_per_frame)
+    stage = int(nxt.get("stage")[-1])
+    nonfinite = trajectory.get(NONFINITE_KEY, None)
+    invalid = nxt.get(("privileged", "invalid"), None)
+    reason = detail = None
+    if nonfinite is not None and bool(nonfinite.any()):  # a policy that emitted NaN/inf fails, whatever followed
+        reason = "non-finite action"
+    elif invalid is not None and bool(invalid.any()):
+        from ..envs.maniskill_env import invalid_reason
+
+        # the reason is a category, so the failure table counts blow-ups together; the numbers go in the detail
+        reason = f"simulation blow-up at S{stage}"
+        detail = invalid_reason(float(nxt.get(("privileged", "object_speed"))[-1]),
+                                float(nxt.get(("privileged", "object_distance"))[-1]))
+    elif bool(nxt.get("success")[-1]):
+        pass
+    elif bool(nxt.get("fail")[-1]):
+        reason = f"task failure at S{stage}"
+    else:
+        reason = f"time limit at S{stage}" + (", arm stuck" if stuck is not None else "")
+    index = int(trajectory.get("episode_index")[0])
+    return {"episode_index": index, "seed": episode_seed(index, seed), "success": reason is None, "stage": stage,
+            "length": int(nxt.get("step_count")[-1]), "failure": reason, "failure_detail": detail, "stuck_since": stuck,
+            "stuck_steps": stuck_steps}
+
+
+def run_episodes(task: str, policy, *, episodes: int, num_envs: int = 2, seed: int = HELDOUT_SEED,
+                 image_size: int = 64, obs_mode: str = "rgb", memory: MemoryTokens | None = None,
+                 progress: bool = True, keep: int = 0, task_kwargs=None,
+                 sampling: str = "deterministic"):
+    """Roll ``policy`` (a ``StepPolicy`` or ``ChunkPolicy``) over episodes ``0..episodes-1`` of ``seed``.
+
+    -> (records sorted by episode index, the first ``keep`` trajectories, env steps/s)."""
+    workers = max(1, min(num_envs, episodes))
+    schedules = [list(range(episodes))[w::workers] for w in range(workers)]
+    env = make_scheduled_env(task, schedules, seed=seed, obs_mode=obs_mode, image_size=image_size,
+                             **(task_kwargs or {}))
+    transforms = ([memory] if memory is not None else []) + [StepCounter()]
+    if isinstance(policy, ChunkPolicy):  # transforms before MultiAction run at every control step
+        transforms.append(MultiAction(action_key="action", chunk_key=CHUNK_KEY, stack_rewards=False))
+    env = TransformedEnv(env, Compose(*transforms))
+    collector = Collector(env, policy, frames_per_batch=16 * workers, total_frames=-1, trajs_per_batch=1,
+                          traj_format="cat", auto_register_policy_transforms=False,
+                          exploration_type=SAMPLING[sampling])
+    records, kept, wanted, steps = {}, {}, set(range(episodes)), 0
+    bar = tqdm(total=episodes, desc=f"eval {task}", unit="ep", disable=not progress)
+    began = time.perf_counter()
+    try:
+        with torch.no_grad():
+            for trajectory in collector:
+                index = int(trajectory.get("episode_index")[0])
+                if index not in wanted:
+                    continue
+                record = _episode_record(trajectory, seed, policy.query_every)
+                records[index] = record
+                steps += record["length"]
+                if index < keep:
+                    kept[index] = trajectory.exclude("memory").clone()
+                wanted.discard(index)
+                bar.update(1)
+                bar.set_postfix(success=f"{sum(r['success'] for r in records.values()) / len(records):.2f}")
+                if not wanted:
+                    break
+    finally:
+        bar.close()
+        collector.shutdown()
+        if not env.is_closed:
+            env.close()
+    seconds = time.perf_counter() - began
+    return [records[i] for i in sorted(records)], [kept[i] for i in sorted(kept)], steps / max(seconds, 1e-9)
+
+
+__all__ = ["HELDOUT_SEED", "num_stages", "StepPolicy", "ChunkPolicy", "UniformRandom", "run_episodes", "stuck_runs",
+           "stuck_since"]

@@ -1,0 +1,23 @@
+"""The options of ``nativemem diag state-bc`` (``tools.diag``), in a module of their own so that building the
+command line imports no torch."""
+
+from __future__ import annotations
+
+def state_bc_arguments(parser) -> None:
+    """Add the options of ``nativemem diag state-bc`` to ``parser``."""
+    parser.add_argument("--task", default="PutBackBlock-v1")
+    parser.add_argument("--episodes", type=int, nargs="+", default=[64],
+                        help="training demonstrations (seed 0); several numbers: a learning curve on nested sets")
+    parser.add_argument("--noise-std", type=float, default=0.05, help="DART noise of the demonstrations")
+    parser.add_argument("--steps", type=int, default=3000, help="Adam steps per feature set")
+    parser.add_argument("--eval-episodes", type=int, default=50, help="held-out episodes (seed 1000)")
+    parser.add_argument("--features", nargs="+", default=["memory", "memory-free"],
+                        choices=["memory", "timer", "memory-free", "memory-ordered"],
+                        help="feature sets to fit (nativemem_rl.tools.diag.FEATURE_SETS)")
+    parser.add_argument("--position-noise", type=float, nargs="+", default=[0.0], metavar="MM",
+                        help="evaluate each fit with this much noise (mm, std) on the object positions")
+    parser.add_argument("--demos", metavar="FILE", help="keep the collected demonstrations in FILE and, on a "
+                        "later run, read them from it (of the same task and noise, enough episodes)")
+    parser.add_argument("--json", help="write the report here")
+    parser.add_argument("--plot", help="write the learning curve (success against demonstrations) here, a PNG")
+    parser.add_argument("--no-progress", action="store_true")

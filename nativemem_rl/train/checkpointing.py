@@ -1,0 +1,126 @@
+"""The checkpoint format of a run: ``out/checkpoints/step_N`` (a model checkpoint plus
+``trainer_state.pt``: the Trainer's state without the weights, and each rank's RNG and sampler state),
+``out/model`` for the finished stage, and reading an older trainer state."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import torch
+from torch.optim.swa_utils import AveragedModel
+from torchrl.trainers import Trainer
+
+from ..model.checkpoint import CheckpointError, read_meta, save_checkpoint, weights_hash
+from .config import TrainConfig
+from .ddp import Ranks, gather
+from .hooks import TrainLog
+from .sampler import StepSampler
+from .stages import StageModel, evaluated_weights
+
+STATE_FILE = "trainer_state.pt"
+STATE_VERSION = 2  # 1: the counters written by hand (read still, see load_trainer_state)
+MODEL_DIR = "model"  # the finished stage: out/model (a plain model checkpoint)
+
+
+def checkpoint_dir(out: Path, step: int) -> Path:
+    return out / "checkpoints" / f"step_{step:07d}"
+
+
+def latest_checkpoint(out: str | Path) -> Path | None:
+    folders = sorted((Path(out) / "checkpoints").glob("step_*"))
+    for folder in reversed(folders):
+        if (folder / STATE_FILE).is_file() and (folder / "config.json").is_file():
+            return folder
+    return None
+
+
+def completed_model(out: str | Path) -> Path | None:
+    """out/model if it is a readable checkpoint of a finished run (the pipeline's "output is valid")."""
+    folder = Path(out) / MODEL_DIR
+    try:
+        meta = read_meta(folder)
+    except CheckpointError:
+        return None
+    extra = meta.get("extra", {})
+    return folder if extra.get("complete") and (folder / "model.safetensors").is_file() else None
+
+
+class Checkpointer:
+    """``post_steps`` hook: every ``checkpoint_every`` steps and at the last one, write a checkpoint.
+
+    Every rank calls it (each rank's RNG and sampler state are gathered); rank 0 alone writes."""
+
+    def __init__(self, trainer: Trainer, cfg: TrainConfig, stage: StageModel, sampler: StepSampler,
+                 log: TrainLog, average: AveragedModel | None = None, ranks: Ranks = Ranks()):
+        self.trainer, self.cfg, self.stage, self.average, self.ranks = trainer, cfg, stage, average, ranks
+        self.sampler, self.log = sampler, log
+        self.out = Path(cfg.run.out)
+        self.saved: list[str] = []
+
+    def __call__(self):
+        step = self.trainer.collected_frames
+        if step % self.cfg.run.checkpoint_every == 0 or step == self.cfg.optim.steps:
+            self.save(step)
+
+    def extra(self, step: int) -> dict:
+        recent = [loss for _, loss in self.log.losses[-self.cfg.run.log_every:]]
+        return {"train_config": self.cfg.to_dict(), "stage": self.cfg.stage.stage, "step": step,
+                "total_steps": self.cfg.optim.steps, "complete": step >= self.cfg.optim.steps,
+                "loss_recent": sum(recent) / len(recent) if recent else None,
+                "tokenizer_hash": weights_hash(self.stage.tokenizer) if self.stage.tokenizer is not None else None,
+                **({"token_cache": self.stage.info.get("token_cache")} if self.stage.memory == "cached" else {})}
+
+    def save(self, step: int) -> Path:
+        folder = checkpoint_dir(self.out, step)
+        ranks = gather({"torch_rng": torch.get_rng_state(), "sampler": self.sampler.state_dict()})
+        if not self.ranks.main:
+            return folder
+        weights = {"weights": "raw"} if self.average is not None else {}
+        save_checkpoint(folder, self.stage.policy, self.stage.tokenizer, extra={**self.extra(step), **weights})
+        trainer = self.trainer.state_dict()
+        trainer.pop("loss_module")  # the weights are model.safetensors
+        state = {"version": STATE_VERSION, "step": step, "world_size": self.ranks.world, "trainer": trainer,
+                 "ranks": ranks}
+        tmp = folder / f".{STATE_FILE}.tmp"
+        torch.save(state, tmp)
+        tmp.replace(folder / STATE_FILE)
+        self.saved.append(str(folder))
+        for old in sorted((self.out / "checkpoints").glob("step_*"))[:-self.cfg.run.keep_checkpoints]:
+            shutil.rmtree(old, ignore_errors=True)
+        if step >= self.cfg.optim.steps:
+            final = self.out / MODEL_DIR
+            shutil.rmtree(final, ignore_errors=True)
+            policy, tokenizer = evaluated_weights(self.stage, self.average)
+            weights = {"weights": "ema", "ema_decay": self.cfg.optim.ema_decay} if self.average is not None else {}
+            save_checkpoint(final, policy, tokenizer, extra={**self.extra(step), **weights})
+        return folder
+
+
+def load_trainer_state(folder: Path) -> dict:
+    """``trainer_state.pt`` of a checkpoint folder, in the current layout (version 1 is converted)."""
+    state = torch.load(folder / STATE_FILE, weights_only=True)  # plain tensors and dicts only
+    if state.get("version") == 1:
+        return _state_from_version_1(state)
+    if state.get("version") != STATE_VERSION:
+        raise CheckpointError(f"{folder / STATE_FILE}: trainer state version {state.get('version')!r}, "
+                              f"this code reads {STATE_VERSION} (and 1)")
+    return state
+
+
+def _state_from_version_1(state: dict) -> dict:
+    """Version 1 kept the Trainer's counters and the modules' states side by side, single-process only."""
+    step = state["step"]
+    trainer = {"collector": {}, "optimizer": state["optimizer"], "optimization_stepper": {},
+               "state": {"collected_frames": step, "_last_log": dict(state["last_log"]), "_last_save": 0,
+                         "_optim_count": step},
+               "scheduler": state["scheduler"], "log": {"losses": state["losses"]}}
+    if "average" in state:
+        trainer["average"] = state["average"]
+    sampler = {"rng": state["sampler_rng"], "priority": state.get("sampler_priority")}
+    return {"version": STATE_VERSION, "step": step, "world_size": 1, "trainer": trainer,
+            "ranks": [{"torch_rng": state["torch_rng"], "sampler": sampler}]}
+
+
+__all__ = ["STATE_FILE", "STATE_VERSION", "MODEL_DIR", "Checkpointer", "checkpoint_dir", "latest_checkpoint",
+           "completed_model", "load_trainer_state"]
