@@ -14,8 +14,8 @@ from tensordict import TensorDict
 
 from nativemem_rl.collectors.dataset import EpisodeDataset, build_cache
 from nativemem_rl.collectors.mcap_episodes import write_episode
-from nativemem_rl.eval.pipeline import TINY_MODEL
 from nativemem_rl.model.checkpoint import load_checkpoint, weights_hash
+from tiny_models import TINY_MODEL
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs" / "train"
 TORCHRUN = Path(sys.executable).with_name("torchrun")

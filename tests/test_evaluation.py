@@ -379,9 +379,9 @@ def test_table4_experiment_trains_each_ablation_and_writes_the_table(tiny_run, t
 
 
 def test_trainer_periodic_evaluation_uses_the_evaluator(tiny_run, tmp_path, capfd):
-    from nativemem_rl.eval.pipeline import PRESETS
+    from nativemem_rl.config_files import load_preset
 
-    tiny = PRESETS["tiny"]
+    tiny = load_preset("tiny")
     out = tmp_path / "stage0"
     args = ["train", "--config", "configs/train/stage0.yaml", f"data.cache={tiny_run / 'cache'}", f"run.out={out}",
             *tiny["common"], *tiny["stages"][0], "optim.steps=10", "run.eval_every=5", "--eval-task", TASK,

@@ -9,14 +9,13 @@ import pytest
 import torch
 
 import nativemem_rl.train.trainer as training
-from nativemem_rl.eval.pipeline import TINY_MODEL
 from nativemem_rl.model.checkpoint import read_tensors, weights_hash
 from nativemem_rl.train.checkpointing import latest_checkpoint
 from nativemem_rl.train.config import load_train_config
 from nativemem_rl.train.stepper import NonFiniteTrainingError
 from nativemem_rl.train.trainer import train
 from test_ddp import synthetic_cache
-from tiny_models import one_thread  # noqa: F401  (module fixture)
+from tiny_models import TINY_MODEL, one_thread  # noqa: F401  (module fixture)
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs" / "train"
 

@@ -393,7 +393,7 @@ def losses(out: Path) -> list[tuple[int, str]]:
 def test_kill_minus_9_during_training_then_resume_reproduces_the_losses(tmp_path):
     (tmp_path / "demos").mkdir()
     cache = synthetic_cache(tmp_path)
-    from nativemem_rl.eval.pipeline import TINY_MODEL
+    from tiny_models import TINY_MODEL
 
     def command(out):
         return [sys.executable, "-m", "nativemem_rl.cli", "train", "--config", str(CONFIGS / "stage0.yaml"),

@@ -13,14 +13,13 @@ from nativemem_rl.collectors.dataset import EpisodeDataset, _pad_scene_labels, b
 from nativemem_rl.collectors.mcap_episodes import read_episode, write_episode
 from nativemem_rl.envs import SCENE_LABEL_KEY, make_env, scene_labels
 from nativemem_rl.envs.privileged import scene_label_names
-from nativemem_rl.eval.pipeline import TINY_MODEL
 from nativemem_rl.model.language import Vocabulary
 from nativemem_rl.train.config import load_train_config
 from nativemem_rl.train.data_checks import scene_statistics
 from nativemem_rl.train.losses import ActionLoss
 from nativemem_rl.train.trainer import train
 
-from tiny_models import one_thread, tiny_policy  # noqa: F401  (module fixture)
+from tiny_models import TINY_MODEL, one_thread, tiny_policy  # noqa: F401  (module fixture)
 
 TASK = "PutBackBlock-v1"
 FAST = ["data.batch_size=8", "optim.warmup_steps=5", "optim.lr=3e-3", "run.log_every=5", "run.threads=1",

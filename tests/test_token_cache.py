@@ -16,9 +16,8 @@ from safetensors.torch import safe_open, save_file
 from nativemem_rl.cli import main
 from nativemem_rl.collectors.collect import CollectConfig, collect
 from nativemem_rl.collectors.dataset import build_cache
-from nativemem_rl.eval.pipeline import TINY_MODEL
 from nativemem_rl.train.token_cache import TokenCacheError, read_token_cache, write_token_cache
-from tiny_models import one_thread  # noqa: F401  (module fixture)
+from tiny_models import TINY_MODEL, one_thread  # noqa: F401  (module fixture)
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs" / "train"
 FAST = ["data.batch_size=8", "optim.warmup_steps=5", "optim.lr=3e-3", "run.log_every=5", "run.threads=1",

@@ -12,14 +12,13 @@ import torch
 from nativemem_rl.cli import main
 from nativemem_rl.collectors.collect import CollectConfig, collect
 from nativemem_rl.collectors.dataset import EpisodeDataset, build_cache
-from nativemem_rl.eval.pipeline import TINY_MODEL
 from nativemem_rl.model.checkpoint import load_checkpoint, read_meta, read_tensors, save_checkpoint, weights_hash
 from nativemem_rl.train.checkpointing import completed_model, latest_checkpoint, load_trainer_state
 from nativemem_rl.train.config import load_train_config
 from nativemem_rl.train.hooks import lr_factor
 from nativemem_rl.train.token_cache import TokenCacheError, write_token_cache
 from nativemem_rl.train.trainer import train
-from tiny_models import one_thread  # noqa: F401  (module fixture)
+from tiny_models import TINY_MODEL, one_thread  # noqa: F401  (module fixture)
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs" / "train"
 FAST = ["data.batch_size=8", "optim.warmup_steps=5", "optim.lr=3e-3", "run.log_every=5", "run.threads=1",
@@ -201,7 +200,10 @@ def test_tiny_pipeline_end_to_end_then_skips_everything(tmp_path, capfd):
 
 
 def test_the_pipeline_renders_demonstrations_at_the_stage0_image_size(tmp_path):
-    from nativemem_rl.eval.pipeline import PRESETS, collect_settings, run_pipeline
+    from nativemem_rl.config_files import load_preset
+    from nativemem_rl.eval.pipeline import collect_settings, run_pipeline
+
+    PRESETS = {name: load_preset(name) for name in ("cpu-small", "full")}
 
     assert collect_settings("cpu-small", tmp_path, []) == PRESETS["cpu-small"]["collect"]
     bigger = collect_settings("cpu-small", tmp_path, ["model.image_size=128", "model.patch_size=32"])

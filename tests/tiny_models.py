@@ -6,10 +6,13 @@ import pytest
 import torch
 from tensordict import TensorDict
 
+from nativemem_rl.config_files import load_preset
 from nativemem_rl.model.config import NativeMemConfig
 from nativemem_rl.model.language import Vocabulary
 from nativemem_rl.model.policy import NativeMemPolicy
 
+# the model.* overrides of the tiny preset (configs/presets/tiny.yaml): the tests' trained tiny model
+TINY_MODEL = [o for o in load_preset("tiny")["stages"][0] if o.startswith("model.")]
 INSTRUCTIONS = ["press red then blue", "press blue then red", "put the block back"]
 TINY = dict(image_size=32, patch_size=16, vision_width=32, vision_depth=1, vision_heads=2, width=32, depth=2,
             heads=2, head_depth=1, chunk_size=4, state_dim=3, max_words=6, mlp_ratio=2.0)

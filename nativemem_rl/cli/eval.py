@@ -5,6 +5,8 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from nativemem_rl.config_files import preset_names
+
 from .flags import add_max_episode_steps, add_schedule_flags
 
 
@@ -79,7 +81,7 @@ def add_eval_verbs(sub) -> None:
     p.add_argument("--suite", required=True, choices=["table1", "table4"],
                    help="table1: memory-free VLA vs NativeMEM; table4: NativeMEM and its ablations")
     p.add_argument("--tasks", nargs="+", required=True, help="e.g. PutBackBlock-v1 ClickButtons-v1")
-    p.add_argument("--preset", default="cpu-small", choices=["cpu-small", "tiny", "full"])
+    p.add_argument("--preset", default="cpu-small", choices=preset_names(), help="configs/presets/<name>.yaml")
     p.add_argument("--out", default="runs/experiment", help="one run folder per task inside")
     p.add_argument("--episodes", type=int, default=50, help="held-out episodes per cell")
     p.add_argument("--num-envs", type=int, default=2)

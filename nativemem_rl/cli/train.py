@@ -5,6 +5,8 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from nativemem_rl.config_files import preset_names
+
 
 def train_cmd(args) -> int:
     """Train one stage (0, 1 or 2) from a YAML config with key=value overrides; resumes from out/checkpoints.
@@ -81,12 +83,13 @@ def add_training_verbs(sub) -> None:
     p.set_defaults(func=cache_tokens_cmd)
     p = sub.add_parser("pipeline", help=pipeline_cmd.__doc__, description=pipeline_cmd.__doc__)
     p.add_argument("--task", required=True, help="e.g. PutBackBlock-v1")
-    p.add_argument("--preset", required=True, choices=["cpu-small", "tiny", "full"])
+    p.add_argument("--preset", required=True, choices=preset_names(), help="configs/presets/<name>.yaml")
     p.add_argument("--out", help="run folder (default runs/pipeline_<task>_<preset>)")
     p.add_argument("--episodes", type=int, help="demonstrations to collect (default: the preset's; cpu-small 64)")
     p.add_argument("--variant", default="nativemem",
-                   help="ablation of stages 1-2: nativemem | no-stage1 | unfrozen-vla | sparse-0.5hz "
-                        "(shares the demos, cache and stage 0 of --out; stages in <out>/variants/<name>)")
+                   help="ablation of stages 1-2 (configs/variants.yaml): nativemem | no-stage1 | unfrozen-vla | "
+                        "sparse-0.5hz | short-Ns (shares the demos, cache and stage 0 of --out; stages in "
+                        "<out>/variants/<name>)")
     p.add_argument("overrides", nargs="*", metavar="key=value", help="applied to every stage, e.g. run.threads=2")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=pipeline_cmd)

@@ -1,9 +1,9 @@
 """``nativemem experiment``: train and evaluate every row of a results table (paper Tables 1 and 4).
 
 For each task the plain pipeline runs once (``out/<task>``: demos, cache, stage 0/1/2); each ablation
-row is a pipeline ``VARIANTS`` entry sharing its demos, cache and stage 0. Every row is then evaluated
-on the same held-out episodes (``evaluation.evaluate``, skipped when its ``eval.json`` is already there
-for the same episodes and seed), and the table is written as JSON, Markdown and a PNG: one row per
+row is a pipeline variant (``configs/variants.yaml``) sharing its demos, cache and stage 0. Every row is
+then evaluated on the same held-out episodes (``evaluation.evaluate``, skipped when its ``eval.json`` is
+already there for the same episodes and seed), and the table is written as JSON, Markdown and a PNG: one row per
 method, one column per task, the average last, plus the paired NativeMEM - memory-free difference.
 """
 
