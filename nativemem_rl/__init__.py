@@ -1,7 +1,7 @@
 """NativeMEM: memory-augmented VLA policies on TorchRL, with ManiSkill3 memory tasks.
 
-Sub-packages, imported in one direction (``cli`` -> ``eval`` / ``baselines`` / ``tools`` -> ``train`` ->
-``memory`` -> ``model``; all may use ``collectors`` -> ``envs``):
+Sub-packages, imported in one direction (``cli`` -> ``tools`` -> ``baselines`` -> ``eval`` -> ``train`` ->
+``memory`` and ``model``; any of them may use ``collectors`` -> ``envs``):
 
 - ``model``: ``NativeMemConfig``, ``NativeMemPolicy``, ``MemoryTokenizer``, checkpoints
 - ``memory``: ``MemorySchedule`` and the ``MemoryTokens`` env transform
