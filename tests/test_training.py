@@ -51,7 +51,7 @@ def stages(cache, tmp_path_factory):
             1: ["--config", str(CONFIGS / "stage1.yaml"), *common, f"run.out={root / 's1'}", "optim.steps=60",
                 f"stage.init={root / 's0' / 'model'}", "data.window=2", "run.checkpoint_every=30"],
             2: ["--config", str(CONFIGS / "stage2.yaml"), *common, f"run.out={root / 's2'}", "optim.steps=100",
-                f"stage.init={root / 's1' / 'model'}", "data.capacity=6", "run.checkpoint_every=50"]}
+                f"stage.init={root / 's1' / 'model'}", "memory.capacity=6", "run.checkpoint_every=50"]}
     for stage in (0, 1, 2):
         if stage == 2:
             out = io.StringIO()
