@@ -253,7 +253,7 @@ def test_the_weight_average_is_the_ema_of_every_step_evaluated_saved_and_resumed
 
     def config(out, every):
         cfg, _ = load_train_config(CONFIGS / "stage2.yaml", [f"data.cache={cache}", *FAST, f"run.out={out}",
-                                                              f"stage.init={stages[1]['model']}", "data.capacity=6",
+                                                              f"stage.init={stages[1]['model']}", "memory.capacity=6",
                                                               f"optim.steps={steps}", f"optim.ema_decay={decay}",
                                                               f"run.checkpoint_every={every}", "run.log_every=2",
                                                               "run.keep_checkpoints=10", "run.eval_every=3"])
