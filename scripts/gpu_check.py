@@ -57,9 +57,10 @@ print(json.dumps({{"num_envs": n, "make_s": round(made, 2), "batch": list(rollou
 
 def steps(out: Path, python: str) -> list[dict]:
     """The steps: name, argv, timeout (s), and for train steps the config + overrides (checked in a dry run)."""
-    from nativemem_rl.pipeline import PRESETS, TINY_MODEL
+    from nativemem_rl.config_files import load_preset
 
-    tiny = PRESETS["tiny"]
+    tiny = load_preset("tiny")
+    tiny_model = [o for o in tiny["stages"][0] if o.startswith("model.")]
     n_steps, episodes, envs = (2, 1, 1) if DRY else (200, 4, 10)
     cli = [python, "-m", "nativemem_rl.cli"]
     demos, cache = out / "demos", out / "cache"
@@ -106,7 +107,7 @@ def check_command(step: dict) -> None:
 
         build_parser().parse_args(argv[3:])
         if "config" in step:
-            from nativemem_rl.train_config import load_train_config
+            from nativemem_rl.train.config import load_train_config
 
             load_train_config(step["config"], step["overrides"])
     else:

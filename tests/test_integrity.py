@@ -64,7 +64,7 @@ def test_flipped_bytes_in_the_weights_are_an_error_naming_the_file_and_an_old_ch
 
     from safetensors.torch import load_file
 
-    from nativemem_rl.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+    from nativemem_rl.model.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
     from tiny_models import tiny_policy
 
     folder = save_checkpoint(tmp_path / "ckpt", tiny_policy())
@@ -111,8 +111,8 @@ def test_a_pipeline_rerun_with_other_settings_is_refused_naming_the_key_and_rest
     import json
     import shutil
 
-    from nativemem_rl.pipeline import PRESETS
-    from nativemem_rl.training import completed_model
+    from nativemem_rl.eval import pipeline
+    from nativemem_rl.train.checkpointing import completed_model
 
     out = tmp_path / "run"
     shutil.copytree(tiny_run, out)  # a moved run folder is still a finished run
@@ -128,7 +128,12 @@ def test_a_pipeline_rerun_with_other_settings_is_refused_naming_the_key_and_rest
     assert main(argv + ["--restart-from", "stage2", "optim.lr=1e-2"]) == 2  # stage 0 and 1 are kept: still refused
     assert "optim.lr (was 0.003, now 0.01)" in capsys.readouterr().err
     assert {p: p.read_bytes() for p in kept} == before and not list(out.glob("stage*.replaced-*"))
-    monkeypatch.setitem(PRESETS["tiny"]["stages"], 2, ["optim.steps=6", "memory.capacity=6"])  # stage 2 only
+    load_preset = pipeline.load_preset
+
+    def stage2_changed(name):  # the tiny preset with other stage 2 settings only
+        preset = load_preset(name)
+        return {**preset, "stages": {**preset["stages"], 2: ["optim.steps=6", "memory.capacity=6"]}}
+    monkeypatch.setattr(pipeline, "load_preset", stage2_changed)
     assert main(argv) == 2
     assert "stage2 was trained with other settings: optim.steps (was 20, now 6)" in capsys.readouterr().err
     assert main(argv + ["--restart-from", "stage2"]) == 0

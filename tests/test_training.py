@@ -9,15 +9,16 @@ from pathlib import Path
 import pytest
 import torch
 
-from nativemem_rl.checkpoint import load_checkpoint, read_meta, read_tensors, save_checkpoint, weights_hash
 from nativemem_rl.cli import main
 from nativemem_rl.collectors.collect import CollectConfig, collect
 from nativemem_rl.collectors.dataset import EpisodeDataset, build_cache
-from nativemem_rl.pipeline import TINY_MODEL
-from nativemem_rl.token_cache import TokenCacheError, write_token_cache
-from nativemem_rl.train_config import load_train_config
-from nativemem_rl.training import completed_model, latest_checkpoint, load_trainer_state, lr_factor, train
-from tiny_models import one_thread  # noqa: F401  (module fixture)
+from nativemem_rl.model.checkpoint import load_checkpoint, read_meta, read_tensors, save_checkpoint, weights_hash
+from nativemem_rl.train.checkpointing import completed_model, latest_checkpoint, load_trainer_state
+from nativemem_rl.train.config import load_train_config
+from nativemem_rl.train.hooks import lr_factor
+from nativemem_rl.train.token_cache import TokenCacheError, write_token_cache
+from nativemem_rl.train.trainer import train
+from tiny_models import TINY_MODEL, one_thread  # noqa: F401  (module fixture)
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs" / "train"
 FAST = ["data.batch_size=8", "optim.warmup_steps=5", "optim.lr=3e-3", "run.log_every=5", "run.threads=1",
@@ -50,7 +51,7 @@ def stages(cache, tmp_path_factory):
             1: ["--config", str(CONFIGS / "stage1.yaml"), *common, f"run.out={root / 's1'}", "optim.steps=60",
                 f"stage.init={root / 's0' / 'model'}", "data.window=2", "run.checkpoint_every=30"],
             2: ["--config", str(CONFIGS / "stage2.yaml"), *common, f"run.out={root / 's2'}", "optim.steps=100",
-                f"stage.init={root / 's1' / 'model'}", "data.capacity=6", "run.checkpoint_every=50"]}
+                f"stage.init={root / 's1' / 'model'}", "memory.capacity=6", "run.checkpoint_every=50"]}
     for stage in (0, 1, 2):
         if stage == 2:
             out = io.StringIO()
@@ -199,7 +200,10 @@ def test_tiny_pipeline_end_to_end_then_skips_everything(tmp_path, capfd):
 
 
 def test_the_pipeline_renders_demonstrations_at_the_stage0_image_size(tmp_path):
-    from nativemem_rl.pipeline import PRESETS, collect_settings, run_pipeline
+    from nativemem_rl.config_files import load_preset
+    from nativemem_rl.eval.pipeline import collect_settings, run_pipeline
+
+    PRESETS = {name: load_preset(name) for name in ("cpu-small", "full")}
 
     assert collect_settings("cpu-small", tmp_path, []) == PRESETS["cpu-small"]["collect"]
     bigger = collect_settings("cpu-small", tmp_path, ["model.image_size=128", "model.patch_size=32"])
@@ -218,7 +222,7 @@ def test_the_pipeline_renders_demonstrations_at_the_stage0_image_size(tmp_path):
 
 
 def test_prioritized_sampling_prefers_high_loss_rows_and_resumes_exactly(cache, tmp_path):
-    from nativemem_rl.training import StepSampler
+    from nativemem_rl.train.sampler import StepSampler
 
     sampler = StepSampler(EpisodeDataset(cache), batch_size=40, every=4, capacity=4, prioritized=0.5)
     assert sampler.prioritized == 20
@@ -249,7 +253,7 @@ def test_the_weight_average_is_the_ema_of_every_step_evaluated_saved_and_resumed
 
     def config(out, every):
         cfg, _ = load_train_config(CONFIGS / "stage2.yaml", [f"data.cache={cache}", *FAST, f"run.out={out}",
-                                                              f"stage.init={stages[1]['model']}", "data.capacity=6",
+                                                              f"stage.init={stages[1]['model']}", "memory.capacity=6",
                                                               f"optim.steps={steps}", f"optim.ema_decay={decay}",
                                                               f"run.checkpoint_every={every}", "run.log_every=2",
                                                               "run.keep_checkpoints=10", "run.eval_every=3"])

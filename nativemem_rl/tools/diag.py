@@ -32,6 +32,7 @@ success and S1 against the number of demonstrations, one line per feature set.
 Usage: nativemem diag state-bc --task PutBackBlock-v1 [--episodes 64 [256 ...]] [--steps 3000]
        [--eval-episodes 50] [--position-noise 0 5 10] [--json OUT] [--plot PNG]
 """
+import argparse
 import json
 import time
 from pathlib import Path
@@ -44,7 +45,9 @@ from torchrl.modules import MLP
 
 from nativemem_rl.collectors.policies import LABEL_KEY, make_policy
 from nativemem_rl.envs import make_expert
-from nativemem_rl.evaluation import HELDOUT_SEED, StepPolicy, num_stages, run_episodes, summarize
+from nativemem_rl.eval.episodes import HELDOUT_SEED, StepPolicy, num_stages, run_episodes
+from nativemem_rl.eval.report import summarize
+from nativemem_rl.tools.diag_args import state_bc_arguments
 
 #: privileged fields invisible in the current scene: the recorded progress, and the clock of the waits
 PROGRESS_FIELDS = ("stage", "original_pad")
@@ -258,3 +261,10 @@ def state_bc(args) -> dict:
     if args.plot:
         plot_learning_curve(report, args.plot)
     return report
+
+
+def main(argv=None) -> dict:
+    """``nativemem diag state-bc`` with its options as a list, returning the report (for tests and notebooks)."""
+    parser = argparse.ArgumentParser(prog="nativemem diag state-bc", description=__doc__.split("\n\n")[0])
+    state_bc_arguments(parser)
+    return state_bc(parser.parse_args(argv))

@@ -18,9 +18,9 @@ from pathlib import Path
 
 import yaml
 
-from .collectors.yaml_errors import read_yaml_file, yaml_problem
-from .config import NativeMemConfig, from_dict
-from .schedule import MemorySchedule, renamed_key_error
+from ..collectors.yaml_errors import read_yaml_file, yaml_problem
+from ..memory.schedule import MemorySchedule, renamed_key_error
+from ..model.config import NativeMemConfig, from_dict
 
 STAGES = (0, 1, 2)
 

@@ -1,0 +1,47 @@
+"""The ``nativemem`` command line: ``python -m nativemem_rl.cli VERB ...`` or the ``nativemem`` script.
+
+One module per group of verbs: ``data`` (quickstart, collect, dataset, tasks), ``train`` (train,
+cache-tokens, pipeline), ``eval`` (eval, dagger, experiment), ``tools`` (bench, diag); ``sb3-baseline``
+comes from ``nativemem_rl.baselines.sb3_baseline``. Each verb imports its implementation when it runs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from nativemem_rl.baselines.sb3_baseline import add_sb3_verb
+from nativemem_rl.collectors.folder_lock import FolderInUseError
+from nativemem_rl.cli.data import add_data_verbs
+from nativemem_rl.cli.eval import add_eval_verbs
+from nativemem_rl.cli.tools import add_bench_verb, add_diag_verb
+from nativemem_rl.cli.train import add_training_verbs
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="nativemem", description="NativeMEM on TorchRL and ManiSkill3")
+    sub = parser.add_subparsers(dest="command", required=True)
+    add_data_verbs(sub)
+    add_training_verbs(sub)
+    add_eval_verbs(sub)
+    add_sb3_verb(sub)
+    add_bench_verb(sub)
+    add_diag_verb(sub)
+    return parser
+
+
+USER_ERRORS = (ValueError, KeyError, TypeError, FileExistsError, FileNotFoundError, NotADirectoryError,
+               FolderInUseError)
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except USER_ERRORS as err:  # bad input: one clear line, no traceback
+        message = err.args[0] if isinstance(err, KeyError) and err.args else err
+        print(f"nativemem {args.command}: error: {message}", file=sys.stderr)
+        return 2
+
+
+__all__ = ["build_parser", "main", "USER_ERRORS"]

@@ -1,0 +1,187 @@
+"""Vectorized evaluation on held-out episodes: success with a 95% CI, cumulative stage success, failures, latency.
+
+Episodes are the indices ``0..episodes-1`` of an evaluation seed (default
+``HELDOUT_SEED``); episode ``i`` is reset with ``episode_seed(i, seed)`` whichever
+worker plays it, so two policies evaluated with the same seed meet the same
+scenes episode by episode (``torchrl.collectors.paired_comparison`` then
+compares them). Before running, the reset seeds are checked against every
+episode seed of the checkpoint's training data (the dataset manifests of each
+stage, following ``stage.init``); an overlap is an error.
+
+A NativeMEM checkpoint runs as in the paper's real-time inference:
+``MemoryTokens`` updates the memory queue at its own rate inside the env (every
+control step it is due), the policy is queried every ``query_every`` control
+steps for a chunk, and TorchRL's ``MultiAction`` executes that many actions of
+the chunk step by step. Scripted and other per-step policies are queried every
+step. The latency of every policy query (one batched forward for all envs) is
+recorded. Chunks are sampled deterministically by default (flow matching integrates from
+zero noise), as TorchRL evaluates with ``ExplorationType.DETERMINISTIC``; ``sampling="random"``
+starts from Gaussian noise, as a collector's default ``ExplorationType.RANDOM`` does.
+
+Rollouts come from a TorchRL ``Collector`` with ``trajs_per_batch=1`` over a
+``ParallelEnv`` (one batched ManiSkill env on a GPU), as collection does. We do
+not run them through ``torchrl.collectors.Evaluator``: its episode sampling
+("first_done" / "per_env") cannot guarantee one fixed set of episode indices
+when workers reset from a schedule; its statistics (``bootstrap_estimate``,
+``paired_comparison``) are used as they are.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from ..collectors.dataset import MANIFEST
+from ..collectors.policies import SAMPLING, SCRIPTED, is_checkpoint, make_policy
+from ..collectors.video import write_episode_videos
+from ..envs.maniskill_env import episode_seed
+from ..memory.schedule import MemorySchedule
+from ..memory.tokens import MemoryTokens
+from .episodes import HELDOUT_SEED, ChunkPolicy, StepPolicy, UniformRandom, num_stages, run_episodes
+from .report import summarize, write_report
+
+
+# -- configuration -------------------------------------------------------------------------------------
+@dataclass
+class EvalConfig:
+    task: str
+    policy: str                         # a checkpoint folder, or expert | memory-free | random
+    episodes: int = 50
+    num_envs: int = 2
+    seed: int = HELDOUT_SEED
+    query_every: int = 0                # control steps per policy query (0: half the chunk)
+    capacity: int = 0                   # memory slots; 0: as trained (another value needs override_schedule)
+    update_every: int = 0               # memory rate; 0: as trained (another value needs override_schedule)
+    override_schedule: bool = False     # run a memory checkpoint with another capacity / rate on purpose
+    use_memory: bool = True             # False: run a memory checkpoint without its memory (ablation)
+    sampling: str = "deterministic"     # how chunks are sampled: deterministic | random (see SAMPLING)
+    out: str = ""
+    sheet_episodes: int = 2             # episodes drawn in the contact sheet
+    video: int = 0                      # mp4 of episodes 0..video-1 in <out>/videos (one frame per query)
+    check_heldout: bool = True
+    progress: bool = True
+    task_kwargs: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        checks = [("episodes", self.episodes >= 1, ">= 1"), ("num_envs", self.num_envs >= 1, ">= 1"),
+                  ("query_every", self.query_every >= 0, ">= 0"), ("seed", self.seed >= 0, ">= 0"),
+                  ("capacity", self.capacity == 0 or self.capacity >= 2, "0 or >= 2"),
+                  ("update_every", self.update_every >= 0, ">= 0"), ("video", self.video >= 0, ">= 0"),
+                  ("sampling", self.sampling in SAMPLING, f"one of {list(SAMPLING)}"),
+                  ("policy", self.policy in SCRIPTED or is_checkpoint(self.policy),
+                   f"one of {list(SCRIPTED)} or a checkpoint folder")]
+        bad = [f"{name}={getattr(self, name)!r} (must be {rule})" for name, ok, rule in checks if not ok]
+        if bad:
+            raise ValueError("eval config: " + "; ".join(bad))
+        episode_seed(self.episodes - 1, self.seed)  # every reset seed must fit ManiSkill's seeding
+        num_stages(self.task)
+
+
+# -- held-out check -------------------------------------------------------------------------------------
+def training_seeds(checkpoint: str | Path) -> tuple[set[int], list[str]]:
+    """Episode seeds of every dataset the checkpoint chain was trained on -> (seeds, manifests read).
+
+    Follows ``stage.init`` back to the first checkpoint; raises if a training cache cannot be found."""
+    from ..model.checkpoint import lineage
+
+    seeds, manifests = set(), []
+    for folder, meta in lineage(checkpoint):
+        train_config = meta.get("extra", {}).get("train_config")
+        if not train_config:
+            raise FileNotFoundError(f"{folder}: no train_config recorded, so its training seeds are unknown")
+        manifest = Path(train_config["data"]["cache"]) / MANIFEST
+        if not manifest.is_file():
+            raise FileNotFoundError(f"{folder} was trained on {manifest.parent}, which is not there: cannot check "
+                                    "that the evaluation episodes are held out (pass --no-heldout-check to skip)")
+        if str(manifest) not in manifests:
+            manifests.append(str(manifest))
+            seeds.update(int(f["seed"]) for f in json.loads(manifest.read_text())["files"])
+    return seeds, manifests
+
+
+# -- the evaluation -------------------------------------------------------------------------------------
+def time_limit(max_episode_steps: int) -> dict:
+    """A time limit in control steps -> the env's task options (``task_kwargs``); 0: the task's own limit."""
+    if max_episode_steps < 0:
+        raise ValueError(f"max_episode_steps={max_episode_steps} (must be >= 0; 0: the task's own time limit)")
+    return {"max_episode_steps": max_episode_steps} if max_episode_steps else {}
+
+
+def default_query_every(chunk_size: int) -> int:
+    """The evaluator's cadence when none is given: a query every half chunk."""
+    return max(1, chunk_size // 2)
+
+
+def build_policy(cfg: EvalConfig):
+    """-> (evaluator policy, MemoryTokens or None, image size, description of how it runs)."""
+    if not is_checkpoint(cfg.policy):
+        scripted = UniformRandom() if cfg.policy == "random" else make_policy(cfg.policy, cfg.task, None, seed=cfg.seed)
+        return StepPolicy(scripted), None, 64, {"kind": "scripted", "query_every": 1}
+    from ..model.checkpoint import load_checkpoint
+    from .rollouts import checkpoint_memory
+
+    policy, tokenizer, meta = load_checkpoint(cfg.policy)
+    policy.eval()
+    query_every = cfg.query_every or default_query_every(policy.config.chunk_size)
+    memory, how = None, {"kind": "checkpoint", "query_every": query_every, "memory": False,
+                         "stage": meta.get("extra", {}).get("train_config", {}).get("stage", {}).get("stage")}
+    if tokenizer is not None and cfg.use_memory:
+        memory, schedule = checkpoint_memory(cfg.policy, tokenizer, override_schedule=cfg.override_schedule,
+                                             capacity=cfg.capacity or None, update_every=cfg.update_every or None)
+        how.update(memory=True, memory_schedule=schedule.to_dict(), schedule_overridden=cfg.override_schedule)
+    return ChunkPolicy(policy, query_every), memory, policy.config.image_size, how
+
+
+def evaluate(cfg: EvalConfig) -> dict:
+    """Run the evaluation; writes ``eval.json``, ``eval.md``, ``eval.png`` and ``episodes.png`` under ``cfg.out``."""
+    reset_seeds = {episode_seed(i, cfg.seed) for i in range(cfg.episodes)}
+    heldout = {"checked": False}
+    if is_checkpoint(cfg.policy) and cfg.check_heldout:
+        seeds, manifests = training_seeds(cfg.policy)
+        overlap = sorted(reset_seeds & seeds)
+        if overlap:
+            raise ValueError(f"evaluation seed {cfg.seed} reuses {len(overlap)} training episode seed(s) "
+                             f"(e.g. {overlap[:3]}) of {manifests}: choose another --seed")
+        heldout = {"checked": True, "training_episodes": len(seeds), "manifests": manifests, "overlap": 0}
+    policy, memory, image_size, how = build_policy(cfg)
+    records, kept, steps_per_s = run_episodes(
+        cfg.task, policy, episodes=cfg.episodes, num_envs=cfg.num_envs, seed=cfg.seed, image_size=image_size,
+        memory=memory, progress=cfg.progress, keep=max(cfg.sheet_episodes, cfg.video),
+        task_kwargs=cfg.task_kwargs, sampling=cfg.sampling)
+    report = {"task": cfg.task, "policy": cfg.policy, "seed": cfg.seed, "num_envs": cfg.num_envs, **how,
+              "sampling": cfg.sampling, "task_kwargs": cfg.task_kwargs,
+              "heldout": heldout, "env_steps_per_s": round(steps_per_s, 2),
+              **summarize(records, num_stages(cfg.task), policy.latencies), "episode_records": records}
+    if cfg.out:
+        report["videos"] = write_episode_videos(kept[:cfg.video], cfg.out, fps=20 / policy.query_every)
+        write_report(report, kept[:cfg.sheet_episodes], Path(cfg.out))
+    return report
+
+
+def periodic_evaluator(task: str, schedule: MemorySchedule, *, episodes: int = 10, num_envs: int = 2,
+                       seed: int = HELDOUT_SEED, query_every: int = 0, task_kwargs: dict | None = None):
+    """The trainer's ``evaluate(policy, tokenizer, step)`` hook, running this evaluator on the live model.
+
+    ``schedule``: the run's train config ``memory`` section, the schedule its checkpoints record."""
+
+    def run(policy, tokenizer, step: int) -> dict:
+        if next(policy.parameters()).device.type != "cpu":  # envs hand over CPU tensors: evaluate a CPU copy
+            policy = copy.deepcopy(policy).cpu()
+            tokenizer = copy.deepcopy(tokenizer).cpu() if tokenizer is not None else None
+        memory = (MemoryTokens.from_schedule(tokenizer, schedule.resolved(policy.config.views))
+                  if tokenizer is not None else None)
+        chunked = ChunkPolicy(policy, query_every or default_query_every(policy.config.chunk_size))
+        records, _, _ = run_episodes(task, chunked, episodes=episodes, num_envs=num_envs, seed=seed,
+                                     image_size=policy.config.image_size, memory=memory, progress=False,
+                                     task_kwargs=task_kwargs)
+        s = summarize(records, num_stages(task), chunked.latencies)
+        return {"success_rate": s["success_rate"], "mean_length": s["mean_length"],
+                **{f"stage_{k}": v for k, v in s["stage_success"].items()}}
+
+    return run
+
+
+__all__ = ["EvalConfig", "evaluate", "training_seeds", "build_policy", "time_limit", "default_query_every",
+           "periodic_evaluator"]
