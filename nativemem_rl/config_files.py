@@ -11,7 +11,7 @@ from __future__ import annotations
 from pathlib import Path
 
 PACKAGE = Path(__file__).resolve().parent
-PRESET_KEYS = {"collect", "common", "stages", "task_episodes"}
+PRESET_KEYS = {"collect", "common", "stages", "task_episodes", "tasks"}
 STAGES = (0, 1, 2)
 
 
@@ -55,7 +55,8 @@ def preset_names() -> list[str]:
 
 def load_preset(name: str) -> dict:
     """``configs/presets/<name>.yaml``: ``collect`` (CollectConfig fields), ``common`` (key=value overrides of
-    every stage), ``stages`` ({0, 1, 2}: the overrides of that stage) and optionally ``task_episodes``."""
+    every stage), ``stages`` ({0, 1, 2}: the overrides of that stage) and optionally ``task_episodes`` and
+    ``tasks`` (the mix of ``nativemem base``)."""
     names = preset_names()
     if name not in names:
         raise ValueError(f"--preset must be one of {names}, got {name!r}")

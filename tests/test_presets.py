@@ -52,10 +52,18 @@ VARIANTS = {
 
 
 def test_presets_load_to_the_overrides_they_had_in_python():
-    assert preset_names() == sorted(PRESETS)
+    assert preset_names() == sorted([*PRESETS, "base-cpu"])  # base-cpu came after, as a file
     for name, preset in PRESETS.items():
         assert load_preset(name) == preset, name
     assert load_variants() == VARIANTS
+
+
+def test_the_base_preset_mixes_all_nine_tasks():
+    from nativemem_rl.envs import MEMORY_TASKS, STANDARD_TASKS
+
+    base = load_preset("base-cpu")
+    assert sorted(base["tasks"]) == sorted([*MEMORY_TASKS, *STANDARD_TASKS])
+    assert base["collect"]["expert_labels"] and "data.target=expert" in base["common"]
 
 
 def test_the_files_are_the_checkout_copy():
@@ -75,7 +83,7 @@ def test_stage_configs_apply_the_preset_and_variant(tmp_path):
     assert cfg.run.out == str(tmp_path / "variants" / "sparse-0.5hz" / "stage2")
     with pytest.raises(ValueError, match="--variant must be one of"):
         stage_config(1, "tiny", tmp_path, variant="no-such-variant")
-    with pytest.raises(ValueError, match=r"--preset must be one of \['cpu-small', 'full', 'tiny'\]"):
+    with pytest.raises(ValueError, match=r"--preset must be one of \['base-cpu', 'cpu-small', 'full', 'tiny'\]"):
         load_preset("huge")
 
 

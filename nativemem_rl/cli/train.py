@@ -59,8 +59,20 @@ def pipeline_cmd(args) -> int:
     from nativemem_rl.eval.pipeline import stage_root
 
     report = run_pipeline(args.task, args.preset, out, progress=not args.no_progress, overrides=args.overrides,
-                          variant=args.variant, episodes=args.episodes, restart_from=args.restart_from)
+                          variant=args.variant, episodes=args.episodes, restart_from=args.restart_from,
+                          base=args.base, tokenizer=args.tokenizer)
     print(Path(stage_root(Path(out), args.variant), "pipeline.md").read_text())
+    print(json.dumps(report))
+    return 0
+
+
+def base_cmd(args) -> int:
+    """The base VLA: collect every task's demonstrations, mix them, train a memory-free stage 0 on the mix
+    (and with --stages 0 1 the memory tokenizer too); each step resumes."""
+    from nativemem_rl.eval.base import run_base
+
+    report = run_base(args.preset, args.out, tasks=args.tasks, episodes=args.episodes, overrides=args.overrides,
+                      stages=tuple(args.stages), progress=not args.no_progress)
     print(json.dumps(report))
     return 0
 
@@ -91,8 +103,22 @@ def add_training_verbs(sub) -> None:
                         "sparse-0.5hz | short-Ns (shares the demos, cache and stage 0 of --out; stages in "
                         "<out>/variants/<name>)")
     p.add_argument("overrides", nargs="*", metavar="key=value", help="applied to every stage, e.g. run.threads=2")
+    p.add_argument("--from", dest="base", metavar="BASE",
+                   help="a memory-free stage 0 checkpoint to convert (e.g. the base VLA): stage 0 is not trained")
+    p.add_argument("--tokenizer", metavar="STAGE1",
+                   help="a stage 1 checkpoint (memory tokenizer on its base): only stage 2 is trained")
     p.add_argument("--restart-from", choices=["stage0", "stage1", "stage2"],
                    help="train this stage and the later ones anew (their old folders are kept as stageN.replaced-K); "
                         "a finished stage trained with other settings is otherwise refused")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=pipeline_cmd)
+    p = sub.add_parser("base", help=base_cmd.__doc__, description=base_cmd.__doc__)
+    p.add_argument("--preset", default="base-cpu", choices=preset_names(), help="configs/presets/<name>.yaml")
+    p.add_argument("--out", default="runs/base", help="run folder: demos/<task>, mix, cache, stage0, stage1")
+    p.add_argument("--tasks", nargs="+", help="tasks of the mix (default: the preset's)")
+    p.add_argument("--episodes", type=int, help="demonstrations per task (default: the preset's)")
+    p.add_argument("--stages", type=int, nargs="+", default=[0], choices=[0, 1],
+                   help="0: the base; 0 1: also the memory tokenizer on the same mix (GroceryCheckout held out)")
+    p.add_argument("overrides", nargs="*", metavar="key=value", help="applied to every stage, e.g. optim.steps=100")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=base_cmd)

@@ -15,6 +15,11 @@ done). ``restart_from="stage1"`` (``--restart-from``) trains that stage and the
 later ones anew: their old folders are renamed to ``stageN.replaced-K``, never
 deleted (an evaluation report inside one stays there).
 
+A conversion starts from shipped or earlier models instead of training them: ``base=`` (``--from``) is a
+memory-free stage 0 checkpoint (the base VLA, ``nativemem base``), so the run collects, trains stage 1 from it
+and then stage 2; ``tokenizer=`` (``--tokenizer``) is a stage 1 checkpoint, so only stage 2 is trained. The
+demonstrations are rendered at the given model's image size.
+
 Stage configs are ``configs/train/stage{0,1,2}.yaml`` with the preset's
 ``key=value`` overrides on top (then the variant's, then the caller's), so the YAML files stay the
 single description of a stage. Presets are ``configs/presets/<name>.yaml`` (``tiny``: a smoke run of
@@ -31,6 +36,7 @@ import time
 from pathlib import Path
 
 from ..config_files import config_file, load_preset, load_variants, preset_names
+from ..model.checkpoint import read_meta
 from ..train.config import load_train_config
 
 CONTROL_HZ = 20
@@ -145,9 +151,11 @@ def write_untrained_stage1(cfg) -> Path:
 
 
 def run_pipeline(task: str, preset: str, out: str | Path, *, progress: bool = True, overrides=(),
-                 variant: str = "nativemem", episodes: int | None = None, restart_from: str | None = None) -> dict:
+                 variant: str = "nativemem", episodes: int | None = None, restart_from: str | None = None,
+                 base: str | None = None, tokenizer: str | None = None) -> dict:
     """-> a report dict (also written to ``<stages>/pipeline.json`` and ``.md``; variants: ``configs/variants.yaml``);
-    ``restart_from``: ``"stage0"``, ``"stage1"`` or ``"stage2"``, train that stage and the later ones anew."""
+    ``restart_from``: ``"stage0"``, ``"stage1"`` or ``"stage2"``, train that stage and the later ones anew;
+    ``base`` / ``tokenizer``: start from that stage 0 / stage 1 checkpoint instead of training it."""
     from ..collectors.collect import CollectConfig, collect
     from ..collectors.dataset import build_cache
     from ..train.checkpointing import completed_model
@@ -164,8 +172,10 @@ def run_pipeline(task: str, preset: str, out: str | Path, *, progress: bool = Tr
     out = Path(out)
     root = stage_root(out, variant)
     first_new = RESTART.index(restart_from) if restart_from else 3
-    configs = {stage: stage_config(stage, preset, out, _stage_extra(task, stage) + list(overrides), variant)
-               for stage in (0, 1, 2)}
+    given = _given_stages(base, tokenizer)
+    configs = {stage: stage_config(stage, preset, out, _stage_extra(task, stage) + _init_from(given, stage)
+                                   + list(overrides), variant)
+               for stage in (0, 1, 2) if stage not in given}
     for stage, (cfg, _) in configs.items():  # before anything runs: a finished stage must match this run
         done = completed_model(cfg.run.out)
         diff = stage_difference(cfg, done) if done is not None and stage < first_new else None
@@ -173,7 +183,7 @@ def run_pipeline(task: str, preset: str, out: str | Path, *, progress: bool = Tr
             raise ValueError(f"{cfg.run.out} was trained with other settings: {diff}; pass --restart-from "
                              f"stage{stage} to train stage{stage} and the later stages anew (the old ones are "
                              "kept, renamed), or use another --out")
-    for stage in range(first_new, 3):
+    for stage in range(max(first_new, len(given)), 3):
         if Path(configs[stage][0].run.out).exists():
             _set_aside(Path(configs[stage][0].run.out))
     out.mkdir(parents=True, exist_ok=True)
@@ -185,6 +195,8 @@ def run_pipeline(task: str, preset: str, out: str | Path, *, progress: bool = Tr
 
     t0 = time.perf_counter()
     c = collect_settings(preset, out, overrides, episodes, task)
+    if given:  # the demonstrations are seen by the given model: its camera resolution
+        c["image_size"] = int(read_meta(given[max(given)])["model"]["image_size"])
     result = collect(CollectConfig(task=task, out=str(out / "demos"), obs_mode="rgb", resume=True, progress=progress,
                                    **c))
     record("collect", not result.written, t0, episodes=c["episodes"], written=len(result.written),
@@ -194,9 +206,12 @@ def run_pipeline(task: str, preset: str, out: str | Path, *, progress: bool = Tr
     record("dataset", not built.rebuilt, t0, rows=built.steps, read=built.read, reused=built.reused)
 
     for stage in (0, 1, 2):
+        if stage in given:
+            record(f"stage{stage} (given)", True, time.perf_counter(), model=given[stage])
+            continue
         if stage == 2:
             t0 = time.perf_counter()
-            cached = write_token_cache(root / "stage1" / "model", out / "cache", progress=progress)
+            cached = write_token_cache(given.get(1, root / "stage1" / "model"), out / "cache", progress=progress)
             record("cache-tokens", not cached["computed"], t0, path=cached["path"],
                    tokenizer_hash=cached["tokenizer_hash"], computed_rows=cached["computed_rows"],
                    reused_rows=cached["reused_rows"])
@@ -224,6 +239,33 @@ def run_pipeline(task: str, preset: str, out: str | Path, *, progress: bool = Tr
     lines.append(f"\ntotal {report['seconds']} s; final model {report['model']}")
     (root / "pipeline.md").write_text("\n".join(lines) + "\n")
     return report
+
+
+def _given_stages(base: str | None, tokenizer: str | None) -> dict[int, str]:
+    """{stage: checkpoint} of the stages a conversion starts from (checked to be of that stage)."""
+    if base and tokenizer:
+        raise ValueError("give --from (a stage 0 base) or --tokenizer (a stage 1 model), not both: a tokenizer "
+                         "already holds the base it was trained on")
+    if tokenizer:  # its own base, as recorded
+        init = read_meta(tokenizer).get("extra", {}).get("train_config", {}).get("stage", {}).get("init", "")
+        given = {0: init or "(not recorded)", 1: tokenizer}
+    else:
+        given = {0: base} if base else {}
+    for stage, path in given.items():
+        if stage == 0 and tokenizer:
+            continue
+        meta = read_meta(path)
+        trained = meta.get("extra", {}).get("stage", meta.get("extra", {}).get("train_config", {})
+                                            .get("stage", {}).get("stage"))
+        if trained is not None and int(trained) != stage:
+            raise ValueError(f"{path} is a stage {trained} checkpoint; {'--from' if stage == 0 else '--tokenizer'} "
+                             f"takes a stage {stage} one")
+    return given
+
+
+def _init_from(given: dict[int, str], stage: int) -> list[str]:
+    """The ``stage.init`` override of the first stage trained after the given ones."""
+    return [f"stage.init={given[stage - 1]}"] if given.get(stage - 1) else []
 
 
 def _stage_extra(task: str, stage: int) -> list[str]:

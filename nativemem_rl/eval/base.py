@@ -1,0 +1,99 @@
+"""The base VLA: one memory-free stage 0 on a mix of tasks, the project's stand-in for a pretrained VLA.
+
+NativeMEM converts a pretrained single-frame VLA; none can be downloaded here, so ``run_base`` makes one:
+it collects every task's expert demonstrations (``out/demos/<task>``, resumable), links them into one
+folder (``out/mix/episode_<task>_NNNNNN.mcap``, hard links: no copy), builds the dataset cache of the mix
+(``out/cache``) and trains stage 0 on it (``out/stage0``, resumable, refused if a finished one was trained
+with other settings). With ``stages=(0, 1)`` it also trains the memory tokenizer (stage 1) on the same mix,
+which holds GroceryCheckout out (``configs/train/stage1.yaml``), once for all tasks. A task is then
+converted with ``nativemem pipeline --task T --from out/stage0/model`` (or ``--tokenizer out/stage1/model``).
+
+The preset (``configs/presets/<name>.yaml``) gives the tasks (``tasks``), the collection (``collect``,
+``task_episodes``) and the stage overrides, as for the pipeline.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from pathlib import Path
+
+from ..config_files import load_preset, preset_names
+from .pipeline import collect_settings, stage_config, stage_difference
+
+
+def link_mix(demos: Path, tasks: list[str], mix: Path) -> int:
+    """Hard-link every task's episode files into ``mix`` under names that keep the task; -> files linked."""
+    from ..collectors.dataset import episode_files
+
+    mix.mkdir(parents=True, exist_ok=True)
+    linked = 0
+    for task in tasks:
+        for path in episode_files(demos / task):
+            target = mix / f"episode_{task.split('-v')[0]}_{path.name.removeprefix('episode_')}"
+            if target.exists() and os.path.samefile(target, path):
+                continue
+            if target.exists():
+                raise FileExistsError(f"{target} exists and is not {path}; remove it or use another --out")
+            os.link(path, target)
+            linked += 1
+    return linked
+
+
+def run_base(preset: str, out: str | Path, *, tasks: list[str] | None = None, episodes: int | None = None,
+             overrides=(), stages=(0,), progress: bool = True) -> dict:
+    """Collect, mix, build and train the base (and with ``stages=(0, 1)`` the tokenizer); -> a report dict,
+    also written to ``out/base.json``."""
+    from ..collectors.collect import CollectConfig, collect
+    from ..collectors.dataset import build_cache
+    from ..train.checkpointing import completed_model
+    from ..train.trainer import train
+
+    if preset not in preset_names():
+        raise ValueError(f"--preset must be one of {preset_names()}, got {preset!r}")
+    tasks = list(tasks or load_preset(preset).get("tasks") or [])
+    if not tasks:
+        raise ValueError(f"preset {preset!r} names no tasks: give --tasks")
+    if any(s not in (0, 1) for s in stages) or 0 not in stages:
+        raise ValueError(f"stages must be (0,) or (0, 1), got {tuple(stages)}")
+    out = Path(out)
+    configs = {stage: stage_config(stage, preset, out, list(overrides)) for stage in stages}
+    for stage, (cfg, _) in configs.items():  # before anything runs: a finished stage must match this run
+        done = completed_model(cfg.run.out)
+        diff = stage_difference(cfg, done) if done is not None else None
+        if diff:
+            raise ValueError(f"{cfg.run.out} was trained with other settings: {diff}; use another --out")
+    steps, began = [], time.perf_counter()
+
+    def record(name, t0, **info):
+        steps.append({"step": name, "seconds": round(time.perf_counter() - t0, 2), **info})
+        print(f"[base] {name}: {steps[-1]['seconds']:.1f} s")
+
+    for task in tasks:
+        t0 = time.perf_counter()
+        c = collect_settings(preset, out, overrides, episodes, task)
+        result = collect(CollectConfig(task=task, out=str(out / "demos" / task), obs_mode="rgb", resume=True,
+                                       progress=progress, **c))
+        record(f"collect {task}", t0, episodes=c["episodes"], written=len(result.written),
+               successes=result.successes)
+    t0 = time.perf_counter()
+    linked = link_mix(out / "demos", tasks, out / "mix")
+    built = build_cache(out / "mix", out / "cache")
+    record("dataset", t0, linked=linked, rows=built.steps, episodes=built.episodes, read=built.read)
+    for stage, (cfg, raw) in configs.items():
+        t0 = time.perf_counter()
+        cfg.run.progress = progress
+        done = completed_model(cfg.run.out)
+        r = train(cfg, given_model=raw.get("model")) if not done else json.loads(
+            (Path(cfg.run.out) / "result.json").read_text())
+        record(f"stage{stage}", t0, steps=r.get("steps"), steps_per_s=r.get("steps_per_s"),
+               loss_first=r.get("loss_first"), loss_last=r.get("loss_last"), model=r.get("model"))
+    report = {"preset": preset, "tasks": tasks, "out": str(out), "seconds": round(time.perf_counter() - began, 1),
+              "steps": steps, "base": str(out / "stage0" / "model"),
+              **({"tokenizer": str(out / "stage1" / "model")} if 1 in stages else {})}
+    (out / "base.json").write_text(json.dumps(report, indent=2))
+    return report
+
+
+__all__ = ["link_mix", "run_base"]

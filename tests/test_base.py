@@ -1,0 +1,58 @@
+"""``nativemem base`` (a memory-free stage 0 and the tokenizer on a mix of tasks) and the conversion of a task
+from it (``nativemem pipeline --from`` / ``--tokenizer``), at the tiny preset on real collections."""
+
+import json
+import os
+
+import pytest
+
+from nativemem_rl.cli import main
+from nativemem_rl.collectors.dataset import EpisodeDataset
+from nativemem_rl.eval.base import run_base
+from nativemem_rl.eval.pipeline import run_pipeline
+from nativemem_rl.model.checkpoint import lineage, read_meta
+
+TASKS = ["PickCube-v1", "PutBackBlock-v1"]
+
+
+@pytest.fixture(scope="module")
+def base_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("base")
+    report = run_base("tiny", out, tasks=TASKS, episodes=2, stages=(0, 1), progress=False)
+    return out, report
+
+
+def test_the_base_trains_one_stage0_and_tokenizer_on_the_mix_of_every_task(base_run):
+    out, report = base_run
+    ds = EpisodeDataset(out / "cache")
+    assert sorted({f["task"] for f in ds.manifest["files"]}) == TASKS and len(ds.manifest["files"]) == 4
+    for task in TASKS:  # the mix links the collected files (no copy), under names that keep the task
+        for f in (out / "demos" / task).glob("episode_*.mcap"):
+            assert os.path.samefile(f, out / "mix" / f"episode_{task.split('-v')[0]}_{f.name[8:]}")
+    assert read_meta(report["base"])["extra"]["stage"] == 0 and read_meta(report["tokenizer"])["extra"]["stage"] == 1
+    again = run_base("tiny", out, tasks=TASKS, episodes=2, stages=(0, 1), progress=False)  # everything is done
+    assert [s["step"] for s in again["steps"]][-2:] == ["stage0", "stage1"]
+    assert read_meta(report["base"]) == read_meta(again["base"])
+    with pytest.raises(ValueError, match=r"stage0 was trained with other settings: optim\.lr"):
+        run_base("tiny", out, tasks=TASKS, episodes=2, overrides=["optim.lr=1e-2"], progress=False)
+
+
+def test_a_task_is_converted_from_the_base_without_training_stage0(base_run, tmp_path, capsys):
+    out, report = base_run
+    run = tmp_path / "from_base"
+    assert main(["pipeline", "--task", "PutBackBlock-v1", "--preset", "tiny", "--out", str(run),
+                 "--from", report["base"], "--no-progress"]) == 0
+    result = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert [s["step"] for s in result["steps"] if s["step"].startswith("stage")] == [
+        "stage0 (given)", "stage1", "stage2"]
+    assert not (run / "stage0").exists()
+    chain = [str(folder) for folder, _ in lineage(result["model"])]
+    assert chain[-1] == report["base"]  # stage 2 <- stage 1 <- the base: the held-out check follows it
+    # from the tokenizer only stage 2 is trained
+    run2 = tmp_path / "from_tokenizer"
+    converted = run_pipeline("PutBackBlock-v1", "tiny", run2, tokenizer=report["tokenizer"], progress=False)
+    assert [s["step"] for s in converted["steps"] if s["step"].startswith("stage")] == [
+        "stage0 (given)", "stage1 (given)", "stage2"]
+    assert [str(f) for f, _ in lineage(converted["model"])][1] == report["tokenizer"]
+    with pytest.raises(ValueError, match="is a stage 1 checkpoint; --from takes a stage 0 one"):
+        run_pipeline("PutBackBlock-v1", "tiny", tmp_path / "wrong", base=report["tokenizer"], progress=False)
