@@ -56,3 +56,31 @@ def test_a_task_is_converted_from_the_base_without_training_stage0(base_run, tmp
     assert [str(f) for f, _ in lineage(converted["model"])][1] == report["tokenizer"]
     with pytest.raises(ValueError, match="is a stage 1 checkpoint; --from takes a stage 0 one"):
         run_pipeline("PutBackBlock-v1", "tiny", tmp_path / "wrong", base=report["tokenizer"], progress=False)
+
+
+def test_a_shipped_model_keeps_its_held_out_check_without_the_run_folders(base_run, tmp_path, capsys):
+    import shutil
+
+    from nativemem_rl.eval.evaluation import training_seeds
+    from nativemem_rl.model.checkpoint import load_checkpoint
+
+    out, report = base_run
+    seeds_before, _ = training_seeds(report["base"])
+    assert main(["ship", report["base"], str(tmp_path / "models" / "base"), "--cpu-hours", "0.01",
+                 "--notes", "tiny test base"]) == 0
+    shipped = tmp_path / "models" / "base"
+    card = json.loads((shipped / "card.json").read_text())
+    assert card["chain"][0]["tasks"] == TASKS and card["chain"][0]["episodes"] == 4 and card["cpu_hours"] == 0.01
+    assert "tiny test base" in (shipped / "MODEL_CARD.md").read_text()
+    load_checkpoint(shipped)  # checksums recomputed for the shipped config
+    shutil.move(out / "cache", tmp_path / "cache_gone")  # the training cache is not there, as on a fresh clone
+    try:
+        seeds, sources = training_seeds(shipped)
+    finally:
+        shutil.move(tmp_path / "cache_gone", out / "cache")
+    assert seeds == seeds_before and sources == [str(shipped / "training_seeds.json")]
+    assert main(["eval", "--policy", str(shipped), "--task", "PutBackBlock-v1", "--episodes", "1", "--seed", "0",
+                 "--num-envs", "1", "--max-episode-steps", "5", "--out", str(tmp_path / "e")]) == 2
+    err = capsys.readouterr().err
+    assert "reuses" in err and "training_seeds.json" in err, err  # seed 0: the training episodes, refused
+    assert main(["ship", report["base"], str(shipped)]) == 2 and "not empty" in capsys.readouterr().err

@@ -14,7 +14,7 @@ from nativemem_rl.baselines.sb3_baseline import add_sb3_verb
 from nativemem_rl.collectors.folder_lock import FolderInUseError
 from nativemem_rl.cli.data import add_data_verbs
 from nativemem_rl.cli.eval import add_eval_verbs
-from nativemem_rl.cli.tools import add_bench_verb, add_diag_verb
+from nativemem_rl.cli.tools import add_bench_verb, add_diag_verb, add_ship_verb
 from nativemem_rl.cli.train import add_training_verbs
 
 
@@ -27,6 +27,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_sb3_verb(sub)
     add_bench_verb(sub)
     add_diag_verb(sub)
+    add_ship_verb(sub)
     return parser
 
 

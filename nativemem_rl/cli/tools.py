@@ -81,3 +81,26 @@ def add_diag_verb(sub) -> None:
              "recorded progress) and evaluates them closed loop on held-out episodes")
     state_bc_arguments(names.add_parser("state-bc", help=about, description=about))
     names.choices["state-bc"].set_defaults(func=diag_cmd)
+
+
+def ship_cmd(args) -> int:
+    """Copy a trained checkpoint into models/NAME with its training seeds (so the held-out check works on a
+    fresh clone) and a model card (data, steps, CPU-hours, commit, evaluations with their commands)."""
+    from nativemem_rl.tools.ship import ship
+
+    card = ship(args.checkpoint, args.dest, name=args.name or "", evals=args.eval or [], cpu_hours=args.cpu_hours,
+                notes=args.notes or "")
+    print(f"shipped {args.checkpoint} -> {args.dest} ({len(card['evaluations'])} evaluation(s) on its card)")
+    print(json.dumps(card))
+    return 0
+
+
+def add_ship_verb(sub) -> None:
+    p = sub.add_parser("ship", help=ship_cmd.__doc__, description=ship_cmd.__doc__)
+    p.add_argument("checkpoint", help="a trained checkpoint folder (e.g. runs/base/stage0/model)")
+    p.add_argument("dest", help="the new model folder, e.g. models/base")
+    p.add_argument("--name", help="the card's title (default: the folder name)")
+    p.add_argument("--eval", nargs="+", metavar="EVAL_JSON", help="eval.json reports of this model to put on its card")
+    p.add_argument("--cpu-hours", type=float, help="CPU-hours of the whole chain (default: the runs' last records)")
+    p.add_argument("--notes", help="a paragraph for the card: what the model is for, how it was made")
+    p.set_defaults(func=ship_cmd)

@@ -88,6 +88,11 @@ def training_seeds(checkpoint: str | Path) -> tuple[set[int], list[str]]:
 
     seeds, manifests = set(), []
     for folder, meta in lineage(checkpoint):
+        shipped = folder / "training_seeds.json"  # a shipped model (nativemem ship): the seeds of its whole chain
+        if shipped.is_file():
+            manifests.append(str(shipped))
+            seeds.update(s for values in json.loads(shipped.read_text())["seeds"].values() for s in values)
+            break
         train_config = meta.get("extra", {}).get("train_config")
         if not train_config:
             raise FileNotFoundError(f"{folder}: no train_config recorded, so its training seeds are unknown")

@@ -1,0 +1,124 @@
+"""``nativemem ship CHECKPOINT models/NAME``: a trained checkpoint as a model that ships with the project.
+
+A shipped model is the checkpoint (weights, config, vocabulary; their checksums are checked on load) plus what
+a fresh clone needs without the run folders it came from:
+
+- ``training_seeds.json``: the episode seeds, per task, of every dataset the model's chain (``stage.init``
+  back to the first stage) was trained on. ``nativemem eval`` reads it where the training caches are gone,
+  so held-out episodes are still checked. The shipped config's ``stage.init`` is cleared (the chain's run
+  folders do not ship); ``card.json`` keeps the original chain.
+- ``card.json`` and ``MODEL_CARD.md``: the data (tasks, episodes, rows), each stage's steps and CPU-hours,
+  the commit that trained it, and the evaluation reports given with ``--eval`` (success with its interval
+  and the exact command that reproduces it).
+
+A model over 25 MB is refused: models ship in git.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+from pathlib import Path
+
+from ..collectors.dataset import MANIFEST
+from ..model.checkpoint import CHECKED, CONFIG, file_sha256, lineage, read_meta
+
+SEEDS_FILE, CARD_JSON, CARD_MD = "training_seeds.json", "card.json", "MODEL_CARD.md"
+MAX_BYTES = 25 * 2**20
+
+
+def chain_data(checkpoint: str | Path) -> tuple[dict[str, list[int]], list[dict]]:
+    """(seeds per task of every training dataset of the chain, one record per stage of the chain)."""
+    seeds: dict[str, set[int]] = {}
+    stages = []
+    for folder, meta in lineage(checkpoint):
+        shipped = folder / SEEDS_FILE
+        if shipped.is_file():  # a shipped model: its seeds cover the chain below it
+            for task, values in json.loads(shipped.read_text())["seeds"].items():
+                seeds.setdefault(task, set()).update(values)
+            stages.extend(json.loads((folder / CARD_JSON).read_text())["chain"] if (folder / CARD_JSON).is_file()
+                          else [])
+            break
+        cfg = meta.get("extra", {}).get("train_config") or {}
+        manifest = Path(cfg.get("data", {}).get("cache", "")) / MANIFEST
+        if not manifest.is_file():
+            raise FileNotFoundError(f"{folder} was trained on {manifest.parent}, which is not there: its training "
+                                    "seeds cannot be recorded")
+        files = json.loads(manifest.read_text())["files"]
+        for f in files:
+            seeds.setdefault(f["task"], set()).add(int(f["seed"]))
+        result = folder.parent / "result.json"
+        run = json.loads(result.read_text()) if result.is_file() else {}
+        threads = int(cfg.get("run", {}).get("threads", 1))
+        stages.append({"checkpoint": str(folder), "stage": meta.get("extra", {}).get("stage"),
+                       "steps": meta.get("extra", {}).get("step"), "dataset": str(manifest.parent),
+                       "tasks": sorted({f["task"] for f in files}), "episodes": len(files),
+                       "rows": sum(int(f["length"]) for f in files),
+                       "cpu_hours_last_run": round(run.get("seconds", 0) * threads / 3600, 2),
+                       "resumed": bool(run.get("resumed_from"))})
+    return {t: sorted(v) for t, v in sorted(seeds.items())}, stages
+
+
+def training_commit() -> str:
+    try:
+        return subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True,
+                              cwd=Path(__file__).resolve().parent).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+
+
+def ship(checkpoint: str | Path, dest: str | Path, *, name: str = "", evals=(), cpu_hours: float | None = None,
+         commit: str | None = None, notes: str = "") -> dict:
+    """Copy ``checkpoint`` to ``dest`` with its training seeds and model card; -> the card."""
+    checkpoint, dest = Path(checkpoint), Path(dest)
+    meta = read_meta(checkpoint)
+    size = sum((checkpoint / f).stat().st_size for f in (*CHECKED, CONFIG))
+    if size > MAX_BYTES:
+        raise ValueError(f"{checkpoint}: {size / 2**20:.1f} MB, over the {MAX_BYTES // 2**20} MB a shipped model may hold")
+    if dest.exists() and any(dest.iterdir()):
+        raise FileExistsError(f"{dest} exists and is not empty; ship into a new folder")
+    seeds, chain = chain_data(checkpoint)
+    reports = [_evaluation(json.loads(Path(path).read_text()), dest) for path in evals]
+    dest.mkdir(parents=True, exist_ok=True)
+    for f in CHECKED:
+        shutil.copy2(checkpoint / f, dest / f)
+    meta.setdefault("extra", {}).setdefault("train_config", {}).setdefault("stage", {})["init"] = ""
+    meta["sha256"] = {f: file_sha256(dest / f) for f in CHECKED}
+    (dest / CONFIG).write_text(json.dumps(meta, indent=2))
+    (dest / SEEDS_FILE).write_text(json.dumps({"seeds": seeds}, indent=1))
+    card = {"name": name or dest.name, "stage": meta["extra"].get("stage"), "model": meta.get("model"),
+            "memory": meta["extra"]["train_config"].get("memory"), "commit": commit or training_commit(),
+            "cpu_hours": cpu_hours if cpu_hours is not None else round(sum(s["cpu_hours_last_run"] for s in chain), 2),
+            "chain": chain, "evaluations": reports, "notes": notes}
+    (dest / CARD_JSON).write_text(json.dumps(card, indent=2))
+    (dest / CARD_MD).write_text(model_card(card))
+    return card
+
+
+def _evaluation(report: dict, dest: Path) -> dict:
+    """An eval report's numbers and the command that reproduces them from the shipped model."""
+    limit = (report.get("task_kwargs") or {}).get("max_episode_steps")
+    command = (f"nativemem eval --policy {dest} --task {report['task']} --episodes {report['episodes']} "
+               f"--seed {report['seed']} --query-every {report['query_every']} --sampling {report['sampling']}"
+               + (f" --max-episode-steps {limit}" if limit else ""))
+    return {k: report.get(k) for k in ("task", "episodes", "success_rate", "ci_low", "ci_high", "stage_success",
+                                       "seed", "query_every", "sampling", "task_kwargs")} | {"command": command}
+
+
+def model_card(card: dict) -> str:
+    lines = [f"# {card['name']}", "", card["notes"] or "", "",
+             f"- stage {card['stage']}; trained at commit `{card['commit']}`; {card['cpu_hours']} CPU-hours in all",
+             f"- model: {json.dumps(card['model'])}", f"- memory schedule: {json.dumps(card['memory'])}", "",
+             "## Training chain", "", "| stage | steps | tasks | episodes | rows | CPU-hours (last run) |",
+             "|---|---|---|---|---|---|"]
+    lines += [f"| {s['stage']} | {s['steps']} | {', '.join(s['tasks'])} | {s['episodes']} | {s['rows']} | "
+              f"{s['cpu_hours_last_run']}{' (resumed)' if s['resumed'] else ''} |" for s in card["chain"]]
+    lines += ["", "## Evaluations", ""]
+    lines += [f"- {e['task']}: success {e['success_rate']:.1%} over {e['episodes']} held-out episodes (95% Wilson "
+              f"interval {e['ci_low']:.1%} - {e['ci_high']:.1%}); `{e['command']}`" for e in card["evaluations"]] \
+        or ["- none recorded"]
+    return "\n".join(lines) + "\n"
+
+
+__all__ = ["ship", "chain_data", "SEEDS_FILE"]
