@@ -19,6 +19,10 @@ from . import lite_meshes as _lite_meshes  # noqa: F401  registers the Panda tha
 from . import tasks as _tasks  # registers the memory tasks with ManiSkill
 from .camera_shader import camera_sensor_configs, uses_lut_free_pack
 from .rendering import LUT_FREE_SHADER_ENV, resolve_render_backend, resolve_sim_backend
+from .blowup import MAX_OBJECT_SPEED, OBJECT_NAME_BYTES, WORKSPACE_RADIUS, BlowUpCheck, invalid_reason, object_name
+from .checks import (_no_download_prompt, check_assets, check_task, check_views, missing_assets,
+                     registered_max_steps, registered_tasks)
+from .seeding import MAX_RESET_SEED, SEED_STRIDE, episode_seed
 from .tasks.standard import INSTRUCTIONS, STANDARD_TASKS, standard_task_kwargs
 
 # Our view names -> ManiSkill sensor uid, and the TensorDict key each is written to.
@@ -32,114 +36,6 @@ CONTROL_MODE = "pd_ee_delta_pos"
 REWARD_MODE = "sparse"
 STANDARD_PRIVILEGED_ACTORS = ("cube", "obj", "cubeA", "cubeB", "goal_site", "goal_region")
 NONFINITE_ACTIONS = ("raise", "clamp")
-# Simulation blow-up limits. Nothing in these tasks moves faster than ~1 m/s; an object falling
-# from the table top to the floor (0.9 m) lands at ~4.2 m/s. Every object stays within ~1 m of the
-# env origin or of where some object of the task started (parked cues sit 0.5 m under the table top;
-# other suites park objects 1000 m up and bring them back), so distances are measured from the
-# nearest of the env origin and the start positions of the episode's dynamic actors.
-MAX_OBJECT_SPEED = 10.0  # m/s
-WORKSPACE_RADIUS = 2.0  # m
-OBJECT_NAME_BYTES = 48  # ("privileged", "blow_up_object"): the actor's name, UTF-8, zero-padded
-
-
-def registered_tasks() -> list[str]:
-    from mani_skill.utils.registration import REGISTERED_ENVS
-
-    return sorted(REGISTERED_ENVS)
-
-
-def object_name(value) -> str | None:
-    """The actor name of ``("privileged", "blow_up_object")`` (a uint8 tensor, or already a str)."""
-    if value is None or isinstance(value, str):
-        return value or None
-    raw = bytes(torch.as_tensor(value).reshape(-1).to(torch.uint8).tolist()).rstrip(b"\0")
-    return raw.decode("utf-8", "replace") or None
-
-
-def _name_bytes(name: str) -> list[int]:
-    raw = name.encode("utf-8")[:OBJECT_NAME_BYTES]
-    return list(raw) + [0] * (OBJECT_NAME_BYTES - len(raw))
-
-
-def invalid_reason(speed: float, distance: float, *, name=None, max_object_speed: float = MAX_OBJECT_SPEED,
-                   workspace_radius: float = WORKSPACE_RADIUS) -> str:
-    """Words for an invalid step, from its ``("privileged", "object_speed" | "object_distance" |
-    "blow_up_object")`` (``name``: the actor nearest to or past the limits, as str or its bytes)."""
-    name = object_name(name)
-    what = f"object {name!r}" if name else "an object"
-    if speed == float("inf") or distance == float("inf"):
-        return f"simulation blow-up: non-finite simulation state ({what})"
-    return (f"simulation blow-up: {what} {distance:.2f} m from where the task placed its objects, "
-            f"moving at {speed:.1f} m/s (limits {workspace_radius} m, {max_object_speed} m/s)")
-
-
-SEED_STRIDE = 1_000_003
-MAX_RESET_SEED = 2**32 - 1  # numpy's RandomState, which ManiSkill seeds with it, takes no more
-
-
-def episode_seed(index: int, seed: int = 0) -> int:
-    """The reset seed of episode ``index`` of a collection started with ``seed``."""
-    value = seed * SEED_STRIDE + index
-    if not 0 <= index <= MAX_RESET_SEED:
-        raise ValueError(f"episode {index}: episode indices run 0..2**32-1 (each gets its own reset seed); "
-                         f"collect at most {MAX_RESET_SEED + 1} episodes")
-    if not 0 <= seed <= (MAX_RESET_SEED - index) // SEED_STRIDE:
-        raise ValueError(f"seed {seed}, episode {index}: reset seed {value} is outside 0..2**32-1; "
-                         f"use a collection seed <= {(MAX_RESET_SEED - index) // SEED_STRIDE}")
-    return value
-
-
-def registered_max_steps(task: str) -> int:
-    from mani_skill.utils.registration import REGISTERED_ENVS
-
-    return REGISTERED_ENVS[task].max_episode_steps or 500
-
-
-def missing_assets(task: str) -> list[tuple[str, str]]:
-    """(asset id, where ManiSkill looks for it) of each asset ``task`` declares and the disk lacks."""
-    from mani_skill.utils import assets
-    from mani_skill.utils.registration import REGISTERED_ENVS
-
-    missing = []
-    for asset_id in REGISTERED_ENVS[task].asset_download_ids or []:
-        ids = (assets.expand_data_group_into_individual_data_source_ids(asset_id)
-               if asset_id in assets.DATA_GROUPS else [asset_id])
-        for source_id in ids:
-            if not assets.is_data_source_downloaded(source_id):
-                source = assets.DATA_SOURCES[source_id]
-                missing.append((source_id, str(source.output_dir / source.target_path)))
-    return missing
-
-
-def check_assets(task: str) -> None:
-    """A clear error instead of ManiSkill's interactive download prompt (which would wait on stdin)."""
-    missing = missing_assets(task)
-    if missing:
-        names = " ".join(sorted({a for a, _ in missing}))
-        where = "; ".join(f"{a} (expected at {path})" for a, path in missing[:5])
-        raise FileNotFoundError(f"task {task!r} needs ManiSkill asset(s) not on disk: {where}. Download them with "
-                                f"`.venv/bin/python -m mani_skill.utils.download_asset {names} -y` "
-                                "(MS_ASSET_DIR sets where they go)")
-
-
-def _no_download_prompt(message):
-    raise FileNotFoundError(f"{message.split(' Would you like')[0]} Download them with "
-                            "`.venv/bin/python -m mani_skill.utils.download_asset <asset id> -y`")
-
-
-def check_views(views) -> None:
-    """A list of view names: a bare string (``views="base"``) would be read as its characters."""
-    if isinstance(views, (str, bytes)):
-        raise ValueError(f"views={views!r} is a string; give a list of views, e.g. views=[{views!r}]")
-
-
-def check_task(task: str) -> None:
-    known = registered_tasks()
-    if task not in known:
-        ours = list(_tasks.MEMORY_TASKS) + list(STANDARD_TASKS)
-        others = [t for t in known if t not in ours]
-        raise ValueError(f"unknown task id {task!r}. Memory and standard tasks: {ours}; "
-                         f"other registered ManiSkill3 ids: {others}")
 
 
 class ManiSkillEnv(EnvBase):
@@ -217,8 +113,6 @@ class ManiSkillEnv(EnvBase):
         self.task = task
         self.nonfinite_action = nonfinite_action
         self.max_object_speed, self.workspace_radius = float(max_object_speed), float(workspace_radius)
-        self._dynamic_actors = None
-        self._start_pos = None
         self.obs_mode = obs_mode
         self.views = tuple(views) if obs_mode == "rgb" else ()
         self.unbatched = unbatched
@@ -260,6 +154,8 @@ class ManiSkillEnv(EnvBase):
         device = self.base.device
         batch = torch.Size([] if unbatched else [num_envs])
         super().__init__(device=device, batch_size=batch)
+        self._blow_up = BlowUpCheck(self.base, max_object_speed=self.max_object_speed,
+                                    workspace_radius=self.workspace_radius, device=device)
         if frame_every < 1:
             raise ValueError(f"frame_every must be >= 1, got {frame_every}")
         self.frame_every = int(frame_every)
@@ -366,53 +262,6 @@ class ManiSkillEnv(EnvBase):
                     priv[f"{name}_grasped"] = agent.is_grasping(actor)[:, None]
         return priv
 
-    def _actors(self) -> list:
-        if self._dynamic_actors is None:
-            self._dynamic_actors = [a for a in self.base.scene.actors.values() if a.px_body_type == "dynamic"]
-            self._actor_names = torch.tensor([_name_bytes(a.name) for a in self._dynamic_actors] or
-                                             [_name_bytes("")], dtype=torch.uint8, device=self.device)
-        return self._dynamic_actors
-
-    def _actor_positions(self) -> torch.Tensor:
-        """[N, K, 3] positions of the K dynamic actors (relative to each env's origin)."""
-        actors = self._actors()
-        if not actors:
-            return torch.zeros(self.base.num_envs, 0, 3, device=self.device)
-        return torch.stack([a.pose.p for a in actors], 1).float()
-
-    def _record_start(self, env_idx=None) -> None:
-        """Remember the reset positions of the dynamic actors (of the envs ``env_idx`` only, if given)."""
-        pos = self._actor_positions().nan_to_num(0.0, posinf=0.0, neginf=0.0)
-        if self._start_pos is None or env_idx is None:
-            self._start_pos = pos.clone()
-        else:
-            self._start_pos[env_idx] = pos[env_idx]
-
-    def _blow_up(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-        """-> [N] invalid (the simulation state is not trustworthy), [N] largest object speed (m/s) and
-        distance (m) over the dynamic actors, inf where not finite, and [N, 48] the name of the actor
-        nearest to or past the limits. A distance is from the nearest of the env origin and the start
-        positions of the episode's dynamic actors."""
-        actors = self._actors()
-        n, k = self.base.num_envs, len(actors)
-        joints = torch.isfinite(self.base.agent.robot.get_qpos()).all(-1)
-        if k == 0:
-            speed = torch.where(joints, torch.zeros(n, device=self.device), torch.inf)
-            distance = torch.zeros(n, device=self.device)
-            return speed > self.max_object_speed, speed, distance, self._actor_names.expand(n, -1).clone()
-        pos = self._actor_positions()
-        if self._start_pos is None:
-            self._record_start()
-        refs = torch.cat([self._start_pos, torch.zeros(n, 1, 3, device=self.device)], 1)  # [N, K+1, 3]
-        dist = (pos[:, :, None] - refs[:, None]).norm(dim=-1).min(-1).values  # [N, K]
-        dist = torch.where(torch.isfinite(pos).all(-1), dist, torch.inf).nan_to_num(torch.inf)
-        vel = torch.stack([a.get_linear_velocity() for a in actors], 1).float().norm(dim=-1).nan_to_num(torch.inf)
-        vel = torch.where(joints[:, None], vel, torch.inf)
-        worst = torch.maximum(vel / self.max_object_speed, dist / self.workspace_radius).argmax(-1)
-        speed, distance = vel.max(-1).values, dist.max(-1).values
-        invalid = (speed > self.max_object_speed) | (distance > self.workspace_radius)
-        return invalid, speed, distance, self._actor_names[worst]
-
     def _instructions(self, info: dict | None = None) -> list[str]:
         """Ours (``instructions``), else the env's own (``language_instruction`` / ``LANGUAGE_INSTRUCTION``,
         or ``info["language_instruction"]``), else our table of standard tasks, else the task id."""
@@ -483,7 +332,7 @@ class ManiSkillEnv(EnvBase):
                 seed = (episode_seed(self._episode_index, self._seed_base) if self._reset_seed_base is None
                         else self._reset_seed_base + self._episode_index)
         obs, info = self._gym_env.reset(seed=seed, options=options)
-        self._record_start(options.get("env_idx"))
+        self._blow_up.record_start(options.get("env_idx"))
         td = self._observation(obs, info)
         zeros = torch.zeros((*self.batch_size, 1), dtype=torch.bool, device=self.device)
         td.update({"done": zeros, "terminated": zeros.clone(), "truncated": zeros.clone(),

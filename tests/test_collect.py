@@ -13,6 +13,7 @@ from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
 from google.protobuf.struct_pb2 import Struct
 from mcap.reader import make_reader
 
+from nativemem_rl.collectors.folder_lock import LOCK_FILE  # a writer's lock: stays, by design
 from nativemem_rl.collectors.collect import CollectConfig
 from nativemem_rl.collectors.mcap_episodes import EpisodeFileError, read_episode, read_metadata, write_episode
 from nativemem_rl.envs import make_env, make_expert, strip_privileged
@@ -192,6 +193,6 @@ def test_checkpoint_rollouts_sample_chunks_as_configured_and_a_resume_keeps_the_
     with pytest.raises(EpisodeFileError, match=r"episode_000000\.mcap.*sampling='deterministic' \(this run: 'random'\)"):
         collect(CollectConfig(task=TASK, episodes=2, out=str(tmp_path / "deterministic"), policy=ckpt,
                               sampling="random", resume=True, progress=False))
-    assert sorted(p.name for p in (tmp_path / "deterministic").iterdir()) == ["episode_000000.mcap"]
+    assert sorted(p.name for p in (tmp_path / "deterministic").iterdir() if p.name != LOCK_FILE) == ["episode_000000.mcap"]
     with pytest.raises(ValueError, match="sampling='noisy'"):
         CollectConfig(task=TASK, episodes=1, out=str(tmp_path / "bad"), policy=ckpt, sampling="noisy")

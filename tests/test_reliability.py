@@ -20,6 +20,7 @@ import torch
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from nativemem_rl.collectors.folder_lock import LOCK_FILE  # a writer's lock: stays, by design
 from nativemem_rl.collectors.collect import CollectConfig, collect
 from nativemem_rl.collectors.dataset import build_cache
 from nativemem_rl.collectors.mcap_episodes import EpisodeFileError, read_episode, write_episode
@@ -256,7 +257,7 @@ def test_blow_up_is_detected_marked_invalid_and_never_stored(tmp_path, monkeypat
     assert sorted(result.written) == [0, 2] and list(result.invalid) == [1]
     print(result.invalid[1])
     assert result.invalid[1].startswith("simulation blow-up: object 'block' 4.9") and "moving at 99." in result.invalid[1]
-    assert sorted(p.name for p in out.iterdir()) == ["episode_000000.mcap", "episode_000001.invalid.json",
+    assert sorted(p.name for p in out.iterdir() if p.name != LOCK_FILE) == ["episode_000000.mcap", "episode_000001.invalid.json",
                                                      "episode_000002.mcap"]
     for i in (0, 2):
         td, _ = read_episode(out / f"episode_{i:06d}.mcap")
@@ -274,7 +275,7 @@ def test_blow_up_is_detected_marked_invalid_and_never_stored(tmp_path, monkeypat
     with pytest.raises(EpisodeFileError, match=r"episode_000001\.invalid\.json.*noise_std=0\.0 \(this run: 0\.1\)"):
         collect(CollectConfig(task=TASK, episodes=3, out=str(alone), obs_mode="state", resume=True,
                               noise_std=0.1, expert_labels=True, progress=False))
-    assert sorted(p.name for p in alone.iterdir()) == ["episode_000001.invalid.json"]
+    assert sorted(p.name for p in alone.iterdir() if p.name != LOCK_FILE) == ["episode_000001.invalid.json"]
 
 
 def test_blow_ups_at_different_speeds_count_as_one_failure_reason_in_an_evaluation(monkeypatch):
