@@ -90,23 +90,12 @@ def _settings(config: dict) -> dict:
     return out
 
 
-def _difference(now: dict, saved: dict, prefix: str = "") -> str | None:
-    for key in sorted(set(now) | set(saved)):
-        x, y = now.get(key), saved.get(key)
-        if isinstance(x, dict) and isinstance(y, dict):
-            found = _difference(x, y, f"{prefix}{key}.")
-            if found:
-                return found
-        elif x != y:
-            return f"{prefix}{key} (was {y!r}, now {x!r})"
-    return None
-
-
 def stage_difference(cfg, model: Path) -> str | None:
     """The first setting in which the finished stage at ``model`` differs from ``cfg``; None if none."""
     from ..model.checkpoint import read_meta
     from ..memory.schedule import upgrade_train_config
     from ..train.config import TrainConfig
+    from ..train.resume import first_difference
 
     saved = read_meta(model).get("extra", {}).get("train_config")
     if not saved:
@@ -116,7 +105,8 @@ def stage_difference(cfg, model: Path) -> str | None:
         now["model"] = saved.get("model", {})
     elif not now["model"].get("scene_dim"):  # sized from the data when training starts
         now["model"]["scene_dim"] = saved.get("model", {}).get("scene_dim", 0)
-    return _difference(_settings(now), _settings(saved))
+    found = first_difference(_settings(now), _settings(saved))
+    return f"{found[0]} (was {found[1]!r}, now {found[2]!r})" if found else None
 
 
 def _set_aside(folder: Path) -> Path:

@@ -19,15 +19,16 @@ def _comparable(config: dict) -> dict:
     return out
 
 
-def _first_difference(a: dict, b: dict, prefix="") -> str | None:
-    for key in sorted(set(a) | set(b)):
-        x, y = a.get(key), b.get(key)
+def first_difference(now: dict, saved: dict, prefix: str = "") -> tuple[str, object, object] | None:
+    """(dotted key, saved value, value now) of the first setting in which two nested configs differ."""
+    for key in sorted(set(now) | set(saved)):
+        x, y = now.get(key), saved.get(key)
         if isinstance(x, dict) and isinstance(y, dict):
-            found = _first_difference(x, y, f"{prefix}{key}.")
+            found = first_difference(x, y, f"{prefix}{key}.")
             if found:
                 return found
         elif x != y:
-            return f"{prefix}{key} ({y!r} in the checkpoint, {x!r} now)"
+            return f"{prefix}{key}", y, x
     return None
 
 
@@ -41,7 +42,9 @@ def resume_state(cfg: TrainConfig, resume_from: Path, ranks: Ranks) -> dict:
         now["model"] = saved.get("model", {})
     elif not now["model"].get("scene_dim") and cfg.stage.scene_weight:  # sized from the data
         now["model"]["scene_dim"] = saved.get("model", {}).get("scene_dim", 0)
-    diff = _first_difference(_comparable(now), _comparable(saved)) if saved else "train_config (missing)"
+    found = first_difference(_comparable(now), _comparable(saved)) if saved else None
+    diff = f"{found[0]} ({found[1]!r} in the checkpoint, {found[2]!r} now)" if found else (
+        None if saved else "train_config (missing)")
     if diff:
         raise ValueError(f"cannot resume {resume_from}: its config differs at {diff}; "
                          "use another run.out or run.resume=false")
