@@ -35,8 +35,7 @@ from pathlib import Path
 import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import SliceSampler, TensorDictReplayBuffer, TensorStorage
-from torchrl.data.replay_buffers.samplers import RandomSampler
-from torchrl.envs import Transform
+from torchrl.data.replay_buffers.samplers import Sampler
 
 from .folder_lock import LOCK_FILE, lock_folder
 from .mcap_episodes import EpisodeFileError, check_episode, read_episode
@@ -392,56 +391,176 @@ class EpisodeDataset:
         return self.data[start:start + length]
 
 
-def history_indices(rows: TensorDictBase, starts: torch.Tensor, *, every: int, capacity: int,
+def history_indices(rows: TensorDictBase, starts: torch.Tensor, *, update_every: int, capacity: int,
                     pin_first: bool = True):
     """Storage indices of the memory frames of each sampled row, as stage 2 reads them.
 
-    The first frame of the episode plus every ``every``-th frame after it with
+    The first frame of the episode plus every ``update_every``-th frame after it with
     step <= t, keeping the most recent ``capacity`` (first frame always kept unless
     ``pin_first=False``: then only the most recent ``capacity``, a short horizon).
     Returns ``[B, capacity]`` indices (``-1`` where empty) and a ``[B, capacity]`` mask.
     """
     step, episode = rows.get("step"), rows.get("episode")
     start = starts[episode]
-    count = step // every + 1  # frames 0, every, 2*every, ... <= step
+    count = step // update_every + 1  # frames 0, update_every, 2*update_every, ... <= step
     slot = torch.arange(capacity)
     if not pin_first:
         recent = (count - capacity).clamp_min(0)[:, None] + slot[None]
         mask = recent < count[:, None]
-        return torch.where(mask, start[:, None] + recent * every, torch.full_like(recent, -1)), mask
+        return torch.where(mask, start[:, None] + recent * update_every, torch.full_like(recent, -1)), mask
     # slot 0: first frame; slots 1..: the most recent (capacity - 1) update frames, oldest first
     recent = (count - (capacity - 1)).clamp_min(1)[:, None] + slot[None, :-1]
-    frames = torch.cat([torch.zeros_like(step)[:, None], recent * every], 1)
+    frames = torch.cat([torch.zeros_like(step)[:, None], recent * update_every], 1)
     mask = torch.cat([torch.ones_like(step, dtype=torch.bool)[:, None], recent < count[:, None]], 1)
     index = torch.where(mask, start[:, None] + frames, torch.full_like(frames, -1))
     return index, mask
 
 
-class HistoryIndices(Transform):
-    """Replay-buffer transform adding ``("history", "index"/"mask")`` to sampled steps."""
-
-    def __init__(self, starts: torch.Tensor, *, every: int, capacity: int):
-        super().__init__()
-        self.starts, self.every, self.capacity = starts, every, capacity
-
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        index, mask = history_indices(tensordict, self.starts, every=self.every, capacity=self.capacity)
-        tensordict.set(("history", "index"), index)
-        tensordict.set(("history", "mask"), mask)
-        return tensordict
-
-    def _inv_call(self, tensordict):
-        return tensordict
+def task_matches(task: str, names) -> bool:
+    """``task`` is one of ``names`` (a name without its ``-vN`` version matches every version)."""
+    return any(task == n or task.split("-v")[0] == n.split("-v")[0] for n in names)
 
 
-def step_buffer(dataset: EpisodeDataset, *, batch_size: int, every: int, capacity: int,
+class HistorySampler(Sampler):
+    """The sampler of ``step_buffer``: single steps of an ``EpisodeDataset``'s storage, each with the
+    storage indices of its memory history (``history_indices``: the episode's first frame and the most
+    recent frames at the memory rate ``update_every``, ``capacity`` slots; stage 1 samples its window
+    as ``capacity = window + 1``).
+
+    ``sample(storage, batch_size)`` returns the current rows' storage indices and, as info,
+    ``("history", "index" | "mask")``; ``TensorDictReplayBuffer.sample()`` sets both, and ``"index"``,
+    in the batch. Only ``rows`` (the allowed storage rows: ``data.exclude_tasks`` leaves tasks out)
+    are drawn, from ``generator`` (seeded with ``seed``; ``shard`` gives data-parallel ranks their
+    own rows and seed).
+
+    ``prioritized`` is the fraction of each batch drawn in proportion to each row's most recent loss
+    (``update_priority``; prioritized replay without importance weights: the point is to see more of the
+    rows the policy gets wrong, e.g. the few steps where only the image tells the action); the rest is
+    uniform. Rows never sampled are drawn first (priority 1e3 until their first loss), so every row is
+    visited. TorchRL's ``PrioritizedSampler`` does not fit: its sum tree covers the whole storage and
+    refuses rows of priority 0 (the excluded tasks, the other ranks' shards), draws the whole batch by
+    priority and is not a plain tensor, while the state here (``state_dict``: the generator state and
+    one priority per storage row) goes into a checkpoint read with ``torch.load(weights_only=True)``,
+    so a resumed run draws the same rows bit for bit."""
+
+    def __init__(self, starts: torch.Tensor, lengths: torch.Tensor, *, update_every: int, capacity: int,
+                 pin_first: bool = True, rows: torch.Tensor | None = None, seed: int = 0,
+                 prioritized: float = 0.0, batch_size: int | None = None):
+        self.starts, self.lengths = starts, lengths
+        self.update_every, self.capacity, self.pin_first = update_every, capacity, pin_first
+        total = int(lengths.sum())
+        episode = torch.repeat_interleave(torch.arange(len(lengths)), lengths)
+        self._rows_info = TensorDict({"episode": episode, "step": torch.arange(total) - starts[episode]},
+                                     batch_size=[total])
+        self.rows = torch.arange(total) if rows is None else rows
+        if not len(self.rows):
+            raise ValueError("no rows to sample")
+        self.seed = seed
+        self.generator = torch.Generator().manual_seed(seed)
+        self.fraction = prioritized
+        self.prioritized = round(prioritized * batch_size) if batch_size else 0  # rows per batch by loss
+        self.batch_size = batch_size
+        self.priority = torch.zeros(total)  # per storage row: 0 = never drawn (excluded task, other shard)
+        self.priority[self.rows] = 1e3      # unseen rows come first
+
+    # the replay buffer's set_rng(generator) / generator= argument sets the generator drawn from
+    @property
+    def _rng(self) -> torch.Generator:
+        return self.generator
+
+    @_rng.setter
+    def _rng(self, generator: torch.Generator | None) -> None:
+        if generator is not None:
+            self.generator = generator
+
+    def _by_loss(self, batch_size: int) -> int:
+        return self.prioritized if batch_size == self.batch_size else round(self.fraction * batch_size)
+
+    def sample(self, storage, batch_size: int) -> tuple[torch.Tensor, dict]:
+        k = self._by_loss(batch_size)
+        pick = torch.randint(len(self.rows), (batch_size - k,), generator=self.generator)
+        index = self.rows[pick]
+        if k:
+            by_loss = torch.multinomial(self.priority, k, replacement=True, generator=self.generator)
+            index = torch.cat([by_loss, index])
+        h_index, h_mask = history_indices(self._rows_info[index], self.starts, update_every=self.update_every,
+                                          capacity=self.capacity, pin_first=self.pin_first)
+        return index, {("history", "index"): h_index, ("history", "mask"): h_mask}
+
+    def _sampleable_count(self, storage, batch_size: int) -> int:
+        return len(self.rows)
+
+    def shard(self, rank: int, world: int) -> None:
+        """Data-parallel rank ``rank`` of ``world``: draw only every ``world``-th allowed row (from the
+        ``rank``-th) with its own generator (seed + rank), so the ranks see different rows."""
+        rows = self.rows[rank::world]
+        if not len(rows):
+            raise ValueError(f"{len(self.rows)} rows cannot be shared by {world} ranks")
+        self.priority[self.rows] = 0.0
+        self.rows = rows
+        self.priority[rows] = 1e3
+        self.generator.manual_seed(self.seed + rank)
+
+    def update_priority(self, index: torch.Tensor, priority: torch.Tensor, *, storage=None) -> None:
+        """Rows at storage ``index`` had per-sample loss ``priority`` (rows never sampled keep 1e3)."""
+        self.priority[torch.as_tensor(index)] = torch.as_tensor(priority).detach().float().cpu().clamp(1e-3, 1e2)
+
+    def state_dict(self) -> dict:
+        return {"rng": self.generator.get_state(), "priority": self.priority.clone()}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.generator.set_state(state["rng"])
+        saved = state.get("priority")
+        if saved is not None and saved.shape == self.priority.shape:  # else: an older per-row layout
+            self.priority = saved.clone()
+
+    def _empty(self) -> None:  # the cache is read-only: nothing is ever written to this storage
+        pass
+
+    def dumps(self, path) -> None:
+        path = Path(path)
+        path.mkdir(parents=True, exist_ok=True)
+        torch.save(self.state_dict(), path / "sampler_state.pt")
+
+    def loads(self, path) -> None:
+        self.load_state_dict(torch.load(Path(path) / "sampler_state.pt", weights_only=True))
+
+    def __repr__(self) -> str:
+        return (f"{type(self).__name__}(rows={len(self.rows)}, update_every={self.update_every}, "
+                f"capacity={self.capacity}, pin_first={self.pin_first}, prioritized={self.prioritized})")
+
+
+def step_buffer(dataset: EpisodeDataset, *, batch_size: int, schedule=None, update_every: int | None = None,
+                capacity: int | None = None, pin_first: bool | None = None, window: int | None = None,
+                exclude_tasks=(), prioritized: float = 0.0, seed: int = 0,
                 generator: torch.Generator | None = None) -> TensorDictReplayBuffer:
-    """(a) single steps, each with the indices of its full history at the memory update rate."""
-    buffer = TensorDictReplayBuffer(storage=dataset.storage, sampler=RandomSampler(), batch_size=batch_size,
-                                    transform=HistoryIndices(dataset.starts, every=every, capacity=capacity))
-    if generator is not None:
-        buffer.set_rng(generator)
-    return buffer
+    """(a) single steps, each with the indices of its history at the memory update rate: the replay
+    buffer training samples (``HistorySampler`` over ``dataset.storage``).
+
+    The rate and size are those of ``schedule`` (anything with ``update_every``, ``capacity`` and
+    ``pin_first``, e.g. the ``MemorySchedule`` of a train config's ``memory`` section); ``update_every``,
+    ``capacity`` and ``pin_first`` given here take precedence; ``window`` (stage 1: the recent frames
+    besides the first) means ``capacity = window + 1``. ``exclude_tasks`` are never sampled;
+    ``prioritized`` is the fraction of each batch drawn by loss (``buffer.update_priority(index, loss)``);
+    ``seed`` seeds the sampler's generator, or ``generator`` is the one drawn from.
+    ``buffer.sampler.state_dict()`` / ``load_state_dict`` resume the draws exactly."""
+    def pick(given, name, default):
+        return given if given is not None else getattr(schedule, name, default)
+
+    update_every, pin_first = pick(update_every, "update_every", None), pick(pin_first, "pin_first", True)
+    capacity = window + 1 if window is not None else pick(capacity, "capacity", None)
+    if update_every is None or capacity is None:
+        raise TypeError("step_buffer needs the memory rate and size: schedule=, or update_every= and capacity=")
+    keep = [i for i, f in enumerate(dataset.manifest["files"]) if not task_matches(f["task"], exclude_tasks)]
+    if not keep:
+        raise ValueError(f"data.exclude_tasks {list(exclude_tasks)} leaves no episode in {dataset.path}")
+    rows = torch.cat([torch.arange(int(dataset.starts[i]), int(dataset.starts[i] + dataset.lengths[i]))
+                      for i in keep])
+    sampler = HistorySampler(dataset.starts, dataset.lengths, update_every=update_every, capacity=capacity,
+                             pin_first=pin_first, rows=rows, seed=seed, prioritized=prioritized,
+                             batch_size=batch_size)
+    return TensorDictReplayBuffer(storage=dataset.storage, sampler=sampler, batch_size=batch_size,
+                                  generator=generator)
 
 
 def window_buffer(dataset: EpisodeDataset, *, num_slices: int, window: int) -> TensorDictReplayBuffer:

@@ -193,7 +193,7 @@ def test_the_cache_holds_its_rows_once_and_is_read_in_place(demos, tmp_path):
                                                        for k in leaves)
     for key in leaves:  # every tensor maps its file inside the cache: a load copies nothing
         assert Path(ds.data.get(key).filename).parent.resolve().is_relative_to((cache / STORAGE_DIR).resolve())
-    rows = step_buffer(ds, batch_size=16, every=1, capacity=4).sample()
+    rows = step_buffer(ds, batch_size=16, update_every=1, capacity=4).sample()
     assert torch.equal(rows["action"], ds.data["action"][rows["index"]])
     # a storage that does not match its manifest is an error naming both
     manifest = json.loads((cache / MANIFEST).read_text())
@@ -317,7 +317,7 @@ def test_a_cache_of_another_version_is_rebuilt_though_no_file_changed(demos, tmp
 def test_step_buffer_history_and_window_buffer(demos, tmp_path):
     build_cache(demos, tmp_path / "cache")
     ds = EpisodeDataset(tmp_path / "cache")
-    batch = step_buffer(ds, batch_size=16, every=5, capacity=4).sample()
+    batch = step_buffer(ds, batch_size=16, update_every=5, capacity=4).sample()
     index, mask = batch["history", "index"], batch["history", "mask"]
     for row in range(16):
         step, start = int(batch["step"][row]), int(ds.starts[batch["episode"][row]])
@@ -334,7 +334,7 @@ def test_step_buffer_history_and_window_buffer(demos, tmp_path):
 def test_history_indices_by_hand():
     from tensordict import TensorDict
     rows = TensorDict({"step": torch.tensor([0, 7, 23]), "episode": torch.tensor([0, 0, 1])}, batch_size=[3])
-    index, mask = history_indices(rows, torch.tensor([0, 100]), every=5, capacity=3)
+    index, mask = history_indices(rows, torch.tensor([0, 100]), update_every=5, capacity=3)
     assert index.tolist() == [[0, -1, -1], [0, 5, -1], [100, 115, 120]]
     assert mask.tolist() == [[True, False, False], [True, True, False], [True, True, True]]
 

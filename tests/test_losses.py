@@ -237,7 +237,7 @@ def test_losses_run_on_batches_from_real_episode_files(episode_dataset):
     ds = episode_dataset
     policy = tiny_policy(vocabulary=Vocabulary.from_instructions(ds.instructions), image_size=64, state_dim=16)
     tok = MemoryTokenizer.from_policy(policy)
-    rows = step_buffer(ds, batch_size=6, every=2, capacity=4, generator=torch.Generator().manual_seed(0)).sample()
+    rows = step_buffer(ds, batch_size=6, update_every=2, capacity=4, generator=torch.Generator().manual_seed(0)).sample()
     common = dict(lengths=ds.lengths, vocabulary=policy.vocabulary, instructions=ds.instructions,
                   horizon=policy.config.chunk_size, max_words=policy.config.max_words)
     with torch.no_grad():  # the token cache stage 2 reads: q̂ of every stored frame-view
@@ -268,7 +268,7 @@ def test_losses_run_on_batches_from_real_episode_files(episode_dataset):
         td = transform._reset(None, episode[:1].clone())
         for t in range(1, episode.shape[0]):
             td = transform._step(td, episode[t:t + 1].clone())
-            index, mask = history_indices(episode[t:t + 1], ds.starts, every=2, capacity=4, pin_first=pin_first)
+            index, mask = history_indices(episode[t:t + 1], ds.starts, update_every=2, capacity=4, pin_first=pin_first)
             online = sorted(zip(td["memory", "step"][0][td["memory", "mask"][0]].tolist(),
                                 td["memory", "tokens"][0][td["memory", "mask"][0]]), key=lambda x: x[0])
             offline_steps = ds.data["step"][index[mask]].tolist()

@@ -133,7 +133,7 @@ def test_token_cache_takes_the_checkpoint_schedule(checkpoint, tmp_path):
     # the history a stage-2 sample of the last row reads with this schedule: the last 6 updates, no first frame
     s, dataset = MemorySchedule.from_checkpoint(checkpoint), EpisodeDataset(tmp_path / "cache")
     rows = dataset.data[len(dataset) - 1:]
-    index, mask = history_indices(rows, dataset.starts, every=s.update_every, capacity=s.capacity,
+    index, mask = history_indices(rows, dataset.starts, update_every=s.update_every, capacity=s.capacity,
                                   pin_first=s.pin_first)
     assert index[0][mask[0]].tolist() == [0, 3]  # step 5 of 6: updates at steps 0 and 3
 

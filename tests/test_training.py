@@ -222,15 +222,16 @@ def test_the_pipeline_renders_demonstrations_at_the_stage0_image_size(tmp_path):
 
 
 def test_prioritized_sampling_prefers_high_loss_rows_and_resumes_exactly(cache, tmp_path):
-    from nativemem_rl.train.sampler import StepSampler
+    from nativemem_rl.collectors.dataset import step_buffer
 
-    sampler = StepSampler(EpisodeDataset(cache), batch_size=40, every=4, capacity=4, prioritized=0.5)
+    buffer = step_buffer(EpisodeDataset(cache), batch_size=40, update_every=4, capacity=4, prioritized=0.5)
+    sampler = buffer.sampler
     assert sampler.prioritized == 20
     every_row = sampler.rows
-    sampler.update_priority(every_row, torch.full((len(every_row),), 0.01))
+    buffer.update_priority(every_row, torch.full((len(every_row),), 0.01))
     hard = every_row[:5]
-    sampler.update_priority(hard, torch.full((5,), 10.0))
-    drawn = torch.cat([sampler.sample()["index"][:20] for _ in range(10)])
+    buffer.update_priority(hard, torch.full((5,), 10.0))
+    drawn = torch.cat([buffer.sample()["index"][:20] for _ in range(10)])
     assert torch.isin(drawn, hard).float().mean() > 0.9      # the prioritized half is the high-loss rows
     # a real run with prioritized rows, random shifts and state dropout resumes bit-identically
     def config(out):
@@ -243,6 +244,66 @@ def test_prioritized_sampling_prefers_high_loss_rows_and_resumes_exactly(cache, 
     whole = train(config(tmp_path / "whole"))["losses"]
     train(config(tmp_path / "killed"), stop_after=6)
     assert train(config(tmp_path / "killed"))["losses"] == whole
+
+
+def test_the_trainer_samples_from_the_step_buffer_replay_buffer_and_its_sampler_state_resumes_it(
+        cache, tmp_path, monkeypatch):
+    """Training draws its rows from a TorchRL replay buffer: ``step_buffer`` (a ``TensorDictReplayBuffer``
+    over the cache's ``TensorStorage`` with a ``Sampler`` subclass) built from the run's config draws the
+    trainer's first batch, and the sampler's checkpointed ``state_dict`` makes a fresh buffer draw the
+    trainer's next batch."""
+    from torchrl.data import ReplayBuffer, TensorStorage
+    from torchrl.data.replay_buffers.samplers import Sampler
+
+    import nativemem_rl.train.trainer as trainer_module
+    from nativemem_rl.collectors.dataset import step_buffer
+
+    built, drawn = [], []
+    real = trainer_module.training_buffer
+
+    def recording(*args, **kwargs):  # the trainer's buffer, each batch it samples kept
+        buffer = real(*args, **kwargs)
+        sample = buffer.sample
+
+        def sample_and_keep(*a, **k):
+            rows = sample(*a, **k)
+            drawn.append(rows.clone())
+            return rows
+
+        buffer.sample = sample_and_keep
+        built.append(buffer)
+        return buffer
+
+    monkeypatch.setattr(trainer_module, "training_buffer", recording)
+    cfg, _ = load_train_config(CONFIGS / "stage0.yaml", [*TINY_MODEL, f"data.cache={cache}", *FAST,
+                                                          f"run.out={tmp_path / 'run'}", "optim.steps=4",
+                                                          "run.checkpoint_every=4", "data.prioritized=0.5"])
+    result = train(cfg)
+    assert result["steps"] == 4
+    (buffer,) = built
+    assert isinstance(buffer, ReplayBuffer) and isinstance(buffer.sampler, Sampler)
+    assert isinstance(buffer.storage, TensorStorage) and len(drawn) == 4
+    keys = ["index", ("history", "index"), ("history", "mask"), "action", "step", "episode"]
+    # the README's buffer, built from the same config, is the trainer's: the same first batch
+    dataset = EpisodeDataset(cache)
+    by_hand = step_buffer(dataset, batch_size=cfg.data.batch_size, schedule=cfg.memory, capacity=1,
+                          prioritized=cfg.data.prioritized, seed=cfg.run.seed)
+    first = by_hand.sample()
+    assert all(torch.equal(first.get(k), drawn[0].get(k)) for k in keys)
+    assert torch.equal(first["action"], dataset.data["action"][first["index"]])
+    # the checkpoint holds the sampler's state (generator and priorities): a fresh buffer resumes the draws
+    saved = load_trainer_state(latest_checkpoint(tmp_path / "run"))["ranks"][0]["sampler"]
+    assert torch.equal(saved["priority"], buffer.sampler.state_dict()["priority"])
+    resumed = step_buffer(dataset, batch_size=cfg.data.batch_size, schedule=cfg.memory, capacity=1,
+                          prioritized=cfg.data.prioritized, seed=cfg.run.seed)
+    resumed.sampler.load_state_dict(saved)
+    state = buffer.sampler.state_dict()
+    following = buffer.sample()
+    again = resumed.sample()
+    assert all(torch.equal(again.get(k), following.get(k)) for k in keys)
+    buffer.sampler.load_state_dict(state)  # and the same buffer, set back, draws it again
+    again = buffer.sample()
+    assert all(torch.equal(again.get(k), following.get(k)) for k in keys)
 
 
 def test_the_weight_average_is_the_ema_of_every_step_evaluated_saved_and_resumed_exactly(stages, cache, tmp_path):

@@ -11,11 +11,11 @@ import torch
 from torch.optim.swa_utils import AveragedModel
 from torchrl.trainers import Trainer
 
+from ..collectors.dataset import HistorySampler
 from ..model.checkpoint import CheckpointError, read_meta, save_checkpoint, weights_hash
 from .config import TrainConfig
 from .ddp import Ranks, gather
 from .hooks import TrainLog
-from .sampler import StepSampler
 from .stages import StageModel, evaluated_weights
 
 STATE_FILE = "trainer_state.pt"
@@ -51,7 +51,7 @@ class Checkpointer:
 
     Every rank calls it (each rank's RNG and sampler state are gathered); rank 0 alone writes."""
 
-    def __init__(self, trainer: Trainer, cfg: TrainConfig, stage: StageModel, sampler: StepSampler,
+    def __init__(self, trainer: Trainer, cfg: TrainConfig, stage: StageModel, sampler: HistorySampler,
                  log: TrainLog, average: AveragedModel | None = None, ranks: Ranks = Ranks()):
         self.trainer, self.cfg, self.stage, self.average, self.ranks = trainer, cfg, stage, average, ranks
         self.sampler, self.log = sampler, log

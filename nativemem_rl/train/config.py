@@ -36,7 +36,7 @@ class DataConfig:
     shift: int = 0                        # stages 0 and 2: random-shift augmentation of the current views,
                                           # up to this many pixels (DrQ); 0 = none
     prioritized: float = 0.0              # fraction of each batch drawn by each row's last loss (prioritized
-                                          # replay; see training.StepSampler), the rest uniformly
+                                          # replay; see collectors.dataset.HistorySampler), the rest uniformly
     state_dropout: float = 0.0            # stages 0 and 2: fraction of samples whose proprioceptive state is
                                           # zeroed, so the action cannot be read off the arm's pose alone
 

@@ -12,7 +12,9 @@ bar, ``log_interval`` and the checkpoint interval count.
 
 Hooks registered (``Trainer.register_op``):
 
-- ``process_optim_batch``: ``StepSampler`` rows -> ``batches.loss_batch``
+- ``process_optim_batch``: rows of the run's TorchRL replay buffer (``sampler.training_buffer``:
+  ``step_buffer``'s ``TensorDictReplayBuffer`` over the cache's ``TensorStorage``, its ``HistorySampler``
+  adding each row's memory history) -> ``batches.loss_batch``
 - the optimizer step: ``stepper.GuardedStepper``, TorchRL's ``DefaultOptimizationStepper`` (gradient
   clipping at ``optim.clip_norm``) that drops a step whose loss or gradient is NaN/inf and stops the run
   after ``optim.max_nonfinite_steps`` of them, naming the step, the loss terms and the dataset rows
@@ -34,7 +36,7 @@ tensors and dicts, read back with ``torch.load(weights_only=True)`` and restored
 
 Under ``torchrun`` (``WORLD_SIZE`` > 1) the same loop runs data-parallel (see ``ddp``): the loss
 module is wrapped in ``DistributedDataParallel`` (gloo on CPU, NCCL on CUDA), each rank samples its
-own shard of the rows (``StepSampler.shard``), the logged losses are the mean over ranks, and only
+own shard of the rows (``HistorySampler.shard``), the logged losses are the mean over ranks, and only
 rank 0 writes checkpoints, logs and ``result.json``.
 """
 
@@ -58,7 +60,7 @@ from .ddp import Ranks, gather, process_group
 from .hooks import Evaluate, Loggers, PeriodicEvaluation, TrainLog, lr_factor
 from .losses import PER_SAMPLE_KEY
 from .resume import resume_state
-from .sampler import OfflineSteps, StepSampler
+from .sampler import OfflineSteps, training_buffer
 from .stages import build_stage, weight_average
 from .stepper import GuardedStepper
 
@@ -105,11 +107,8 @@ def _train(cfg: TrainConfig, ranks: Ranks, rank_device: torch.device | None, *, 
         o = cfg.optim
         scheduler = torch.optim.lr_scheduler.LambdaLR(
             optimizer, lambda s: lr_factor(s, warmup=o.warmup_steps, total=o.steps, min_ratio=o.min_lr_ratio))
-        sampler = StepSampler(dataset, batch_size=cfg.data.batch_size, every=cfg.memory.update_every,
-                              capacity=stage.capacity, exclude_tasks=cfg.data.exclude_tasks, seed=cfg.run.seed,
-                              pin_first=cfg.memory.pin_first, prioritized=cfg.data.prioritized)
-        if ranks.distributed:
-            sampler.shard(ranks.rank, ranks.world)
+        buffer = training_buffer(cfg, dataset, stage.capacity, ranks)
+        sampler = buffer.sampler
         loggers = Loggers(out / "logs", f"stage{cfg.stage.stage}", cfg.run.tensorboard) if ranks.main else None
         total = cfg.optim.steps if stop_after is None else min(cfg.optim.steps, stop_after)
         last = {}
@@ -147,7 +146,7 @@ def _train(cfg: TrainConfig, ranks: Ranks, rank_device: torch.device | None, *, 
         state_dropout = cfg.data.state_dropout if vla_trains else 0.0
 
         def sample_loss_batch(_batch: TensorDictBase) -> TensorDictBase:
-            rows = sampler.sample()
+            rows = buffer.sample()
             last["index"] = rows.get("index")
             last.setdefault("first_rows", last["index"].tolist())
             batch = loss_batch(data, rows, lengths=dataset.lengths, vocabulary=stage.policy.vocabulary,
@@ -166,7 +165,7 @@ def _train(cfg: TrainConfig, ranks: Ranks, rank_device: torch.device | None, *, 
                 return
             scheduler.step()
             if sampler.prioritized:  # the loss wrote each sample's loss into the batch it was given
-                sampler.update_priority(last["index"], last["batch"].get(PER_SAMPLE_KEY).cpu())
+                buffer.update_priority(last["index"], last["batch"].get(PER_SAMPLE_KEY).cpu())
             if average is not None:
                 average.update_parameters(modules)
 
