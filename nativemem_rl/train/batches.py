@@ -2,8 +2,8 @@
 
 Works on the flat rows of an ``EpisodeDataset`` (``dataset.data``: one row per
 control step with ``"episode"``, ``"step"``, images, state, action) and on rows
-sampled by its ``step_buffer`` (which adds the storage ``"index"`` and the
-``("history", "index" | "mask")`` of each row's memory frames). Only tensors
+sampled by its ``step_buffer``, the replay buffer training samples (which adds the storage ``"index"``
+and the ``("history", "index" | "mask")`` of each row's memory frames). Only tensors
 are touched here, so the model side never imports the storage side.
 """
 
