@@ -82,7 +82,8 @@ def _train(cfg: TrainConfig, ranks: Ranks, rank_device: torch.device | None, *, 
     from ..collectors.folder_lock import lock_folder
 
     out = Path(cfg.run.out)
-    _lock = lock_folder(out, f"nativemem train stage {cfg.stage.stage}")  # noqa: F841 - held until train returns
+    # one writer per folder: rank 0 alone writes (the other ranks of its own run would refuse as a second writer)
+    _lock = lock_folder(out, f"nativemem train stage {cfg.stage.stage}") if ranks.main else None  # noqa: F841
     threads = torch.get_num_threads()
     torch.set_num_threads(cfg.run.threads)
     try:
