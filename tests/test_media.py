@@ -133,7 +133,9 @@ def test_mcap_to_lerobot_to_cache_equals_mcap_to_cache(demos, tmp_path):
     assert not build_cache(lerobot, tmp_path / "via").rebuilt
     td, meta = LeRobotSource(lerobot).read(0)
     ref, _ = read_episode(demos / "episode_000000.mcap")
-    assert set(td.keys(True, True)) == set(ref.keys(True, True)) and meta["task"] == TASK
+    # the export does not carry the simulator states (/sim/state): a LeRobot copy is for learning, not replay
+    sim = {("sim", "state"), ("next", "sim", "state")}
+    assert set(td.keys(True, True)) == set(ref.keys(True, True)) - sim and meta["task"] == TASK
 
 
 def test_a_foreign_lerobot_dataset_needs_state_and_action(tmp_path):
