@@ -75,11 +75,8 @@ def no_episodes(src: Path, skipped: list[str] = ()) -> ValueError:
 
 
 def sha256(path: Path) -> str:
-    digest = hashlib.sha256()
     with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
+        return hashlib.file_digest(f, "sha256").hexdigest()
 
 
 def dataset_info(src: str | Path, *, skip_bad: bool = False) -> dict:

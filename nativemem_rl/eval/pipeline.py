@@ -92,19 +92,12 @@ def _settings(config: dict) -> dict:
 
 def stage_difference(cfg, model: Path) -> str | None:
     """The first setting in which the finished stage at ``model`` differs from ``cfg``; None if none."""
-    from ..model.checkpoint import read_meta
-    from ..memory.schedule import upgrade_train_config
-    from ..train.config import TrainConfig
-    from ..train.resume import first_difference
+    from ..train.resume import comparable_configs, first_difference
 
     saved = read_meta(model).get("extra", {}).get("train_config")
     if not saved:
         return "train_config (not recorded in its checkpoint)"
-    saved, now = TrainConfig.from_dict(upgrade_train_config(saved)).to_dict(), cfg.to_dict()
-    if cfg.stage.init:  # a stage started from a checkpoint takes that checkpoint's model
-        now["model"] = saved.get("model", {})
-    elif not now["model"].get("scene_dim"):  # sized from the data when training starts
-        now["model"]["scene_dim"] = saved.get("model", {}).get("scene_dim", 0)
+    now, saved = comparable_configs(cfg, saved)
     found = first_difference(_settings(now), _settings(saved))
     return f"{found[0]} (was {found[1]!r}, now {found[2]!r})" if found else None
 

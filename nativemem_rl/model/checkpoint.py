@@ -84,11 +84,8 @@ def save_checkpoint(folder: str | Path, policy: NativeMemPolicy, tokenizer: Memo
 
 
 def file_sha256(path: Path) -> str:
-    digest = hashlib.sha256()
     with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
+        return hashlib.file_digest(f, "sha256").hexdigest()
 
 
 def verify_files(folder: str | Path, meta: dict, names=None) -> None:

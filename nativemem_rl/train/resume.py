@@ -32,16 +32,22 @@ def first_difference(now: dict, saved: dict, prefix: str = "") -> tuple[str, obj
     return None
 
 
-def resume_state(cfg: TrainConfig, resume_from: Path, ranks: Ranks) -> dict:
-    """The trainer state of ``resume_from`` after checking it was written by this config and world size."""
-    saved = read_meta(resume_from)["extra"].get("train_config", {})
-    if saved:  # fields added since that checkpoint was written compare at their defaults
-        saved = TrainConfig.from_dict(upgrade_train_config(saved)).to_dict()
-    now = cfg.to_dict()
+def comparable_configs(cfg: TrainConfig, saved: dict) -> tuple[dict, dict]:
+    """(this run's config, a checkpoint's saved config) as dicts that differ only where the settings do: the
+    saved one upgraded and completed with today's defaults, and what training fills in itself (a stage's model
+    from its ``stage.init``, ``model.scene_dim`` from the data) taken from the checkpoint."""
+    saved, now = TrainConfig.from_dict(upgrade_train_config(saved)).to_dict(), cfg.to_dict()
     if cfg.stage.init:  # a stage started from a checkpoint takes that checkpoint's model
         now["model"] = saved.get("model", {})
     elif not now["model"].get("scene_dim") and cfg.stage.scene_weight:  # sized from the data
         now["model"]["scene_dim"] = saved.get("model", {}).get("scene_dim", 0)
+    return now, saved
+
+
+def resume_state(cfg: TrainConfig, resume_from: Path, ranks: Ranks) -> dict:
+    """The trainer state of ``resume_from`` after checking it was written by this config and world size."""
+    saved = read_meta(resume_from)["extra"].get("train_config", {})
+    now, saved = comparable_configs(cfg, saved) if saved else (cfg.to_dict(), {})
     found = first_difference(_comparable(now), _comparable(saved)) if saved else None
     diff = f"{found[0]} ({found[1]!r} in the checkpoint, {found[2]!r} now)" if found else (
         None if saved else "train_config (missing)")
