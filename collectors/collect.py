@@ -246,6 +246,7 @@ def _collect_pass(cfg: CollectConfig, run: _Run, out: Path, todo: list[int], res
     workers = max(1, min(cfg.workers, len(todo)))
     schedules = [todo[w::workers] for w in range(workers)]
     env = make_scheduled_env(cfg.task, schedules, seed=cfg.seed, obs_mode=cfg.obs_mode, image_size=cfg.image_size,
+                             record_sim_state=True,
                              **cfg.task_kwargs)
     policy = make_policy(cfg.policy, cfg.task, env.action_spec, seed=cfg.seed, expert_labels=cfg.expert_labels,
                          noise_std=cfg.noise_std, beta=cfg.beta, learned=run.learned)

@@ -63,6 +63,9 @@ class ManiSkillEnv(EnvBase):
             replaces NaN by 0 and +-inf by the action bounds, steps, and sets
             ``"nonfinite_action"`` (bool [B,1], a key present only in this mode)
             for the envs whose action was replaced.
+        record_sim_state: also write ``("privileged", "sim_state")``, the whole env state
+            (``get_state()``, a memory task's progress included) of every step, so a collected
+            episode can be replayed; off by default, since only collection stores it.
         max_object_speed, workspace_radius: simulation blow-up limits. A dynamic
             actor faster than ``max_object_speed`` (m/s), farther than
             ``workspace_radius`` (m) from the env origin, or with a non-finite pose
@@ -91,6 +94,7 @@ class ManiSkillEnv(EnvBase):
                  views=("base", "wrist"), sim_backend: str = "auto", render_backend: str = "auto",
                  seed: int | None = None, unbatched: bool = False, max_episode_steps: int | None = None,
                  episode_schedule=None, frame_every: int = 1, nonfinite_action: str = "raise",
+                 record_sim_state: bool = False,
                  max_object_speed: float = MAX_OBJECT_SPEED, workspace_radius: float = WORKSPACE_RADIUS,
                  control_mode: str | None = None, reward_mode: str | None = None, wrappers=(),
                  suite: str | None = None, reset_seed_base: int | None = None, **task_kwargs):
@@ -112,6 +116,7 @@ class ManiSkillEnv(EnvBase):
             raise ValueError("unbatched=True needs num_envs=1")
         self.task = task
         self.nonfinite_action = nonfinite_action
+        self.record_sim_state = bool(record_sim_state)
         self.max_object_speed, self.workspace_radius = float(max_object_speed), float(workspace_radius)
         self.obs_mode = obs_mode
         self.views = tuple(views) if obs_mode == "rgb" else ()
@@ -205,7 +210,8 @@ class ManiSkillEnv(EnvBase):
         priv["object_distance"] = Unbounded(shape=(*b, 1), device=dev)
         priv["blow_up_object"] = Unbounded(shape=(*b, OBJECT_NAME_BYTES), dtype=torch.uint8, device=dev)
         # the whole env state (ManiSkill's get_state(); a memory task appends its progress): an episode replays from it
-        priv["sim_state"] = Unbounded(shape=(*b, self.base.get_state().shape[-1]), device=dev)
+        if self.record_sim_state:
+            priv["sim_state"] = Unbounded(shape=(*b, self.base.get_state().shape[-1]), device=dev)
         self.observation_spec = Composite(
             observation=Composite(obs, shape=b, device=dev),
             privileged=Composite(priv, shape=b, device=dev),
@@ -302,7 +308,8 @@ class ManiSkillEnv(EnvBase):
         out[("observation", "state")] = self._proprio()
         for k, v in self._privileged().items():
             out[("privileged", k)] = v
-        out[("privileged", "sim_state")] = self.base.get_state().float()
+        if self.record_sim_state:
+            out[("privileged", "sim_state")] = self.base.get_state().float()
         success = info.get("success", torch.zeros(n, dtype=torch.bool, device=self.device))
         fail = info.get("fail", torch.zeros(n, dtype=torch.bool, device=self.device))
         stage = info.get("stage", success.long())

@@ -85,7 +85,7 @@ def test_a_stored_episode_replays_its_stages_and_success_step_by_step(task, tmp_
 
 
 def _short_episode(task, steps, image_size=64):
-    env = make_env(task, obs_mode="rgb", image_size=image_size, seed=3)
+    env = make_env(task, obs_mode="rgb", image_size=image_size, seed=3, record_sim_state=True)
     rollout = env.rollout(steps, make_expert(task))[0]
     env.close()
     episode = strip_privileged(rollout.exclude("episode_index"))
