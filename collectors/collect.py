@@ -27,13 +27,15 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import torch
+from tensordict import TensorDictBase
 from tqdm import tqdm
 from torchrl.collectors import Collector
 from torchrl.envs import Transform, TransformedEnv
 
-from nativemem_rl.envs import SCENE_LABEL_KEY, scene_labels, strip_privileged
+from nativemem_rl.envs import SCENE_LABEL_KEY, VIEWS, scene_labels, strip_privileged
 from nativemem_rl.envs.factory import make_scheduled_env
 from nativemem_rl.envs.maniskill_env import check_task, episode_seed, invalid_reason
+from . import frames_later
 from .fields import from_dict
 from .folder_lock import lock_folder
 from .mcap_episodes import SIM_STATE_KEY, EpisodeFileError, read_metadata, write_episode
@@ -77,6 +79,7 @@ class CollectConfig:
     beta: float = 0.0           # checkpoint policy: probability that the expert acts instead (DAgger)
     sampling: str = "random"    # checkpoint policy: chunks from Gaussian noise (random) or zero noise (deterministic)
     video: int = 0              # also write <out>/videos/episode_NNNNNN_S<stage>_<outcome>.mp4 of episodes 0..video-1
+    render_later: bool = False  # no cameras now: states and all but the frames, rendered later (dataset render)
     # (a checkpoint's memory queue is not set here: it runs with the schedule it was trained with)
 
     def __post_init__(self):
@@ -101,8 +104,10 @@ class CollectConfig:
                   ("image_format", self.image_format in ("png", "jpeg"), "'png' or 'jpeg'"),
                   ("jpeg_quality", 1 <= self.jpeg_quality <= 100, "in 1..100"),
                   ("image_size", self.image_size >= 8, ">= 8"),
-                  ("video", self.video >= 0 and (self.video == 0 or self.obs_mode == "rgb"),
-                   ">= 0, and 0 with obs_mode 'state' (no camera)")]
+                  ("video", self.video >= 0 and (self.video == 0 or (self.obs_mode == "rgb" and not self.render_later)),
+                   ">= 0, and 0 with obs_mode 'state' or render_later (no camera)"),
+                  ("render_later", not (self.render_later and self.obs_mode == "state"),
+                   "False with obs_mode 'state', which asks for no frames at all")]
         bad = [f"{name}={getattr(self, name)!r} (must be {rule})" for name, ok, rule in checks if not ok]
         if bad:
             raise ValueError("collect config: " + "; ".join(bad))
@@ -168,6 +173,8 @@ def completed_indices(out: Path, cfg: CollectConfig, behaviour: dict | None = No
                    if key in meta and not _same_setting(meta[key], wanted)}
         if "env_kwargs" in meta and meta["env_kwargs"] != env_kwargs:  # e.g. another time limit
             differs["env_kwargs"] = (meta["env_kwargs"], env_kwargs)
+        if path.suffix == ".mcap" and bool(meta.get(frames_later.RENDER_LATER)) != cfg.render_later:  # frames now or later
+            differs["render_later"] = (bool(meta.get(frames_later.RENDER_LATER)), cfg.render_later)
         if differs:  # a resumed set must come from one behaviour policy (e.g. one DAgger beta)
             found = ", ".join(f"{key}={was!r} (this run: {now!r})" for key, (was, now) in differs.items())
             raise EpisodeFileError(path, f"was collected with {found}: use another --out, or the same settings")
@@ -181,9 +188,19 @@ def _behaviour(cfg: CollectConfig) -> dict:
             **({"sampling": cfg.sampling} if is_checkpoint(cfg.policy) else {})}
 
 
+def _env_obs_mode(cfg: CollectConfig) -> str:
+    """What the env renders: nothing for a ``render_later`` collection (its frames come from the states later)."""
+    return "state" if cfg.render_later else cfg.obs_mode
+
+
+def _frames_later(cfg: CollectConfig) -> dict:
+    """A ``render_later`` episode's record of the views to render (``dataset render`` reads it, a build refuses it)."""
+    return frames_later.marker(VIEWS) if cfg.render_later else {}
+
+
 def _env_kwargs(cfg: CollectConfig) -> dict:
     """The env's settings as an episode file records them (a JSON round trip, so a resume compares like with like)."""
-    return json.loads(json.dumps({"obs_mode": cfg.obs_mode, "image_size": cfg.image_size, **cfg.task_kwargs}))
+    return json.loads(json.dumps({"obs_mode": _env_obs_mode(cfg), "image_size": cfg.image_size, **cfg.task_kwargs}))
 
 
 def _same_setting(recorded, wanted) -> bool:
@@ -245,7 +262,7 @@ def _collect_pass(cfg: CollectConfig, run: _Run, out: Path, todo: list[int], res
                   start: float):
     workers = max(1, min(cfg.workers, len(todo)))
     schedules = [todo[w::workers] for w in range(workers)]
-    env = make_scheduled_env(cfg.task, schedules, seed=cfg.seed, obs_mode=cfg.obs_mode, image_size=cfg.image_size,
+    env = make_scheduled_env(cfg.task, schedules, seed=cfg.seed, obs_mode=_env_obs_mode(cfg), image_size=cfg.image_size,
                              record_sim_state=True,
                              **cfg.task_kwargs)
     policy = make_policy(cfg.policy, cfg.task, env.action_spec, seed=cfg.seed, expert_labels=cfg.expert_labels,
@@ -279,19 +296,14 @@ def _collect_pass(cfg: CollectConfig, run: _Run, out: Path, todo: list[int], res
                 if not wanted:
                     break
                 continue
-            episode = strip_privileged(trajectory.exclude("collector", "episode_index", "memory", "vla_action"))
-            labels = scene_labels(trajectory.get("privileged"))
-            if labels.shape[-1]:  # where things are at each step: a training label, never a policy input
-                episode.set(SCENE_LABEL_KEY, labels)
-            for root in ((), ("next",)):  # the env state of every frame, so the episode can be replayed
-                episode.set((*root, *SIM_STATE_KEY), trajectory.get((*root, "privileged", "sim_state")))
+            episode = stored_episode(trajectory)
             success = bool(episode["next", "success"][-1])
             write_episode(episode_path(out, index), episode, {
                 "task": cfg.task, "episode_index": index, "seed": episode_seed(index, cfg.seed),
                 "collection_seed": cfg.seed, **_behaviour(cfg), **run.behaviour,  # what a resume checks again
                 "env_kwargs": _env_kwargs(cfg),
                 "controller": "pd_ee_delta_pos", "control_freq": CONTROL_FREQ,
-                "instruction": episode["language_instruction"][0], "success": success,
+                "instruction": episode["language_instruction"][0], "success": success, **_frames_later(cfg),
             }, image_format=cfg.image_format, jpeg_quality=cfg.jpeg_quality)
             if index < cfg.video:
                 write_episode_video(out / VIDEO_DIR, index, episode, fps=CONTROL_FREQ)
@@ -314,6 +326,18 @@ def _collect_pass(cfg: CollectConfig, run: _Run, out: Path, todo: list[int], res
             collector.shutdown()
             if not env.is_closed:
                 env.close()
+
+
+def stored_episode(trajectory: TensorDictBase) -> TensorDictBase:
+    """What an episode file keeps of a [T] trajectory of the env (``record_sim_state=True``): no privileged
+    state but its scene labels and the env state of every frame."""
+    episode = strip_privileged(trajectory.exclude("collector", "episode_index", "memory", "vla_action"))
+    labels = scene_labels(trajectory.get("privileged"))
+    if labels.shape[-1]:  # where things are at each step: a training label, never a policy input
+        episode.set(SCENE_LABEL_KEY, labels)
+    for root in ((), ("next",)):  # the env state of every frame, so the episode can be replayed
+        episode.set((*root, *SIM_STATE_KEY), trajectory.get((*root, "privileged", "sim_state")))
+    return episode
 
 
 def _terminate_workers(env) -> None:

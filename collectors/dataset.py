@@ -38,6 +38,7 @@ from torchrl.data import SliceSampler, TensorDictReplayBuffer, TensorStorage
 from torchrl.data.replay_buffers.samplers import Sampler
 
 from .folder_lock import LOCK_FILE, lock_folder
+from .frames_later import FramesLaterError, check_has_frames
 from .mcap_episodes import EpisodeFileError, check_episode, read_episode
 
 MANIFEST = "manifest.json"
@@ -173,7 +174,9 @@ def check_cache_folder(src: Path, out: Path) -> None:
 def _read_episode_file(path: Path) -> tuple[TensorDict, dict]:
     """``read_episode`` plus what the manifest records to reuse the episode: the STEP_KEYS it holds and its
     own scene-label width (a build pads to the widest episode)."""
-    return _with_reuse_fields(*read_episode(path))
+    td, meta = read_episode(path)
+    check_has_frames(path, meta)  # a --render-later episode before its frames are rendered
+    return _with_reuse_fields(td, meta)
 
 
 def episode_sources(src: Path) -> list[tuple[str, str, object]]:
@@ -302,7 +305,7 @@ def _build_locked(src: Path, out: Path, *, skip_bad: bool, force: bool) -> Build
         try:
             td, meta = read()
         except EpisodeFileError as err:
-            if not skip_bad:
+            if not skip_bad or isinstance(err, FramesLaterError):
                 raise
             skipped.append(f"{err}")
             continue

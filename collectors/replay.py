@@ -6,8 +6,9 @@ state in an env made with the episode's task and options brings back the moment 
 
 - ``replay_episode(path)`` sets each stored state and calls ``evaluate()``: the stage, success and fail
   of every frame, to compare with the ones the file recorded (``stored_outcomes``);
-- ``render_dataset(src, out, image_size=...)`` writes each episode again with camera frames rendered
-  from its states (at another size, say), everything else copied.
+- ``render_episode(path, out_path, image_size=...)`` writes the episode again with camera frames rendered
+  from its states (at another size, other views), everything else copied; ``render.render_dataset`` does a
+  whole folder, in worker processes and resumably.
 
 A file without states (written before they were recorded) cannot be replayed: both refuse it with an
 ``EpisodeFileError`` naming the file.
@@ -21,8 +22,7 @@ import torch
 from tensordict import TensorDictBase
 
 from nativemem_rl.envs import VIEWS, ManiSkillEnv
-from .mcap_episodes import (CAMERA_TOPICS, SIM_STATE_KEY, SIM_STATE_TOPIC, EpisodeFileError, read_episode,
-                            read_metadata, write_episode)
+from .mcap_episodes import CAMERA_TOPICS, SIM_STATE_KEY, EpisodeFileError, read_episode, write_episode
 
 OUTCOMES = ("stage", "success", "fail")
 # env_kwargs an episode records that are the wrapper's, not the task's
@@ -79,17 +79,19 @@ def replay_episode(path: str | Path, env: ManiSkillEnv | None = None) -> dict[st
     return {"stage": values[:, 0], "success": values[:, 1].bool(), "fail": values[:, 2].bool()}
 
 
-def _view_names(meta: dict) -> list[str]:
+def recorded_views(meta: dict) -> list[str]:
+    """The view names (``VIEWS``) whose frames an episode's file holds."""
     keys = [key for key, topic in CAMERA_TOPICS.items() if topic in meta.get("views", [])]
     return [name for name, (_, key) in VIEWS.items() if key in keys]
 
 
-def render_episode(path: str | Path, out_path: str | Path, *, image_size: int,
+def render_episode(path: str | Path, out_path: str | Path, *, image_size: int, views=None,
                    env: ManiSkillEnv | None = None) -> Path:
-    """Write the episode in ``path`` to ``out_path`` with its camera frames rendered anew from its states."""
+    """Write the episode in ``path`` to ``out_path`` with camera frames of ``views`` (default: those it holds)
+    rendered anew from its states; ``env`` (made by ``replay_env`` with these views and size) is reused."""
     episode, meta = read_episode(path)
     states = episode_states(path, episode)
-    views = _view_names(meta)
+    views = list(views or recorded_views(meta))
     if not views:
         raise EpisodeFileError(path, "holds no camera view to render")
     own = env is None
@@ -103,33 +105,15 @@ def render_episode(path: str | Path, out_path: str | Path, *, image_size: int,
     finally:
         if own:
             env.close()
-    episode = episode.clone()
+    episode = episode.exclude(*[key for key in CAMERA_TOPICS if key not in frames],
+                              *[("next", *key) for key in CAMERA_TOPICS if key not in frames])
     for key, stack in frames.items():
         stack = torch.stack(stack)
         episode.set(key, stack[:-1])
         episode.set(("next", *key), stack[1:])
-    env_kwargs = {**meta.get("env_kwargs", {}), "image_size": int(image_size)}
+    env_kwargs = {**meta.get("env_kwargs", {}), "obs_mode": "rgb", "image_size": int(image_size)}
     new_meta = {k: v for k, v in meta.items() if k not in ("format_version", "length", "views", "topics",
-                                                           "image_format", "sim_state_dim")}
+                                                           "image_format", "sim_state_dim", "render_later")}
     new_meta.update(env_kwargs=env_kwargs, rendered_from=str(Path(path).name))
     return write_episode(out_path, episode.exclude("language_instruction"), new_meta,
                          image_format=meta.get("image_format", "png"))
-
-
-def render_dataset(src: str | Path, out: str | Path, *, image_size: int) -> list[Path]:
-    """``render_episode`` for every ``episode_*.mcap`` of ``src`` into ``out`` (same file names).
-
-    Every file is checked for states before anything is rendered, so a folder with an old file is refused
-    whole, naming that file."""
-    src, out = Path(src), Path(out)
-    files = sorted(src.glob("episode_*.mcap"))
-    if not files:
-        raise FileNotFoundError(f"{src} holds no episode_*.mcap file")
-    if out.resolve() == src.resolve():
-        raise ValueError(f"render: --out {out} is the source folder; choose a new one")
-    for path in files:  # the metadata lists the channels written: no frame is decoded for this check
-        if SIM_STATE_TOPIC not in read_metadata(path).get("topics", []):
-            raise EpisodeFileError(path, "holds no /sim/state channel (written before episodes recorded the env "
-                                         "state), so it cannot be re-rendered")
-    out.mkdir(parents=True, exist_ok=True)
-    return [render_episode(path, out / path.name, image_size=image_size) for path in files]

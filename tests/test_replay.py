@@ -8,7 +8,8 @@ from torchrl.envs.utils import step_mdp
 from nativemem_rl.collectors.collect import CollectConfig, collect
 from nativemem_rl.collectors.mcap_episodes import (SIM_STATE_KEY, SIM_STATE_TOPIC, EpisodeFileError, read_episode,
                                                    write_episode)
-from nativemem_rl.collectors.replay import render_dataset, replay_episode, stored_outcomes
+from nativemem_rl.collectors.render import render_dataset
+from nativemem_rl.collectors.replay import replay_episode, stored_outcomes
 from nativemem_rl.envs import MEMORY_TASKS, make_env, make_expert, strip_privileged
 
 
@@ -114,7 +115,8 @@ def test_rerendering_at_the_same_size_gives_the_stored_frames_and_copies_the_res
     rollout, episode, meta = _short_episode("PutBackBlock-v1", 6)
     (tmp_path / "src").mkdir()
     write_episode(tmp_path / "src" / "episode_000000.mcap", episode, meta)
-    same = render_dataset(tmp_path / "src", tmp_path / "same", image_size=64)[0]
+    render_dataset(tmp_path / "src", tmp_path / "same", image_size=64)
+    same = tmp_path / "same" / "episode_000000.mcap"
     from nativemem_rl.cli import main
 
     assert main(["dataset", "render", str(tmp_path / "src"), "--out", str(tmp_path / "small"), "--image-size", "32"]) == 0

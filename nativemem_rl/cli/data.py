@@ -97,11 +97,7 @@ def dataset_cmd(args) -> int:
     if not args.out:
         raise SystemExit(f"dataset {args.action} needs --out FOLDER")
     if args.action == "render":  # new episode files with frames rendered from the stored states
-        from nativemem_rl.collectors.replay import render_dataset
-
-        written = render_dataset(args.dir, args.out, image_size=args.image_size)
-        print(f"rendered {len(written)} episode(s) at {args.image_size}x{args.image_size} into {args.out}")
-        return 0
+        return _render(args)
     result = build_cache(args.dir, args.out, skip_bad=args.skip_bad, force=args.force)
     if args.json:
         print(json.dumps(asdict(result), indent=2))
@@ -113,6 +109,25 @@ def dataset_cmd(args) -> int:
                       [("added", result.added), ("changed", result.changed), ("removed", result.removed)] if names)
     print(f"cache {args.out} {state}: {result.episodes} episodes ({result.read} read, {result.reused} reused), "
           f"{result.steps} steps{changes}")
+    return 0
+
+
+def _render(args) -> int:
+    from nativemem_rl.collectors.collect import EPISODE_FILE
+    from nativemem_rl.collectors.render import render_dataset
+
+    try:
+        result = render_dataset(args.dir, args.out, image_size=args.image_size, views=args.views,
+                                workers=args.workers, resume=args.resume, progress=True)
+    except KeyboardInterrupt:
+        kept = sum(1 for p in Path(args.out).glob("episode_*.mcap") if EPISODE_FILE.match(p.name))
+        print(f"\nnativemem dataset render: interrupted; the {kept} complete episode file(s) in {args.out} are kept "
+              "(no partial file); complete the set with the same command and --resume", file=sys.stderr)
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(130)
+    print(json.dumps({"out": args.out, "rendered": len(result.written), "already_there": result.skipped_existing,
+                      "frames": result.frames, "frames_per_s": round(result.frames_per_second, 2)}))
     return 0
 
 
@@ -156,6 +171,9 @@ def add_data_verbs(sub) -> None:
     p.add_argument("--jpeg-quality", type=int, help="default 90")
     p.add_argument("--delay-steps", type=int, default=None, help="task delay_steps option")
     p.add_argument("--video", type=int, help="mp4 files of the first N episodes in <out>/videos (default 0)")
+    p.add_argument("--render-later", action="store_true", default=None,
+                   help="no cameras now: store the env states and all but the frames, rendered later by "
+                        "nativemem dataset render (a build refuses the folder until then)")
     add_schedule_flags(p, default=None)
     p.set_defaults(func=collect_cmd)
     p = sub.add_parser("dataset", help=dataset_cmd.__doc__, description=dataset_cmd.__doc__)
@@ -164,7 +182,13 @@ def add_data_verbs(sub) -> None:
     p.add_argument("dest", nargs="?", help="export: the new dataset folder")
     p.add_argument("--format", choices=["lerobot"], default="lerobot", help="export: LeRobotDataset v3.0")
     p.add_argument("--out", help="cache folder (build), new episode folder (render)")
-    p.add_argument("--image-size", type=int, default=64, help="render: camera resolution of the new frames")
+    p.add_argument("--image-size", type=int, help="render: camera resolution of the new frames (default: each "
+                                                  "episode's own)")
+    p.add_argument("--views", nargs="+", metavar="VIEW",
+                   help="render: the views to draw, of base and wrist (default: each episode's own, or those a --render-later "
+                        "collection records)")
+    p.add_argument("--workers", type=int, default=1, help="render: worker processes")
+    p.add_argument("--resume", action="store_true", help="render: complete an interrupted render into --out")
     p.add_argument("--skip-bad", action="store_true", help="list and skip unreadable files instead of failing")
     p.add_argument("--force", action="store_true",
                    help="build: read every episode file again (by default only added and changed files are read)")
