@@ -43,13 +43,14 @@ def stored_outcomes(episode: TensorDictBase) -> dict[str, torch.Tensor]:
 
 
 def replay_env(meta: dict, *, obs_mode: str = "state", image_size: int | None = None,
-               views=None) -> ManiSkillEnv:
+               views=None, record_sim_state: bool = False) -> ManiSkillEnv:
     """A single env of the episode's task and options (``meta`` is its metadata)."""
     env_kwargs = dict(meta.get("env_kwargs", {}))
     size = image_size or env_kwargs.get("image_size", 64)
     task_kwargs = {k: v for k, v in env_kwargs.items() if k not in WRAPPER_KWARGS}
     extra = {} if views is None else {"views": tuple(views)}
-    return ManiSkillEnv(meta["task"], obs_mode=obs_mode, image_size=size, **extra, **task_kwargs)
+    return ManiSkillEnv(meta["task"], obs_mode=obs_mode, image_size=size, record_sim_state=record_sim_state,
+                        **extra, **task_kwargs)
 
 
 def _set_state(path, env: ManiSkillEnv, state: torch.Tensor) -> None:

@@ -81,7 +81,8 @@ def _some(names: list[str], shown: int = 3) -> str:
 
 def dataset_cmd(args) -> int:
     """Inspect an MCAP episode folder, build its TensorDict memmap cache (a rebuild reads only the added and
-    changed files) or render its episodes anew from their stored states (render --out NEW --image-size S)."""
+    changed files), render its episodes anew from their stored states (render --out NEW --image-size S), export
+    it (LeRobot, ManiSkill trajectories) or import ManiSkill trajectories."""
     from dataclasses import asdict
 
     from nativemem_rl.collectors.dataset import build_cache, dataset_info, format_info
@@ -90,10 +91,19 @@ def dataset_cmd(args) -> int:
         report = dataset_info(args.dir, skip_bad=args.skip_bad)
         print(json.dumps(report, indent=2) if args.json else format_info(report))
         return 0
-    if args.action == "export":
+    if args.action == "export" and (args.format or "lerobot") == "lerobot":
         from nativemem_rl.collectors.lerobot import export_cmd
 
         return export_cmd(args)
+    if args.action in ("export", "import"):  # ManiSkill's .h5 + .json trajectories
+        if (args.format or "maniskill") != "maniskill":
+            raise SystemExit(f"dataset import: --format {args.format}: a LeRobot dataset is read by dataset build as "
+                             "it is; import reads --format maniskill")
+        if args.action == "export":
+            from nativemem_rl.collectors.maniskill_trajectory import export_cmd as command
+        else:
+            from nativemem_rl.collectors.maniskill_import import import_cmd as command
+        return command(args)
     if not args.out:
         raise SystemExit(f"dataset {args.action} needs --out FOLDER")
     if args.action == "render":  # new episode files with frames rendered from the stored states
@@ -177,10 +187,13 @@ def add_data_verbs(sub) -> None:
     add_schedule_flags(p, default=None)
     p.set_defaults(func=collect_cmd)
     p = sub.add_parser("dataset", help=dataset_cmd.__doc__, description=dataset_cmd.__doc__)
-    p.add_argument("action", choices=["info", "build", "export", "render"])
-    p.add_argument("dir", help="folder of episode_*.mcap files (build: or a LeRobotDataset v3 folder)")
-    p.add_argument("dest", nargs="?", help="export: the new dataset folder")
-    p.add_argument("--format", choices=["lerobot"], default="lerobot", help="export: LeRobotDataset v3.0")
+    p.add_argument("action", choices=["info", "build", "export", "import", "render"])
+    p.add_argument("dir", help="folder of episode_*.mcap files (build: or a LeRobotDataset v3 folder; import: a "
+                               "ManiSkill trajectory .h5 or a folder of them)")
+    p.add_argument("dest", nargs="?", help="export: the new dataset folder; import: the new episode folder")
+    p.add_argument("--format", choices=["lerobot", "maniskill"],
+                   help="export: LeRobotDataset v3.0 (default) or ManiSkill's trajectory .h5 + .json; import: "
+                        "maniskill (the default)")
     p.add_argument("--out", help="cache folder (build), new episode folder (render)")
     p.add_argument("--image-size", type=int, help="render: camera resolution of the new frames (default: each "
                                                   "episode's own)")
