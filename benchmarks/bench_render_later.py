@@ -12,8 +12,10 @@ call to its end (env start-up included):
 Prints steps/s of each (the stored episodes' steps per second; a render draws both views of each step) and of
 state-only + render together, and checks the render against the live one: the largest absolute
 difference of any pixel of any frame (0-255) between the rendered collection's frames and those rendered
-later, the share of frames identical, and the largest difference of the two collections' env states (the
-frames are only comparable where the states are equal).
+later, the shares of frames identical and of pixels that differ, and the largest difference of the two
+collections' env states (the frames are only comparable where the states are equal). The stored state holds
+the robot's joint positions, not its link poses: the links of a restored state are placed by forward
+kinematics, up to ~2e-7 m from where the simulation had them, which moves an edge pixel now and then.
 """
 
 from __future__ import annotations
@@ -42,23 +44,28 @@ def _timed(fn):
 
 def compare(live_dir: Path, later_dir: Path) -> dict:
     """Largest pixel and state differences of the episodes of two folders (same file names)."""
-    pixel, states, frames, identical = 0, 0.0, 0, 0
+    pixel, states, frames, identical, pixels, differing = 0, 0.0, 0, 0, 0, 0
     for path in sorted(live_dir.glob("episode_*.mcap")):
         live, _ = read_episode(path)
         later, _ = read_episode(later_dir / path.name)
         states = max(states, float((live.get(SIM_STATE_KEY) - later.get(SIM_STATE_KEY)).abs().max()))
         for key in CAMERA_TOPICS:  # frames 0..T of each view
             a, b = (torch.cat([td.get(key), td.get(("next", *key))[-1:]]).int() for td in (live, later))
-            diff = (a - b).abs().flatten(1).amax(1)
+            per_pixel = (a - b).abs().amax(1)  # [T+1, H, W]: the largest of the three channels
+            diff = per_pixel.flatten(1).amax(1)
             pixel = max(pixel, int(diff.max()))
             frames += diff.numel()
             identical += int((diff == 0).sum())
+            pixels += per_pixel.numel()
+            differing += int((per_pixel > 0).sum())
     return {"max_abs_pixel_difference": pixel, "identical_frame_share": identical / max(frames, 1),
-            "frames_compared": frames, "max_abs_state_difference": states}
+            "frames_compared": frames, "differing_pixel_share": differing / max(pixels, 1),
+            "max_abs_state_difference": states}
 
 
 def run(args) -> dict:
     torch.set_num_threads(args.threads)
+    machine = bench.machine()  # before the collections (a TorchRL collector sets its own thread count)
     task_kwargs = {"max_episode_steps": args.max_steps} if args.max_steps else {}
     with tempfile.TemporaryDirectory(dir=args.work) as tmp:
         work = Path(tmp)
@@ -75,7 +82,7 @@ def run(args) -> dict:
         steps = sum(read_episode(p)[1]["length"] for p in sorted((work / "later").glob("episode_*.mcap")))
         seconds = {"rendered": live_s, "state-only": later_s, "render": render_s,
                    "state-only + render": later_s + render_s}
-        result = {"machine": bench.machine(), "task": args.task, "episodes": args.episodes, "workers": args.workers,
+        result = {"machine": machine, "task": args.task, "episodes": args.episodes, "workers": args.workers,
                   "image_size": args.image_size, "max_steps": args.max_steps, "seed": args.seed,
                   "steps": steps, "env_steps": {"rendered": live.env_steps, "state-only": later.env_steps},
                   "frames_rendered": drawn.frames, "seconds": {k: round(v, 2) for k, v in seconds.items()},
@@ -97,7 +104,8 @@ def print_table(result: dict) -> None:
     print(f"state-only collection {result['speedup']:.2f}x the rendered one's speed; with its render "
           f"{result['speedup_with_render']:.2f}x")
     print(f"frames rendered later vs live: max |pixel difference| {result['max_abs_pixel_difference']} (0-255), "
-          f"{result['identical_frame_share']:.1%} of {result['frames_compared']} frames identical; "
+          f"{result['identical_frame_share']:.1%} of {result['frames_compared']} frames identical, "
+          f"{result['differing_pixel_share']:.4%} of their pixels differ; "
           f"max |state difference| {result['max_abs_state_difference']:.3g}")
 
 

@@ -4,8 +4,8 @@ Such a collection runs its envs without cameras (``obs_mode="state"``) and store
 state of every frame (``/sim/state``) included; each file's metadata records the views to render
 (``"render_later": ["base", "wrist"]``) and ``env_kwargs.image_size`` their size. ``nativemem dataset render``
 (``render.render_dataset``) writes the episodes again with those frames (and without the marker). Until then
-the folder is not a training set: ``dataset build`` refuses it with ``FramesLaterError`` naming the file, which
-``--skip-bad`` does not skip (the file is sound; it is the step before rendering).
+the folder is not a training set: ``dataset build`` (and the LeRobot export) refuses it with ``FramesLaterError``
+naming the file, which ``--skip-bad`` does not skip (the file is sound; it is the step before rendering).
 """
 
 from __future__ import annotations
@@ -32,4 +32,4 @@ def check_has_frames(path: str | Path, meta: dict) -> None:
         folder = Path(path).parent
         raise FramesLaterError(path, f"was collected with --render-later: it holds the env states but no camera "
                                      f"frames yet; render them first (nativemem dataset render {folder} --out "
-                                     "NEW_FOLDER) and build NEW_FOLDER")
+                                     "NEW_FOLDER) and use NEW_FOLDER")

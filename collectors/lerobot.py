@@ -38,6 +38,7 @@ import numpy as np
 import torch
 from tensordict import NonTensorStack, TensorDict
 
+from .frames_later import check_has_frames
 from .mcap_episodes import read_episode
 from .video import read_video, write_video
 
@@ -127,6 +128,8 @@ def export_lerobot(src: str | Path, out: str | Path, *, fps: float | None = None
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
         raise FileExistsError(f"{out} exists and is not an empty folder; give a new one")
     episodes = [read_episode(p) for p in files]
+    for path, (_, meta) in zip(files, episodes):
+        check_has_frames(path, meta)  # a --render-later episode: no frames to export yet
     fps = fps or float(episodes[0][1].get("control_freq", 20))
     common = lambda keys: [k for k in keys if all(k in td.keys(include_nested=True) for td, _ in episodes)]  # noqa: E731
     video_keys, vector_keys, step_keys = common(VIDEO_KEYS), common(VECTOR_KEYS), common(STEP_KEYS)

@@ -119,7 +119,8 @@ def test_rerendering_at_the_same_size_gives_the_stored_frames_and_copies_the_res
     same = tmp_path / "same" / "episode_000000.mcap"
     from nativemem_rl.cli import main
 
-    assert main(["dataset", "render", str(tmp_path / "src"), "--out", str(tmp_path / "small"), "--image-size", "32"]) == 0
+    assert main(["dataset", "render", str(tmp_path / "src"), "--out", str(tmp_path / "small"), "--image-size", "32",
+                 "--views", "wrist"]) == 0
     small = tmp_path / "small" / "episode_000000.mcap"
     original, _ = read_episode(tmp_path / "src" / "episode_000000.mcap")
     again, again_meta = read_episode(same)
@@ -131,5 +132,6 @@ def test_rerendering_at_the_same_size_gives_the_stored_frames_and_copies_the_res
         assert torch.equal(again[key], original[key]), key
     assert again_meta["rendered_from"] == "episode_000000.mcap" and again_meta["instruction"] == meta["instruction"]
     shrunk, small_meta = read_episode(small)
-    assert shrunk["observation", "image"].shape[-2:] == (32, 32) and small_meta["env_kwargs"]["image_size"] == 32
+    assert shrunk["observation", "wrist_image"].shape[-2:] == (32, 32) and small_meta["env_kwargs"]["image_size"] == 32
+    assert ("observation", "image") not in shrunk.keys(True) and small_meta["views"] == ["/camera/wrist"]
     assert torch.equal(shrunk[SIM_STATE_KEY], original[SIM_STATE_KEY])
