@@ -173,8 +173,9 @@ def completed_indices(out: Path, cfg: CollectConfig, behaviour: dict | None = No
                    if key in meta and not _same_setting(meta[key], wanted)}
         if "env_kwargs" in meta and meta["env_kwargs"] != env_kwargs:  # e.g. another time limit
             differs["env_kwargs"] = (meta["env_kwargs"], env_kwargs)
-        if path.suffix == ".mcap" and bool(meta.get(frames_later.RENDER_LATER)) != cfg.render_later:  # frames now or later
-            differs["render_later"] = (bool(meta.get(frames_later.RENDER_LATER)), cfg.render_later)
+        later = bool(meta.get(frames_later.RENDER_LATER))
+        if path.suffix == ".mcap" and later != cfg.render_later:  # frames now, or later: one of the two per folder
+            differs["render_later"] = (later, cfg.render_later)
         if differs:  # a resumed set must come from one behaviour policy (e.g. one DAgger beta)
             found = ", ".join(f"{key}={was!r} (this run: {now!r})" for key, (was, now) in differs.items())
             raise EpisodeFileError(path, f"was collected with {found}: use another --out, or the same settings")

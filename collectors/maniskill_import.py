@@ -25,6 +25,7 @@ import torch
 from tensordict import TensorDict
 
 from nativemem_rl.envs import VIEWS, ManiSkillEnv
+from nativemem_rl.envs.maniskill_env import CONTROL_MODE
 from . import frames_later
 from .collect import CONTROL_FREQ, stored_episode
 from .maniskill_trajectory import CAMERAS, DERIVED_META, state_layout
@@ -35,6 +36,7 @@ from .replay import replay_env
 MANISKILL_KWARGS = ("num_envs", "obs_mode", "control_mode", "reward_mode", "sim_backend", "render_backend",
                     "sensor_configs", "render_mode", "shader_dir", "human_render_camera_configs",
                     "viewer_camera_configs", "parallel_in_single_scene", "robot_uids", "enable_shadow")
+
 
 def trajectory_files(src: str | Path) -> list[Path]:
     """``src`` itself (an ``.h5``) or every ``.h5`` under the folder ``src`` with its ``.json`` beside it."""
@@ -74,13 +76,21 @@ def import_maniskill(src: str | Path, out: str | Path, *, image_format: str = "p
 def _import_file(path: Path, folder: Path, written: dict, image_format: str) -> None:
     import h5py
 
-    info = json.loads(path.with_suffix(".json").read_text())
-    env_id = info["env_info"]["env_id"].rpartition(":")[2]  # "module:id" or the plain id
-    kwargs = info["env_info"].get("env_kwargs", {})
+    try:
+        info = json.loads(path.with_suffix(".json").read_text())
+        env_id = info["env_info"]["env_id"].rpartition(":")[2]  # "module:id" or the plain id
+        kwargs, entries = info["env_info"].get("env_kwargs", {}), list(info["episodes"])
+    except (json.JSONDecodeError, KeyError, TypeError, AttributeError) as err:
+        raise EpisodeFileError(path.with_suffix(".json"), f"is no ManiSkill trajectory metadata ({type(err).__name__}: "
+                                                          f"{err}; it needs env_info.env_id and episodes)") from err
     envs: dict = {}
     try:
-        with h5py.File(path, "r") as h5:
-            for entry in info["episodes"]:
+        try:
+            h5 = h5py.File(path, "r")
+        except OSError as err:
+            raise EpisodeFileError(path, f"cannot be read as HDF5 ({err})") from err
+        with h5:
+            for entry in entries:
                 where = f"{path}: traj_{entry['episode_id']}"
                 if f"traj_{entry['episode_id']}" not in h5:
                     raise EpisodeFileError(where, "is listed in the .json but not in the .h5")
@@ -107,7 +117,7 @@ def _episode_meta(env_id: str, kwargs: dict, entry: dict) -> dict:
     size = kwargs.get("sensor_configs", {}).get("width", 64)
     task_kwargs = {k: v for k, v in kwargs.items() if k not in MANISKILL_KWARGS}
     control = entry.get("control_mode")
-    if control and control != "pd_ee_delta_pos":
+    if control and control != CONTROL_MODE:
         task_kwargs["control_mode"] = control
     return {"task": env_id, "episode_index": int(entry["episode_id"]), "seed": entry.get("episode_seed"),
             "env_kwargs": {"obs_mode": "state", "image_size": size, **task_kwargs}, "controller": control,
@@ -169,7 +179,7 @@ def _import_episode(where: str, group, env: ManiSkillEnv, layout, meta: dict):
     episode = stored_episode(trajectory)
     if "nativemem" in group and "expert_action" in group["nativemem"]:
         episode.set(("expert", "action"), torch.from_numpy(np.asarray(group["nativemem/expert_action"][:])))
-    views = _read_frames(group, episode, length)
+    views = _read_frames(where, group, episode, length)
     meta = {**meta, "instruction": instruction, "success": bool(episode.get(("next", "success"))[-1]),
             "imported_from": where}
     meta.pop(frames_later.RENDER_LATER, None)
@@ -182,12 +192,15 @@ def _import_episode(where: str, group, env: ManiSkillEnv, layout, meta: dict):
     return episode, meta
 
 
-def _read_frames(group, episode: TensorDict, length: int) -> list[str]:
+def _read_frames(where: str, group, episode: TensorDict, length: int) -> list[str]:
     """Set the camera frames the trajectory holds (``obs/sensor_data/<camera>/rgb``); -> their views."""
     views = []
     for view, camera in CAMERAS.items():
         name = f"obs/sensor_data/{camera}/rgb"
         if name in group:
+            if group[name].ndim != 4 or group[name].shape[0] != length + 1 or group[name].shape[-1] != 3:
+                raise EpisodeFileError(where, f"{name} has shape {list(group[name].shape)}, not "
+                                              f"[{length + 1}, H, W, 3]")
             frames = torch.from_numpy(np.asarray(group[name][:], dtype=np.uint8)).permute(0, 3, 1, 2).contiguous()
             key = VIEWS[view][1]
             episode.set(key, frames[:length])
@@ -204,8 +217,8 @@ def import_cmd(args) -> int:
                          "TRAJ.h5 OUT")
     written = import_maniskill(args.dir, out)
     later = sum(bool(read_metadata(p).get(frames_later.RENDER_LATER)) for p in written)
-    print(f"imported {len(written)} episode(s) into {out}" + (f"; {later} without camera frames: render them with "
-                                                             f"nativemem dataset render {out} --out NEW" if later else ""))
+    hint = f"; {later} without camera frames: render them with nativemem dataset render {out} --out NEW"
+    print(f"imported {len(written)} episode(s) into {out}" + (hint if later else ""))
     return 0
 
 

@@ -1,12 +1,13 @@
-"""collect --render-later stores states and no frames; a build refuses such a folder; dataset render draws the
-frames in worker processes, resumes an interrupted render and refuses what it did not write. The frames drawn
-later equal those of a collection that rendered live (the benchmark's smoke run)."""
+"""collect --render-later stores states and no frames; a build and a plain resume refuse such a folder; dataset
+render draws the frames in worker processes, resumes an interrupted render and refuses what it did not write. The
+frames drawn later equal those of a collection that rendered live (the benchmark's smoke run)."""
 
 import json
 
 import pytest
 
 from nativemem_rl.cli import main
+from nativemem_rl.collectors.collect import CollectConfig, collect
 from nativemem_rl.collectors.dataset import EpisodeDataset, build_cache
 from nativemem_rl.collectors.frames_later import FramesLaterError
 from nativemem_rl.collectors.mcap_episodes import SIM_STATE_TOPIC, EpisodeFileError, read_episode, read_metadata
@@ -32,11 +33,16 @@ def test_render_later_collection_then_a_parallel_render_that_resumes(tmp_path):
                                                    r"nativemem dataset render"):
             build_cache(later, tmp_path / "cache", skip_bad=skip_bad)
     assert not (tmp_path / "cache").exists()
+    with pytest.raises(EpisodeFileError, match=r"episode_000000.mcap: was collected with .*render_later=True "
+                                               r"\(this run: False\)"):  # one folder: frames now, or later
+        collect(CollectConfig(task=TASK, episodes=3, out=str(later), image_size=16, resume=True, progress=False,
+                              task_kwargs={"max_episode_steps": 6}))
 
     assert main(["dataset", "render", str(later), "--out", str(rendered), "--workers", "2"]) == 0
     assert sorted(p.name for p in rendered.glob("episode_*.mcap")) == names
     episode, meta = read_episode(rendered / names[1])
-    assert episode["observation", "image"].shape == (6, 3, 16, 16) and episode["next", "observation", "wrist_image"].shape[-1] == 16
+    assert episode["observation", "image"].shape == (6, 3, 16, 16)
+    assert episode["next", "observation", "wrist_image"].shape[-1] == 16
     assert "render_later" not in meta and meta["env_kwargs"]["obs_mode"] == "rgb"
     assert episode["observation", "image"].float().std() > 0  # a picture, not a blank
     written = {name: (rendered / name).read_bytes() for name in names}

@@ -198,8 +198,8 @@ def add_data_verbs(sub) -> None:
     p.add_argument("--image-size", type=int, help="render: camera resolution of the new frames (default: each "
                                                   "episode's own)")
     p.add_argument("--views", nargs="+", metavar="VIEW",
-                   help="render: the views to draw, of base and wrist (default: each episode's own, or those a --render-later "
-                        "collection records)")
+                   help="render: the views to draw, of base and wrist (default: each episode's own, or those a "
+                        "--render-later collection records)")
     p.add_argument("--workers", type=int, default=1, help="render: worker processes")
     p.add_argument("--resume", action="store_true", help="render: complete an interrupted render into --out")
     p.add_argument("--skip-bad", action="store_true", help="list and skip unreadable files instead of failing")
