@@ -1,4 +1,5 @@
-"""Checks made before any simulator starts: the task id, its assets on disk, the view names."""
+"""Checks made before any simulator starts (the task id, its assets on disk, the view names) or steps (the
+values of an action)."""
 
 from __future__ import annotations
 
@@ -63,3 +64,18 @@ def check_task(task: str) -> None:
         others = [t for t in known if t not in ours]
         raise ValueError(f"unknown task id {task!r}. Memory and standard tasks: {ours}; "
                          f"other registered ManiSkill3 ids: {others}")
+
+
+def nonfinite_action_error(task: str, action) -> ValueError | None:
+    """The error of a step whose action (``[B, A]``) holds NaN or inf, naming the env indices and the values;
+    None when every value is finite. The one check of a single env and of a ``ParallelEnv`` (made in the
+    parent there, before any worker steps)."""
+    import torch
+
+    action = action.reshape(-1, action.shape[-1]) if action.ndim else action.reshape(1, 1)
+    nonfinite = ~torch.isfinite(action).all(-1)
+    if not nonfinite.any():
+        return None
+    return ValueError(f"{task}: the action of env(s) {nonfinite.nonzero().reshape(-1).tolist()} holds NaN or inf "
+                      f"values: {action[nonfinite].tolist()} (make_env(..., nonfinite_action='clamp') replaces them "
+                      "and flags the step)")

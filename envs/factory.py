@@ -9,11 +9,38 @@ import time
 
 from torchrl.envs import EnvBase, ParallelEnv
 
+from .checks import nonfinite_action_error
 from .maniskill_env import ManiSkillEnv, check_views
 from .rendering import resolve_sim_backend
 
 
-class WorkerEnvs(ParallelEnv):
+class FiniteActions(ParallelEnv):
+    """A non-finite action is handled as in one env: with ``nonfinite_action="raise"`` (the default) a step
+    whose action holds NaN or inf raises the single env's ``ValueError`` naming the env index, before any
+    worker steps, so every worker lives on (the step may be retried, the env closed). The check is made here,
+    in the parent, because a worker whose env raises dies: TorchRL's worker loop hands no error back.
+    ``"clamp"`` is left to each worker's env (which replaces the values and flags the step)."""
+
+    def _check_action(self, tensordict) -> None:
+        make = self.create_env_fn[0] if self.create_env_fn else None
+        if not (isinstance(make, functools.partial) and make.func is _worker):
+            return  # not a ManiSkill worker: its env checks its own actions
+        task, kwargs = make.args
+        if kwargs.get("nonfinite_action", "raise") == "raise" and "action" in tensordict.keys():
+            error = nonfinite_action_error(task, tensordict.get("action"))
+            if error is not None:
+                raise error
+
+    def _step(self, tensordict):
+        self._check_action(tensordict)
+        return super()._step(tensordict)
+
+    def step_and_maybe_reset(self, tensordict):
+        self._check_action(tensordict)
+        return super().step_and_maybe_reset(tensordict)
+
+
+class WorkerEnvs(FiniteActions):
     """``ParallelEnv`` whose lost worker is always a ``RuntimeError`` naming it.
 
     TorchRL reports a dead worker as "worker N dead" when it notices the exit first, but as a bare

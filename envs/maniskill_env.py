@@ -21,7 +21,7 @@ from .camera_shader import camera_sensor_configs, uses_lut_free_pack
 from .rendering import LUT_FREE_SHADER_ENV, resolve_render_backend, resolve_sim_backend
 from .blowup import MAX_OBJECT_SPEED, OBJECT_NAME_BYTES, WORKSPACE_RADIUS, BlowUpCheck, invalid_reason, object_name
 from .checks import (_no_download_prompt, check_assets, check_task, check_views, missing_assets,
-                     registered_max_steps, registered_tasks)
+                     nonfinite_action_error, registered_max_steps, registered_tasks)
 from .seeding import MAX_RESET_SEED, SEED_STRIDE, episode_seed
 from .tasks.standard import INSTRUCTIONS, STANDARD_TASKS, standard_task_kwargs
 
@@ -363,9 +363,7 @@ class ManiSkillEnv(EnvBase):
         nonfinite = ~torch.isfinite(action).all(-1)
         if nonfinite.any():
             if self.nonfinite_action == "raise":
-                raise ValueError(f"{self.task}: the action of env(s) {nonfinite.nonzero().reshape(-1).tolist()} "
-                                 f"holds NaN or inf values: {action[nonfinite].tolist()} (make_env(..., "
-                                 "nonfinite_action='clamp') replaces them and flags the step)")
+                raise nonfinite_action_error(self.task, action)
             space = self.action_spec.space
             action = torch.where(torch.isnan(action), torch.zeros_like(action), action).clamp(
                 space.low.reshape(-1, dim), space.high.reshape(-1, dim))

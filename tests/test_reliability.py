@@ -191,7 +191,10 @@ def test_nonfinite_action_raises_naming_the_env_or_is_clamped_and_flagged_under_
 
 
 @pytest.mark.timeout(300)
-def test_nonfinite_action_in_a_parallel_env_clamped_for_one_env_or_a_clear_error():
+def test_nonfinite_action_in_a_parallel_env_is_handled_as_in_one_env():
+    """clamp: each worker's env replaces the values and flags only its own step. raise (the default): the
+    single env's ValueError naming the env index, before any worker steps; both workers live on, the other
+    env goes on stepping (as if the refused step had never been asked for) and the env closes cleanly."""
     with closing(make_env(TASK, num_envs=2, obs_mode="state", seed=0, nonfinite_action="clamp")) as env:
         td = env.reset()
         td["action"] = torch.zeros(2, 4)
@@ -200,19 +203,29 @@ def test_nonfinite_action_in_a_parallel_env_clamped_for_one_env_or_a_clear_error
         out = td["next"]
         assert out["nonfinite_action"].reshape(-1).tolist() == [False, True]
         assert not out["privileged", "invalid"].any() and (out["privileged", "object_speed"] < 1).all()
-    with closing(make_env(TASK, num_envs=2, obs_mode="state", seed=0)) as env:  # default: raise, in the worker
+    single = make_env(TASK, obs_mode="state", seed=0)
+    td = single.reset()
+    td["action"] = torch.tensor([[float("nan"), 0.0, 0.0, 0.0]])
+    with pytest.raises(ValueError) as one:
+        single.step(td)
+    single.close()
+    nan = torch.zeros(2, 4)
+    nan[1, 0] = float("nan")
+    env = make_env(TASK, num_envs=2, obs_mode="state", seed=0)
+    with closing(env):
         td = env.reset()
-        td["action"] = torch.zeros(2, 4)
-        td["action"][1, 0] = float("nan")
-        began = time.monotonic()
-        with pytest.raises(RuntimeError, match="worker 1"):
-            env.step(td)
-        assert time.monotonic() - began < 60
-        try:
-            env.close()
-        except RuntimeError:
-            pass  # "At least one process failed: worker 1 (exit code 1)": reported again, nothing hangs
-        assert time.monotonic() - began < 90
+        for step in (env.step, lambda t: env.step_and_maybe_reset(t)[0]):  # the rollouts' and the collectors' path
+            with pytest.raises(ValueError) as batched:
+                step(td.clone().set("action", nan))
+            assert str(batched.value) == str(one.value).replace("env(s) [0]", "env(s) [1]")
+        assert all(w.is_alive() for w in env._workers)
+        moved = env.step(td.clone().set("action", torch.full((2, 4), 0.5)))["next", "observation", "state"]
+        env.set_seed(0)  # the same episodes again, without the refused steps
+        again = env.step(env.reset().set("action", torch.full((2, 4), 0.5)))["next", "observation", "state"]
+        assert torch.equal(moved, again) and not torch.allclose(moved, td["observation", "state"], atol=1e-3)
+        workers = list(env._workers)
+        env.close()  # raises nothing: no worker died
+    assert [w.exitcode for w in workers] == [0, 0]
 
 
 @pytest.mark.timeout(400)
