@@ -159,6 +159,9 @@ def test_wilson_interval_is_informative_at_the_extremes():
     assert low == 0.0 and 0.05 < high < 0.1
     low, high = wilson_interval(40, 50)
     assert 0.66 < low < 0.8 < high < 0.9
+    # n/n: the upper end is 1 exactly (rounding put it at 1 - 1e-16 for n = 4, 10, 14, ..., and the report's
+    # error bar of an all-successful evaluation then failed to draw: "'yerr' must not contain negative values")
+    assert all(wilson_interval(n, n)[1] == 1.0 and wilson_interval(0, n)[0] == 0.0 for n in range(1, 200))
 
 
 # about 700 s alone; 1,801 s measured beside a training run, past the suite's 900 s limit

@@ -21,7 +21,8 @@ def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float,
         return 0.0, 1.0
     p = successes / n
     centre, half = p + z * z / (2 * n), z * (p * (1 - p) / n + z * z / (4 * n * n)) ** 0.5
-    return max(0.0, (centre - half) / (1 + z * z / n)), min(1.0, (centre + half) / (1 + z * z / n))
+    # it holds p: at n/n the rounding would put the upper end just below 1 (and the report's error bar below 0)
+    return max(0.0, min(p, (centre - half) / (1 + z * z / n))), min(1.0, max(p, (centre + half) / (1 + z * z / n)))
 
 
 def summarize(records: list[dict], stages: int, latencies: list[float], *, generator_seed: int = 0) -> dict:
