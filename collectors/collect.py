@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import json
 import multiprocessing
-import os
 import re
 import signal
 import threading
@@ -36,6 +35,7 @@ from nativemem_rl.envs import SCENE_LABEL_KEY, VIEWS, scene_labels, strip_privil
 from nativemem_rl.envs.factory import make_scheduled_env
 from nativemem_rl.envs.maniskill_env import check_task, episode_seed, invalid_reason
 from . import frames_later
+from .disk import write_text
 from .fields import from_dict
 from .folder_lock import lock_folder
 from .mcap_episodes import SIM_STATE_KEY, EpisodeFileError, read_metadata, write_episode
@@ -360,8 +360,6 @@ def _record_invalid(cfg: CollectConfig, out: Path, index: int, trajectory, resul
     marker = {"task": cfg.task, "episode_index": index, "seed": episode_seed(index, cfg.seed),
               "collection_seed": cfg.seed, **_behaviour(cfg), **behaviour, "step": step, "reason": reason}
     path = invalid_path(out, index)
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(marker, indent=2))
-    os.replace(tmp, path)
+    write_text(path, json.dumps(marker, indent=2), what="invalid-episode marker")
     result.invalid[index] = reason
     tqdm.write(f"collect {cfg.task}: episode {index} is invalid and not stored ({reason}); see {path}")

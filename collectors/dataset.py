@@ -37,6 +37,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import SliceSampler, TensorDictReplayBuffer, TensorStorage
 from torchrl.data.replay_buffers.samplers import Sampler
 
+from .disk import DiskFullError, check_space, free_space, is_disk_full, reserve, sync_file
 from .folder_lock import LOCK_FILE, lock_folder
 from .frames_later import FramesLaterError, check_has_frames
 from .mcap_episodes import EpisodeFileError, check_episode, read_episode
@@ -47,6 +48,7 @@ CACHE_VERSION = 2  # 2: the rows memory-mapped once (1: a replay buffer's dump, 
 # Token caches (nativemem_rl.train.token_cache) survive a rebuild: stale then, they are updated episode by episode.
 TOKEN_CACHES = "tokens_*.safetensors"
 SCENE_KEY = ("label", "scene")
+BLOCK = 4096  # a filesystem block: each file of a build takes whole ones
 # What a learner reads per step; next-step images are the next row's images.
 STEP_KEYS = [("observation", "image"), ("observation", "wrist_image"), ("observation", "state"), "action",
              ("expert", "action"), SCENE_KEY, ("next", "reward"), ("next", "done"), ("next", "terminated"),
@@ -321,8 +323,14 @@ def _build_locked(src: Path, out: Path, *, skip_bad: bool, force: bool) -> Build
         entries.append(_entry(name, sums[name], meta, start, td.shape[0]))
         start += td.shape[0]
     rows = _pad_scene_labels(rows)
+    manifest = {"version": CACHE_VERSION, "source": str(src.resolve()), "files": entries,
+                "instructions": instructions, "total_steps": start, "skipped": skipped}
+    manifest_text = json.dumps(manifest, indent=2)
     # The new build is written beside ``out`` (a scratch folder of this build's own name) and swapped in: only
-    # the old build's own manifest and storage are removed, and only once the new one is complete.
+    # the old build's own manifest and storage are removed, and only once the new one is complete. So the free
+    # space must hold the whole new build beside the old one: checked before anything is written.
+    need = _build_bytes(rows[0][:1].expand(start)) + _blocks(len(manifest_text))
+    check_space(out, need, what="dataset build")
     tmp = out.with_name(f".{out.name}.building")
     shutil.rmtree(tmp, ignore_errors=True)
     try:
@@ -330,16 +338,33 @@ def _build_locked(src: Path, out: Path, *, skip_bad: bool, force: bool) -> Build
         # tensordict's cat into the new files (out=): each key is copied once, straight to disk, with no
         # concatenated copy of all episodes in memory, and the new build holds no view of the previous one.
         data = rows[0][:1].expand(start).memmap_like(tmp / STORAGE_DIR)
+        for file in (tmp / STORAGE_DIR).rglob("*.memmap"):  # the files are sparse: a write through the map
+            reserve(file)  # onto a full disk would end the process with SIGBUS, an allocation fails cleanly
         torch.cat(rows, 0, out=data)
-        manifest = {"version": CACHE_VERSION, "source": str(src.resolve()), "files": entries,
-                    "instructions": instructions, "total_steps": int(data.shape[0]), "skipped": skipped}
-        (tmp / MANIFEST).write_text(json.dumps(manifest, indent=2))
-    except BaseException:
+        (tmp / MANIFEST).write_text(manifest_text)
+        for file in tmp.rglob("*"):
+            if file.is_file():
+                sync_file(file)
+    except BaseException as err:
         shutil.rmtree(tmp, ignore_errors=True)
+        if is_disk_full(err) and not isinstance(err, DiskFullError):
+            raise DiskFullError(out, need, free_space(out.parent), what="dataset build") from err
         raise
     _swap_in(tmp, out)
     return BuildResult(True, len(entries), int(data.shape[0]), added, changed, removed, skipped,
                        read=len(entries) - len(reusable), reused=len(reusable))
+
+
+def _blocks(size: int) -> int:
+    return -(-size // BLOCK) * BLOCK
+
+
+def _build_bytes(template: TensorDictBase) -> int:
+    """The space a build's storage of these rows takes: a file of whole blocks per key, and a ``meta.json``
+    (about a block) per nested TensorDict."""
+    keys = template.keys(include_nested=True, leaves_only=True)
+    folders = {key[:-1] for key in keys if isinstance(key, tuple)} | {()}
+    return sum(_blocks(template.get(key).nbytes) for key in keys) + BLOCK * len(folders)
 
 
 def _swap_in(new: Path, out: Path) -> None:

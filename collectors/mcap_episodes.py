@@ -45,7 +45,6 @@ from __future__ import annotations
 
 import io
 import json
-import os
 from importlib import metadata as importlib_metadata
 from pathlib import Path
 
@@ -63,6 +62,8 @@ from mcap_protobuf.decoder import DecoderFactory
 from mcap_protobuf.schema import register_schema
 from PIL import Image
 from tensordict import NonTensorStack, TensorDict, TensorDictBase
+
+from .disk import write_bytes
 
 CAMERA_TOPICS = {("observation", "image"): "/camera/base", ("observation", "wrist_image"): "/camera/wrist"}
 STATE_TOPIC, ACTION_TOPIC, EXPERT_TOPIC = "/robot/state", "/action", "/expert/action"
@@ -127,8 +128,10 @@ def write_episode(path: str | Path, episode: TensorDictBase, meta: dict, *, imag
                   jpeg_quality: int = 90) -> Path:
     """Write one episode ([T] TensorDict, time-major, no privileged keys) atomically.
 
-    The file appears under its final name only once complete: it is written to a
-    temporary name in the same folder and renamed.
+    The episode is encoded in memory, so its exact size is checked against the free space before anything
+    is written (``disk.write_bytes``); the file appears under its final name only once complete and
+    synced: it is written to a temporary name in the same folder and renamed. A full disk is a
+    ``DiskFullError`` naming the file and its size, with no partial file left.
     """
     if image_format not in ("png", "jpeg"):
         raise ValueError(f"image_format must be 'png' or 'jpeg', got {image_format!r}")
@@ -138,97 +141,89 @@ def write_episode(path: str | Path, episode: TensorDictBase, meta: dict, *, imag
                                      "(a zero-length episode holds no step)")
     freq = float(meta.get("control_freq", 20))
     length = episode.shape[0]
-    tmp = path.with_name(f".{path.name}.tmp")
-    try:
-        _write_file(tmp, episode, meta, freq, length, image_format, jpeg_quality)
-    except BaseException:  # an interrupted or failed write leaves no partial file behind
-        tmp.unlink(missing_ok=True)
-        raise
-    os.replace(tmp, path)
-    return path
+    stream = io.BytesIO()
+    _write_file(stream, episode, meta, freq, length, image_format, jpeg_quality)
+    return write_bytes(path, stream.getvalue(), what="episode file")
 
 
-def _write_file(tmp: Path, episode: TensorDictBase, meta: dict, freq: float, length: int, image_format: str,
+def _write_file(stream, episode: TensorDictBase, meta: dict, freq: float, length: int, image_format: str,
                 jpeg_quality: int) -> None:
-    with open(tmp, "wb") as stream:
-        # enable_data_crcs: the metadata and header records sit outside the chunks, whose own CRCs
-        # do not cover them; without the data-section CRC a flipped byte there is read silently.
-        writer = Writer(stream, enable_data_crcs=True)
-        writer.start(profile="", library="nativemem_rl")
-        channels = {}
+    # enable_data_crcs: the metadata and header records sit outside the chunks, whose own CRCs
+    # do not cover them; without the data-section CRC a flipped byte there is read silently.
+    writer = Writer(stream, enable_data_crcs=True)
+    writer.start(profile="", library="nativemem_rl")
+    channels = {}
 
-        def channel(topic, cls):
-            if topic not in channels:
-                schema_id = register_schema(writer, cls)
-                channels[topic] = writer.register_channel(topic=topic, message_encoding=MessageEncoding.Protobuf,
-                                                          schema_id=schema_id)
-            return channels[topic]
+    def channel(topic, cls):
+        if topic not in channels:
+            schema_id = register_schema(writer, cls)
+            channels[topic] = writer.register_channel(topic=topic, message_encoding=MessageEncoding.Protobuf,
+                                                      schema_id=schema_id)
+        return channels[topic]
 
-        def put(topic, cls, msg, step):
-            t = _ns(step, freq)
-            # deterministic: a Struct's fields (a protobuf map) in sorted order, not in the process's hash order,
-            # so the same episode gives the same bytes in every process (a rebuild sees it unchanged)
-            writer.add_message(channel(topic, cls), log_time=t, publish_time=t,
-                               data=msg.SerializeToString(deterministic=True))
+    def put(topic, cls, msg, step):
+        t = _ns(step, freq)
+        # deterministic: a Struct's fields (a protobuf map) in sorted order, not in the process's hash order,
+        # so the same episode gives the same bytes in every process (a rebuild sees it unchanged)
+        writer.add_message(channel(topic, cls), log_time=t, publish_time=t,
+                           data=msg.SerializeToString(deterministic=True))
 
-        keys = episode.keys(include_nested=True)
-        for key, topic in CAMERA_TOPICS.items():
-            if key not in keys:
-                continue
-            frames = torch.cat([episode.get(key), episode.get(("next", *key))[-1:]])
-            for t, frame in enumerate(frames):
-                msg = CompressedImage(frame_id=topic.rsplit("/", 1)[1], format=image_format,
-                                      data=_encode_image(frame, image_format, jpeg_quality))
-                msg.timestamp.FromNanoseconds(_ns(t, freq))
-                put(topic, CompressedImage, msg, t)
-        states = torch.cat([episode.get(("observation", "state")), episode.get(("next", "observation", "state"))[-1:]])
-        for t, state in enumerate(states):
-            put(STATE_TOPIC, Struct, _struct(state=state.double()), t)
-        for t, action in enumerate(episode.get("action")):
-            put(ACTION_TOPIC, Struct, _struct(action=action.double()), t)
-        if ("expert", "action") in keys:
-            for t, action in enumerate(episode.get(("expert", "action"))):
-                put(EXPERT_TOPIC, Struct, _struct(action=action.double()), t)
-        if SCENE_KEY in keys:
-            for t, labels in enumerate(episode.get(SCENE_KEY)):
-                put(SCENE_TOPIC, Struct, _struct(scene=labels.double()), t)
-        sim_state_dim = None
-        if SIM_STATE_KEY in keys:
-            sim = torch.cat([episode.get(SIM_STATE_KEY), episode.get(("next", *SIM_STATE_KEY))[-1:]])
-            sim_state_dim = sim.shape[-1]
-            for t, state in enumerate(sim.float().cpu().numpy().astype("<f4")):
-                put(SIM_STATE_TOPIC, BytesValue, BytesValue(value=state.tobytes()), t)
-        nxt = episode.get("next")
-        # message 0 is the state after reset (root of step 0), message t+1 the outcome of step t
-        first = {k: episode.get(k)[0].reshape(()).item() if k in episode.keys() else 0 for k in STEP_FIELDS}
-        put(STEP_TOPIC, Struct, _struct(**first), 0)
-        for t in range(length):
-            put(STEP_TOPIC, Struct, _struct(**{k: nxt.get(k)[t].reshape(()).item() for k in STEP_FIELDS}), t + 1)
+    keys = episode.keys(include_nested=True)
+    for key, topic in CAMERA_TOPICS.items():
+        if key not in keys:
+            continue
+        frames = torch.cat([episode.get(key), episode.get(("next", *key))[-1:]])
+        for t, frame in enumerate(frames):
+            msg = CompressedImage(frame_id=topic.rsplit("/", 1)[1], format=image_format,
+                                  data=_encode_image(frame, image_format, jpeg_quality))
+            msg.timestamp.FromNanoseconds(_ns(t, freq))
+            put(topic, CompressedImage, msg, t)
+    states = torch.cat([episode.get(("observation", "state")), episode.get(("next", "observation", "state"))[-1:]])
+    for t, state in enumerate(states):
+        put(STATE_TOPIC, Struct, _struct(state=state.double()), t)
+    for t, action in enumerate(episode.get("action")):
+        put(ACTION_TOPIC, Struct, _struct(action=action.double()), t)
+    if ("expert", "action") in keys:
+        for t, action in enumerate(episode.get(("expert", "action"))):
+            put(EXPERT_TOPIC, Struct, _struct(action=action.double()), t)
+    if SCENE_KEY in keys:
+        for t, labels in enumerate(episode.get(SCENE_KEY)):
+            put(SCENE_TOPIC, Struct, _struct(scene=labels.double()), t)
+    sim_state_dim = None
+    if SIM_STATE_KEY in keys:
+        sim = torch.cat([episode.get(SIM_STATE_KEY), episode.get(("next", *SIM_STATE_KEY))[-1:]])
+        sim_state_dim = sim.shape[-1]
+        for t, state in enumerate(sim.float().cpu().numpy().astype("<f4")):
+            put(SIM_STATE_TOPIC, BytesValue, BytesValue(value=state.tobytes()), t)
+    nxt = episode.get("next")
+    # message 0 is the state after reset (root of step 0), message t+1 the outcome of step t
+    first = {k: episode.get(k)[0].reshape(()).item() if k in episode.keys() else 0 for k in STEP_FIELDS}
+    put(STEP_TOPIC, Struct, _struct(**first), 0)
+    for t in range(length):
+        put(STEP_TOPIC, Struct, _struct(**{k: nxt.get(k)[t].reshape(()).item() for k in STEP_FIELDS}), t + 1)
 
-        def event(text, step):
-            msg = Log(level=Log.INFO, message=text, name="task")
-            msg.timestamp.FromNanoseconds(_ns(step, freq))
-            put(EVENT_TOPIC, Log, msg, step)
+    def event(text, step):
+        msg = Log(level=Log.INFO, message=text, name="task")
+        msg.timestamp.FromNanoseconds(_ns(step, freq))
+        put(EVENT_TOPIC, Log, msg, step)
 
-        event(f"instruction: {meta.get('instruction', '')}", 0)
-        stages = nxt.get("stage").reshape(-1)
-        previous = int(episode.get("stage").reshape(-1)[0]) if "stage" in episode.keys() else 0
-        for t, stage in enumerate(stages.tolist()):
-            if stage != previous:
-                event(f"stage: S{stage}", t + 1)
-                previous = stage
-        if bool(nxt.get("success")[-1]):
-            event("success", length)
-        elif bool(nxt.get("fail")[-1]):
-            event("fail", length)
-        # what this file holds wins over ``meta`` (which may be the metadata of an episode read back)
-        full_meta = {"packages": package_versions(), **meta, "format_version": FORMAT_VERSION, "length": length,
-                     "image_format": image_format, "views": [CAMERA_TOPICS[k] for k in CAMERA_TOPICS if k in keys],
-                     "topics": sorted(channels), **({"sim_state_dim": sim_state_dim} if sim_state_dim else {})}
-        writer.add_metadata("episode", {k: json.dumps(full_meta[k], sort_keys=True) for k in sorted(full_meta)})
-        writer.finish()
-        stream.flush()
-        os.fsync(stream.fileno())
+    event(f"instruction: {meta.get('instruction', '')}", 0)
+    stages = nxt.get("stage").reshape(-1)
+    previous = int(episode.get("stage").reshape(-1)[0]) if "stage" in episode.keys() else 0
+    for t, stage in enumerate(stages.tolist()):
+        if stage != previous:
+            event(f"stage: S{stage}", t + 1)
+            previous = stage
+    if bool(nxt.get("success")[-1]):
+        event("success", length)
+    elif bool(nxt.get("fail")[-1]):
+        event("fail", length)
+    # what this file holds wins over ``meta`` (which may be the metadata of an episode read back)
+    full_meta = {"packages": package_versions(), **meta, "format_version": FORMAT_VERSION, "length": length,
+                 "image_format": image_format, "views": [CAMERA_TOPICS[k] for k in CAMERA_TOPICS if k in keys],
+                 "topics": sorted(channels), **({"sim_state_dim": sim_state_dim} if sim_state_dim else {})}
+    writer.add_metadata("episode", {k: json.dumps(full_meta[k], sort_keys=True) for k in sorted(full_meta)})
+    writer.finish()
 
 
 def _decode_image(msg, path, topic) -> torch.Tensor:

@@ -17,6 +17,8 @@ import numpy as np
 import torch
 from tensordict import TensorDictBase
 
+from .disk import atomic_file
+
 VIEW_KEYS = (("observation", "image"), ("observation", "wrist_image"))
 CODECS = ("libx264", "mpeg4")  # first one the wheel has wins
 
@@ -57,24 +59,23 @@ def write_video(path: str | Path, frames: torch.Tensor, fps: float = 20, *, crf:
     path.parent.mkdir(parents=True, exist_ok=True)
     codec = codec or video_codec()
     rate = Fraction(fps).limit_denominator(1000)
-    tmp = path.with_name(f".{path.name}.tmp.mp4")
-    with av.open(str(tmp), "w") as container:
-        stream = container.add_stream(codec, rate=rate)
-        stream.height, stream.width = int(frames.shape[2]), int(frames.shape[3])
-        stream.pix_fmt = pix_fmt
-        options = {"crf": str(crf)} if codec == "libx264" else {}
-        if gop is not None:
-            options["g"] = str(gop)
-        if codec == "mpeg4":
-            stream.bit_rate = 4_000_000
-        stream.options = options
-        stream.time_base = 1 / rate
-        for t, chw in enumerate(frames.permute(0, 2, 3, 1).contiguous().numpy()):
-            frame = av.VideoFrame.from_ndarray(chw, format="rgb24")
-            frame.pts = t
-            container.mux(stream.encode(frame))
-        container.mux(stream.encode())
-    tmp.replace(path)
+    with atomic_file(path, what="video", suffix=".mp4") as tmp:  # the container format goes by the extension
+        with av.open(str(tmp), "w") as container:
+            stream = container.add_stream(codec, rate=rate)
+            stream.height, stream.width = int(frames.shape[2]), int(frames.shape[3])
+            stream.pix_fmt = pix_fmt
+            options = {"crf": str(crf)} if codec == "libx264" else {}
+            if gop is not None:
+                options["g"] = str(gop)
+            if codec == "mpeg4":
+                stream.bit_rate = 4_000_000
+            stream.options = options
+            stream.time_base = 1 / rate
+            for t, chw in enumerate(frames.permute(0, 2, 3, 1).contiguous().numpy()):
+                frame = av.VideoFrame.from_ndarray(chw, format="rgb24")
+                frame.pts = t
+                container.mux(stream.encode(frame))
+            container.mux(stream.encode())
     return path
 
 

@@ -146,10 +146,10 @@ def test_a_failed_build_leaves_no_scratch_folder_and_the_old_cache(demos, tmp_pa
     before = snapshot(cache)
     import nativemem_rl.collectors.dataset as dataset_module
 
-    def disk_full(*args, **kwargs):  # a write that fails half-way (stands in for a full disk)
-        raise OSError(28, "No space left on device")
-    monkeypatch.setattr(dataset_module.json, "dumps", disk_full)
-    with pytest.raises(OSError, match="No space"):
+    def disk_full(*args, **kwargs):  # a build that fails half-way, its scratch folder begun (a real full disk:
+        raise OSError(28, "No space left on device")  # tests/test_disk_full.py, on a small tmpfs)
+    monkeypatch.setattr(dataset_module, "reserve", disk_full)
+    with pytest.raises(OSError, match=f"no space left on the device for {cache} \\(dataset build\\)"):
         build_cache(demos, cache, force=True)
     assert snapshot(cache) == before and sorted(p.name for p in tmp_path.iterdir()) == ["cache"]
 

@@ -11,8 +11,11 @@ import torch
 from tensordict import TensorDictBase
 from torchrl.collectors import bootstrap_estimate, paired_comparison
 
+from ..collectors.disk import atomic_files
 from ..collectors.video import video_links
 from .episodes import STUCK_STEPS
+
+FIGURE_BYTES = 100_000  # about what one report figure (a PNG) takes: part of the space checked before writing
 
 
 def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float, float]:
@@ -104,14 +107,20 @@ def plot_report(report: dict, path: Path) -> Path:
 
 
 def write_report(report: dict, kept: list[TensorDictBase], out: Path) -> None:
+    """``eval.json``, ``eval.md``, ``eval.png`` and (with ``kept`` episodes) ``episodes.png`` in ``out``, all or
+    none: each is written under a temporary name and all are renamed once every one is complete, so a full disk
+    leaves the previous report whole (``disk.atomic_files``); the text files' size is checked first."""
     from .visualize import contact_sheet
 
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "eval.json").write_text(json.dumps(report, indent=2))
-    (out / "eval.md").write_text(markdown(report))
-    plot_report(report, out / "eval.png")
-    if kept:
-        contact_sheet([(f"ep {int(t['episode_index'][0])}", t) for t in kept], out / "episodes.png")
+    names = ["eval.json", "eval.md", "eval.png", *(["episodes.png"] if kept else [])]
+    text = [json.dumps(report, indent=2).encode(), markdown(report).encode()]
+    with atomic_files([out / name for name in names], need=sum(map(len, text)) + FIGURE_BYTES * (len(names) - 2),
+                      what="eval report", suffix=None) as tmps:
+        for tmp, data in zip(tmps, text):
+            tmp.write_bytes(data)
+        plot_report(report, tmps[2])
+        if kept:
+            contact_sheet([(f"ep {int(t['episode_index'][0])}", t) for t in kept], tmps[3])
 
 
 def compare(first: dict, second: dict) -> dict:

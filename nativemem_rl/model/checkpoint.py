@@ -14,13 +14,16 @@ against the model the config builds; a mismatch names the tensor.
 a damaged or altered file is an error naming it (safetensors itself checks only the
 header, not the tensor bytes). A checkpoint written before checksums were recorded
 (no ``"sha256"``) still loads, with a warning that it cannot be verified.
+
+Each file is written under a temporary name and renamed once complete (``collectors.disk``), the weights'
+size checked against the free space first: a full disk is a ``DiskFullError`` naming the file, and leaves
+the previous file. (A training run writes the whole folder under a temporary name: ``train.checkpointing``.)
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
-import os
 import warnings
 from pathlib import Path
 
@@ -29,6 +32,7 @@ from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 from torch import nn
 
+from ..collectors.disk import atomic_file, check_space
 from .config import NativeMemConfig
 from .language import Vocabulary
 from .memory_tokenizer import MemoryTokenizer
@@ -57,10 +61,15 @@ def weights_hash(module: nn.Module) -> str:
     return digest.hexdigest()
 
 
-def _write(path: Path, write) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    write(tmp)
-    os.replace(tmp, path)
+def _write(path: Path, write, need: int | None = None) -> None:
+    with atomic_file(path, need=need, what="checkpoint") as tmp:  # a full disk leaves the previous file
+        write(tmp)
+
+
+def checkpoint_bytes(policy: NativeMemPolicy, tokenizer: MemoryTokenizer | None = None) -> int:
+    """About what ``save_checkpoint`` writes: the weights plus a margin for the header and the JSON files."""
+    modules = [policy] + ([tokenizer] if tokenizer is not None else [])
+    return sum(v.nbytes for m in modules for v in m.state_dict().values()) + 1_000_000
 
 
 def save_checkpoint(folder: str | Path, policy: NativeMemPolicy, tokenizer: MemoryTokenizer | None = None, *,
@@ -75,8 +84,10 @@ def save_checkpoint(folder: str | Path, policy: NativeMemPolicy, tokenizer: Memo
             "has_tokenizer": tokenizer is not None, "extra": extra or {}}
     if tokenizer is not None:
         meta["tokenizer_pool"] = tokenizer.pool
+    check_space(folder, checkpoint_bytes(policy, tokenizer), what="checkpoint")  # before any file is written
     _write(folder / WEIGHTS, lambda p: save_file(tensors, str(p), metadata={"format": FORMAT,
-                                                                            "version": str(VERSION)}))
+                                                                            "version": str(VERSION)}),
+           need=sum(t.nbytes for t in tensors.values()))
     _write(folder / VOCABULARY, lambda p: policy.vocabulary.save(p))
     meta["sha256"] = {name: file_sha256(folder / name) for name in CHECKED}
     _write(folder / CONFIG, lambda p: p.write_text(json.dumps(meta, indent=2)))  # last: it vouches for the others

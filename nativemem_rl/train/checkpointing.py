@@ -12,7 +12,8 @@ from torch.optim.swa_utils import AveragedModel
 from torchrl.trainers import Trainer
 
 from ..collectors.dataset import HistorySampler
-from ..model.checkpoint import CheckpointError, read_meta, save_checkpoint, weights_hash
+from ..collectors.disk import atomic_folder
+from ..model.checkpoint import CheckpointError, checkpoint_bytes, read_meta, save_checkpoint, weights_hash
 from .config import TrainConfig
 from .ddp import Ranks, gather
 from .hooks import TrainLog
@@ -72,29 +73,46 @@ class Checkpointer:
                 **({"token_cache": self.stage.info.get("token_cache")} if self.stage.memory == "cached" else {})}
 
     def save(self, step: int) -> Path:
+        """Write ``checkpoints/step_N`` whole or not at all: it is filled under a temporary name and renamed,
+        its size checked first; older checkpoints are removed (and ``out/model`` replaced) only after it is
+        complete, so a save that fails half-way (a full disk) leaves the previous checkpoint as it was."""
         folder = checkpoint_dir(self.out, step)
         ranks = gather({"torch_rng": torch.get_rng_state(), "sampler": self.sampler.state_dict()})
         if not self.ranks.main:
             return folder
+        for stale in (self.out / "checkpoints").glob(".step_*.tmp"):  # left by a killed save
+            shutil.rmtree(stale, ignore_errors=True)
         weights = {"weights": "raw"} if self.average is not None else {}
-        save_checkpoint(folder, self.stage.policy, self.stage.tokenizer, extra={**self.extra(step), **weights})
         trainer = self.trainer.state_dict()
         trainer.pop("loss_module")  # the weights are model.safetensors
         state = {"version": STATE_VERSION, "step": step, "world_size": self.ranks.world, "trainer": trainer,
                  "ranks": ranks}
-        tmp = folder / f".{STATE_FILE}.tmp"
-        torch.save(state, tmp)
-        tmp.replace(folder / STATE_FILE)
+        need = checkpoint_bytes(self.stage.policy, self.stage.tokenizer) + tensor_bytes(state) + 1_000_000
+        with atomic_folder(folder, need=need, what=f"checkpoint of step {step}") as tmp:
+            save_checkpoint(tmp, self.stage.policy, self.stage.tokenizer, extra={**self.extra(step), **weights})
+            with open(tmp / STATE_FILE, "wb") as f:  # a file object: a full disk is then an OSError under torch's
+                torch.save(state, f)                   # RuntimeError (with a path it is a bare iostream error)
         self.saved.append(str(folder))
         for old in sorted((self.out / "checkpoints").glob("step_*"))[:-self.cfg.run.keep_checkpoints]:
             shutil.rmtree(old, ignore_errors=True)
         if step >= self.cfg.optim.steps:
-            final = self.out / MODEL_DIR
-            shutil.rmtree(final, ignore_errors=True)
             policy, tokenizer = evaluated_weights(self.stage, self.average)
             weights = {"weights": "ema", "ema_decay": self.cfg.optim.ema_decay} if self.average is not None else {}
-            save_checkpoint(final, policy, tokenizer, extra={**self.extra(step), **weights})
+            with atomic_folder(self.out / MODEL_DIR, need=checkpoint_bytes(policy, tokenizer),
+                               what="the finished model") as tmp:  # the previous out/model stays until then
+                save_checkpoint(tmp, policy, tokenizer, extra={**self.extra(step), **weights})
         return folder
+
+
+def tensor_bytes(obj) -> int:
+    """The bytes of every tensor in a nested state (dicts, lists, tuples): about what ``torch.save`` writes."""
+    if isinstance(obj, torch.Tensor):
+        return obj.nbytes
+    if isinstance(obj, dict):
+        return sum(tensor_bytes(v) for v in obj.values())
+    if isinstance(obj, (list, tuple)):
+        return sum(tensor_bytes(v) for v in obj)
+    return 0
 
 
 def load_trainer_state(folder: Path) -> dict:

@@ -21,13 +21,13 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 from pathlib import Path
 
 import torch
 from safetensors.torch import safe_open, save_file
 from tqdm import tqdm
 
+from ..collectors.disk import atomic_file, check_space
 from ..memory.schedule import MemorySchedule
 from ..model.checkpoint import load_checkpoint, weights_hash
 from ..model.memory_tokenizer import MemoryTokenizer
@@ -122,6 +122,10 @@ def write_token_cache(tokenizer_checkpoint: str | Path, dataset_cache: str | Pat
             old, old_starts = stale_rows(path, digest, views)
     layout = episode_layout(dataset.manifest)
     tokens = torch.empty(len(dataset), len(views), tokenizer.token_dim)
+    # its size is known before any row is computed: q̂ plus the metadata (the layout and a few hashes), written
+    # beside the stale file (kept until the new one is whole)
+    need = tokens.nbytes + len(json.dumps(layout)) + 16384
+    check_space(path, need, what="q̂ token cache")
     todo = []
     for episode in layout:
         start, length = old_starts.get(_same_file(episode)), episode["length"]
@@ -135,9 +139,8 @@ def write_token_cache(tokenizer_checkpoint: str | Path, dataset_cache: str | Pat
             "rows": str(tokens.shape[0]), "dataset_manifest": manifest_digest(dataset_cache),
             "episodes": json.dumps(layout), "tokenizer_checkpoint": str(Path(tokenizer_checkpoint).resolve()),
             "memory_schedule": json.dumps(schedule.to_dict())}
-    tmp = path.with_name(f".{path.name}.tmp")
-    save_file({"q_hat": tokens}, str(tmp), metadata=meta)
-    os.replace(tmp, path)
+    with atomic_file(path, need=need, what="q̂ token cache") as tmp:
+        save_file({"q_hat": tokens}, str(tmp), metadata=meta)
     computed = sum(e["length"] for e in todo)
     return {"path": str(path), "tokenizer_hash": digest, "rows": tokens.shape[0], "views": list(views),
             "token_dim": tokens.shape[-1], "memory_schedule": schedule.to_dict(), "computed": True, "reused_rows": tokens.shape[0] - computed,
