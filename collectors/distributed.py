@@ -9,8 +9,8 @@ collect without waiting for instructions; ``RPCCollector`` drives the workers by
 ``"mp"`` (processes on this machine, rank 0 at ``localhost``), ``"submitit"`` (SLURM jobs on
 other machines) or ``"submitit_delayed"``. docs/SCALING.md has the commands.
 ``kind="ray"`` is TorchRL's ``RayCollector`` instead: one Ray actor per worker, on the Ray cluster
-at ``ray_address`` or, by default, a local one started on loopback (no dashboard, a small object
-store), shut down with the collector.
+at ``ray_address`` or, by default, a new local one on loopback (``RAY_LOCAL_INIT``, see
+``_ray_on_loopback``), shut down with the collector.
 
 Worker ``w`` either plays free episodes (``seeds[w]``) or the episode indices ``schedules[w]``
 (each reset with ``episode_seed(index, seed)``, as collection and the evaluator do, so a
@@ -19,7 +19,10 @@ distributed evaluation meets the same held-out episodes as a local one).
 
 from __future__ import annotations
 
+import contextlib
 import functools
+import os
+import warnings
 
 import torch
 
@@ -29,10 +32,19 @@ from nativemem_rl.envs.maniskill_env import ManiSkillEnv
 from .policies import make_policy
 
 KINDS = ("distributed", "distributed-sync", "rpc", "ray")
-# a local Ray cluster on loopback: nothing listens beyond this machine, no dashboard, a small object store
-RAY_LOCAL_INIT = {"address": None, "_node_ip_address": "127.0.0.1", "include_dashboard": False,
-                  "object_store_memory": 128 * 1024**2, "ignore_reinit_error": True, "log_to_driver": True,
-                  "configure_logging": False}
+# The local Ray cluster of kind="ray" when no ray_address is given (ray.init kwargs, num_cpus=workers added):
+# - address "local": always a new cluster of this process. With None, ray.init joins whatever cluster RAY_ADDRESS
+#   or /tmp/ray/ray_current_cluster names, or any running gcs_server: on a shared machine, someone else's.
+# - worker_niceness 0: Ray starts its workers at nice 15, which on a busy machine starves the actors (first
+#   batch 184 s instead of 38 s, docs/SCALING.md). The actors do all the collecting, as the mp-launched
+#   workers of the other kinds do, so they run at the driver's priority.
+# - no dashboard, a 128 MiB object store (batches are small), worker logs kept in Ray's session folder rather
+#   than echoed with each actor's repr; errors in an actor still reach the driver as exceptions.
+# Binding to loopback is _ray_on_loopback's part.
+RAY_LOCAL_INIT = {"address": "local", "include_dashboard": False, "object_store_memory": 128 * 1024**2,
+                  "log_to_driver": False, "configure_logging": False, "_system_config": {"worker_niceness": 0}}
+# Ray's single-machine switch: with it off, 127.0.0.1 stays 127.0.0.1 (see _ray_on_loopback)
+RAY_SINGLE_MACHINE_ENV = "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"
 LAUNCHERS = ("mp", "submitit", "submitit_delayed")
 
 
@@ -92,8 +104,9 @@ def make_distributed_collector(task: str, *, workers: int = 2, policy="expert", 
             ``[workers, frames_per_batch // workers]``).
         launcher, backend, tcp_port: TorchRL's; rank 0 listens on ``tcp_port`` (and the TCPStore on
             ``tcp_port + 1`` for ``"distributed"``). Not used by ``"ray"``.
-        ray_address, ray_init: ``"ray"`` only: the cluster to join (default: start a local one with
-            ``RAY_LOCAL_INIT``, ``num_cpus=workers``), and more ``ray.init`` kwargs.
+        ray_address, ray_init: ``"ray"`` only: the cluster to join (``"HOST:PORT"``, or ``"auto"`` for the one
+            ``ray start`` left on this machine; default: a new local one on loopback, ``RAY_LOCAL_INIT`` with
+            ``num_cpus=workers``), and more ``ray.init`` kwargs (merged over those).
         seed: worker ``w`` is seeded ``seed + w`` (free episodes) or plays ``schedules[w]`` with
             episode seeds of ``seed``.
     """
@@ -125,19 +138,53 @@ def make_distributed_collector(task: str, *, workers: int = 2, policy="expert", 
     return _sync_collector_class()(make_envs, **common)
 
 
+@contextlib.contextmanager
+def _ray_on_loopback():
+    """While a local cluster starts: Ray keeps 127.0.0.1 as the node address, so it binds loopback only.
+
+    Ray (2.61, ``ray._private.services.resolve_ip_for_localhost``) replaces 127.0.0.1 by this machine's
+    routable address, in ``ray.init(_node_ip_address="127.0.0.1")`` and ``ray start --node-ip-address
+    127.0.0.1`` alike, and its GCS, raylet and workers then listen on every interface (measured: ``*:PORT``).
+    It keeps loopback only in its single-machine mode, ``RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=0``, which it reads
+    once, when ``ray`` is imported, and ``import torchrl`` imports ``ray``. So the flag read then
+    (``ray._private.ray_constants.ENABLE_RAY_CLUSTER``) is turned off for the start and put back after; the
+    variable is set too, for the processes the start spawns. A driver joining a cluster elsewhere
+    (``ray_address``) never goes through this.
+    """
+    from ray._private import ray_constants
+
+    flag, env = getattr(ray_constants, "ENABLE_RAY_CLUSTER", True), os.environ.get(RAY_SINGLE_MACHINE_ENV)
+    ray_constants.ENABLE_RAY_CLUSTER = False
+    os.environ[RAY_SINGLE_MACHINE_ENV] = "0"
+    try:
+        yield
+    finally:
+        ray_constants.ENABLE_RAY_CLUSTER = flag
+        if env is None:
+            os.environ.pop(RAY_SINGLE_MACHINE_ENV, None)
+        else:
+            os.environ[RAY_SINGLE_MACHINE_ENV] = env
+
+
 def _ray_collector(make_envs, policy_factory, *, workers: int, frames_per_batch: int, total_frames: int, sync: bool,
                    ray_address: str | None, ray_init: dict | None, **collector_kwargs):
     try:
-        import ray  # noqa: F401
+        import ray
     except ImportError as err:
         raise ImportError(f"kind='ray' needs ray ({err}): pip install ray") from err
     from torchrl.collectors.distributed import RayCollector
 
+    local = ray_address is None and not ray.is_initialized()
     init = dict(RAY_LOCAL_INIT, num_cpus=workers) if ray_address is None else {"address": ray_address}
     init.update(ray_init or {})
-    return RayCollector(make_envs, policy_factory=policy_factory, frames_per_batch=frames_per_batch,
-                        total_frames=total_frames, sync=sync, ray_init_config=init,
-                        remote_configs={"num_cpus": 1}, **collector_kwargs)
+    with _ray_on_loopback() if local else contextlib.nullcontext():
+        collector = RayCollector(make_envs, policy_factory=policy_factory, frames_per_batch=frames_per_batch,
+                                 total_frames=total_frames, sync=sync, ray_init_config=init,
+                                 remote_configs={"num_cpus": 1}, **collector_kwargs)
+    if local and ray.util.get_node_ip_address() != "127.0.0.1":
+        warnings.warn(f"the local Ray cluster listens on {ray.util.get_node_ip_address()}, not only on loopback: "
+                      f"this Ray ignores {RAY_SINGLE_MACHINE_ENV}=0 (see collectors/distributed.py, _ray_on_loopback)")
+    return collector
 
 
-__all__ = ["make_distributed_collector", "KINDS", "LAUNCHERS", "RAY_LOCAL_INIT"]
+__all__ = ["make_distributed_collector", "KINDS", "LAUNCHERS", "RAY_LOCAL_INIT", "RAY_SINGLE_MACHINE_ENV"]
