@@ -2,7 +2,9 @@
 
 Episode ``i`` always gets the reset seed ``episode_seed(i, seed)``, whichever
 worker plays it, so an interrupted collection resumed with ``resume=True``
-completes the set with no duplicate and no gap.
+completes the set with no duplicate and no gap. A task of a benchmark suite (``task_kwargs["suite"]``,
+``nativemem collect --suite``) runs under the suite's controller, reward and wrappers with these collection
+seeds, never the suite's evaluation seeds.
 
 An episode the env marks invalid (``("privileged", "invalid")``: a simulation
 blow-up) is never stored as a demonstration: index ``i`` gets
@@ -33,7 +35,8 @@ from torchrl.envs import Transform, TransformedEnv
 
 from nativemem_rl.envs import SCENE_LABEL_KEY, scene_labels, strip_privileged
 from nativemem_rl.envs.factory import make_scheduled_env
-from nativemem_rl.envs.maniskill_env import check_task, episode_seed, invalid_reason
+from nativemem_rl.envs.maniskill_env import CONTROL_MODE, check_task, invalid_reason
+from nativemem_rl.envs.seeding import reset_seed
 from .fields import from_dict
 from .folder_lock import lock_folder
 from .mcap_episodes import SIM_STATE_KEY, EpisodeFileError, read_metadata, write_episode
@@ -87,10 +90,19 @@ class CollectConfig:
             raise TypeError("collect config: " + "; ".join(bad))
         if not isinstance(self.task_kwargs, dict):
             raise TypeError(f"collect config: task_kwargs={self.task_kwargs!r} (must be a mapping of task options)")
+        suite = self.task_kwargs.get("suite")
         try:
+            if suite is not None:
+                from nativemem_rl.envs.suites import suite_env_kwargs
+
+                suite_env_kwargs(suite, self.task)  # registers the suite's tasks and checks the id
             check_task(self.task)
         except ValueError as err:
             raise ValueError(f"collect config: task: {err}") from err
+        if suite is not None and (self.policy in ("expert", "memory-free") or self.expert_labels or self.beta > 0):
+            from nativemem_rl.envs.suites import suite_expert_error
+
+            raise ValueError(f"collect config: no expert for suite {suite!r}: {suite_expert_error(suite, self.task)}")
         checks = [("episodes", self.episodes >= 1, ">= 1"), ("workers", self.workers >= 1, ">= 1"),
                   ("seed", self.seed >= 0, ">= 0"),
                   ("policy", self.policy in SCRIPTED or is_checkpoint(self.policy),
@@ -107,9 +119,24 @@ class CollectConfig:
         if bad:
             raise ValueError("collect config: " + "; ".join(bad))
         try:
-            episode_seed(self.episodes - 1, self.seed)  # every reset seed must fit ManiSkill's seeding
+            self.reset_seed(self.episodes - 1)  # every reset seed must fit ManiSkill's seeding
         except ValueError as err:
             raise ValueError(f"collect config: {err}") from err
+
+    def reset_seed(self, index: int) -> int:
+        """The seed episode ``index`` is reset with (the env computes the same), which its file records."""
+        return reset_seed(index, self.seed, self.task_kwargs.get("reset_seed_base"))
+
+    def controller(self) -> str:
+        """The control mode the episodes are played with: given, the suite's, or ours."""
+        suite = self.task_kwargs.get("suite")
+        if self.task_kwargs.get("control_mode"):
+            return self.task_kwargs["control_mode"]
+        if suite is not None:
+            from nativemem_rl.envs.suites import suite_env_kwargs
+
+            return suite_env_kwargs(suite, self.task)["control_mode"]
+        return CONTROL_MODE
 
     @classmethod
     def from_yaml(cls, path: str | Path, **overrides) -> "CollectConfig":
@@ -123,6 +150,8 @@ class CollectConfig:
         if old:
             raise KeyError(f"{path}: {old} are no collection settings any more: a checkpoint runs with the memory "
                            "schedule it was trained with (nativemem collect --capacity / --update-every check it)")
+        if isinstance(values.get("task_kwargs"), dict) and "task_kwargs" in overrides:  # flags add task options
+            overrides = {**overrides, "task_kwargs": {**values["task_kwargs"], **overrides["task_kwargs"]}}
         try:
             return from_dict(cls, {**values, **overrides})
         except (KeyError, TypeError, ValueError) as err:
@@ -287,10 +316,10 @@ def _collect_pass(cfg: CollectConfig, run: _Run, out: Path, todo: list[int], res
                 episode.set((*root, *SIM_STATE_KEY), trajectory.get((*root, "privileged", "sim_state")))
             success = bool(episode["next", "success"][-1])
             write_episode(episode_path(out, index), episode, {
-                "task": cfg.task, "episode_index": index, "seed": episode_seed(index, cfg.seed),
+                "task": cfg.task, "episode_index": index, "seed": cfg.reset_seed(index),
                 "collection_seed": cfg.seed, **_behaviour(cfg), **run.behaviour,  # what a resume checks again
                 "env_kwargs": _env_kwargs(cfg),
-                "controller": "pd_ee_delta_pos", "control_freq": CONTROL_FREQ,
+                "controller": cfg.controller(), "control_freq": CONTROL_FREQ,
                 "instruction": episode["language_instruction"][0], "success": success,
             }, image_format=cfg.image_format, jpeg_quality=cfg.jpeg_quality)
             if index < cfg.video:
@@ -332,7 +361,7 @@ def _record_invalid(cfg: CollectConfig, out: Path, index: int, trajectory, resul
     step = int(trajectory["next", "privileged", "invalid"].reshape(-1).nonzero()[0])
     nxt = trajectory["next", "privileged"][step]
     reason = invalid_reason(float(nxt["object_speed"]), float(nxt["object_distance"]), name=nxt.get("blow_up_object", None))
-    marker = {"task": cfg.task, "episode_index": index, "seed": episode_seed(index, cfg.seed),
+    marker = {"task": cfg.task, "episode_index": index, "seed": cfg.reset_seed(index),
               "collection_seed": cfg.seed, **_behaviour(cfg), **behaviour, "step": step, "reason": reason}
     path = invalid_path(out, index)
     tmp = path.with_name(f".{path.name}.tmp")

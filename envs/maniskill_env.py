@@ -22,7 +22,7 @@ from .rendering import LUT_FREE_SHADER_ENV, resolve_render_backend, resolve_sim_
 from .blowup import MAX_OBJECT_SPEED, OBJECT_NAME_BYTES, WORKSPACE_RADIUS, BlowUpCheck, invalid_reason, object_name
 from .checks import (_no_download_prompt, check_assets, check_task, check_views, missing_assets,
                      registered_max_steps, registered_tasks)
-from .seeding import MAX_RESET_SEED, SEED_STRIDE, episode_seed
+from .seeding import MAX_RESET_SEED, SEED_STRIDE, episode_seed, reset_seed
 from .tasks.standard import INSTRUCTIONS, STANDARD_TASKS, standard_task_kwargs
 
 # Our view names -> ManiSkill sensor uid, and the TensorDict key each is written to.
@@ -85,9 +85,11 @@ class ManiSkillEnv(EnvBase):
         wrappers: callables ``gym_env -> gym_env`` applied in order right after ``gym.make``
             (e.g. a suite's own wrappers); the env steps through them.
         suite: a benchmark suite of ``envs.suites`` (e.g. ``"mikasa-vla"``): its controller,
-            reward mode, wrappers and reset seeds, unless given here.
+            reward mode and wrappers, unless given here. Its evaluation seeds are the evaluator's
+            part (``envs.suites.evaluation_kwargs``): a collection under a suite plays its own seeds.
         reset_seed_base: scheduled episode ``i`` is reset with seed ``reset_seed_base + i``
-            instead of ``episode_seed(i, seed)`` (a suite's own seeding).
+            instead of ``episode_seed(i, seed)`` (a benchmark's own evaluation seeds), see
+            ``seeding.reset_seed``.
     """
 
     def __init__(self, task: str, *, num_envs: int = 1, obs_mode: str = "rgb", image_size: int = 64,
@@ -107,7 +109,6 @@ class ManiSkillEnv(EnvBase):
             control_mode = control_mode or protocol["control_mode"]
             reward_mode = reward_mode or protocol["reward_mode"]
             wrappers = tuple(protocol["wrappers"]) + tuple(wrappers)
-            reset_seed_base = protocol["reset_seed_base"] if reset_seed_base is None else reset_seed_base
         self.suite = suite
         self.control_mode = control_mode or CONTROL_MODE
         self.reward_mode = reward_mode or REWARD_MODE
@@ -178,9 +179,10 @@ class ManiSkillEnv(EnvBase):
                       image_size: int = 64, suite: str | None = None, **_) -> None:
         """Fail early, naming the bad value, before any simulator is started."""
         if suite is not None:
-            from .suites import suite_env_kwargs
+            from .suites import suite_check_assets, suite_env_kwargs
 
             suite_env_kwargs(suite, task)  # registers the suite's tasks and checks the id
+            suite_check_assets(suite, task, rendering=obs_mode == "rgb" and bool(views))
         check_task(task)
         if isinstance(image_size, bool) or not isinstance(image_size, int) or image_size < 1:
             raise ValueError(f"image_size={image_size!r}: must be a positive integer (square camera resolution)")
@@ -336,8 +338,7 @@ class ManiSkillEnv(EnvBase):
         if self._schedule is not None:
             self._episode_index = self._schedule.pop(0) if self._schedule else -1
             if self._episode_index >= 0:
-                seed = (episode_seed(self._episode_index, self._seed_base) if self._reset_seed_base is None
-                        else self._reset_seed_base + self._episode_index)
+                seed = reset_seed(self._episode_index, self._seed_base, self._reset_seed_base)
         obs, info = self._gym_env.reset(seed=seed, options=options)
         self._blow_up.record_start(options.get("env_idx"))
         td = self._observation(obs, info)

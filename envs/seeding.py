@@ -16,3 +16,14 @@ def episode_seed(index: int, seed: int = 0) -> int:
         raise ValueError(f"seed {seed}, episode {index}: reset seed {value} is outside 0..2**32-1; "
                          f"use a collection seed <= {(MAX_RESET_SEED - index) // SEED_STRIDE}")
     return value
+
+
+def reset_seed(index: int, seed: int = 0, reset_seed_base: int | None = None) -> int:
+    """The seed episode ``index`` is reset with: ``episode_seed(index, seed)``, or ``reset_seed_base + index`` where
+    a benchmark fixes its own (a suite's evaluation seeds). The env resets with it and every record names it."""
+    if reset_seed_base is None:
+        return episode_seed(index, seed)
+    value = int(reset_seed_base) + index
+    if not 0 <= value <= MAX_RESET_SEED:
+        raise ValueError(f"episode {index}: reset seed {reset_seed_base} + {index} is outside 0..2**32-1")
+    return value

@@ -2,8 +2,10 @@
 
 ManiSkill's own PushCube-v1 with another controller, reward mode and a wrapper that parks the cube far
 away (no blow-up: it starts there), then a real blow-up named by the actor; MIKASA tasks of several
-families under the suite's controller, wrappers, instruction and seeds (skipped without the package);
-a task whose assets are missing is an error naming them, never a prompt on stdin.
+families under the suite's controller, wrappers and instruction; evaluation on the benchmark's seeds (the
+seeds each record names are those the env played) and its splits, written in its own result format; collection
+on the collection's seeds with a policy (no expert: the error names MIKASA's collector and why); skipped without
+the package. A task whose assets are missing is an error naming them, never a prompt on stdin.
 """
 
 from __future__ import annotations
@@ -77,7 +79,7 @@ def test_missing_assets_are_an_error_naming_them_never_a_prompt(monkeypatch):
 # -- MIKASA-Robo-VLA ----------------------------------------------------------------------------------
 # one task of each of several families, each with a horizon of at least 50 steps
 MIKASA_TASKS = ["RememberColor3-Long-VLA-v0", "InterceptSlow-VLA-v0", "SeqOfColors3-VLA-v0", "TakeItBack-VLA-v0",
-                "BunchOfColors3-VLA-v0"]
+                "BunchOfColors3-VLA-v0", "TimedTransferEasy-VLA-v0"]  # the last: a lamp family, without cameras
 STEPS = 50
 
 
@@ -102,7 +104,8 @@ def test_mikasa_task_runs_under_the_suite_protocol(task):
         if mikasa._load()[1].VLA_WRAPPER_CONFIGS[task].curriculum_wrapper is not None:
             assert "CurriculumPhaseNoopActionWrapper" in wrappers
         td = env.reset()
-        assert td["language_instruction"].tolist() == [type(base).LANGUAGE_INSTRUCTION]
+        own = getattr(type(base), "LANGUAGE_INSTRUCTION", None) or base._lang_instruction  # TimedTransfer: per task
+        assert td["language_instruction"].tolist() == [own]
         torch.manual_seed(0)
         rollout = env.rollout(STEPS, break_when_any_done=False)
         assert rollout.shape == (1, STEPS)
@@ -129,21 +132,24 @@ def test_mikasa_parks_objects_far_away_and_that_is_no_blow_up():
 
 
 @needs_mikasa
-def test_mikasa_episodes_are_reset_with_the_benchmark_seeds():
+def test_mikasa_evaluation_plays_the_benchmark_seeds_and_collection_its_own():
     from nativemem_rl.envs.factory import make_scheduled_env
+    from nativemem_rl.envs.suites import evaluation_kwargs
 
     start = mikasa.protocol()["start_seed"]
     assert start == 4242424242
-    env = make_scheduled_env("InterceptSlow-VLA-v0", [[0, 1]], suite="mikasa-vla", obs_mode="state")
-    seen = []
-    original = env._gym_env.reset
-    env._gym_env.reset = lambda seed=None, options=None: (seen.append(seed), original(seed=seed, options=options))[1]
-    try:
-        env.reset()
-        env.reset()
-    finally:
-        env.close()
-    assert seen == [start, start + 1]
+    played = {}
+    for role, kwargs in [("evaluation", evaluation_kwargs({"suite": "mikasa-vla"})), ("collection", {"suite": "mikasa-vla"})]:
+        env = make_scheduled_env("InterceptSlow-VLA-v0", [[0, 1]], obs_mode="state", **kwargs)
+        seen = played[role] = []
+        original = env._gym_env.reset
+        env._gym_env.reset = lambda seed=None, options=None: (seen.append(seed), original(seed=seed, options=options))[1]
+        try:
+            env.reset()
+            env.reset()
+        finally:
+            env.close()
+    assert played == {"evaluation": [start, start + 1], "collection": [0, 1]}  # episode_seed(i, 0) = i
 
 
 @needs_mikasa
@@ -162,14 +168,116 @@ def test_unknown_suite_task_lists_the_suite_tasks():
         make_env("PutBackBlock-v1", obs_mode="state", suite="mikasa-vla")
 
 
+# two 25-step tasks of the short split stand in for the split's 38 (the split lists are checked above)
+SPLIT = ["FindImposterColor3-VLA-v0", "RememberColor3-VLA-v0"]
+
+
+@needs_mikasa
+def test_mikasa_splits_are_the_benchmark_manifest_selected_by_mikasa():
+    from mani_skill.utils.registration import REGISTERED_ENVS
+
+    bench = mikasa._load()[0]
+    rows = mikasa.benchmark_tasks(split="all")
+    assert all(isinstance(r, bench.BenchmarkTask) for r in rows)  # MIKASA's own loader and selection
+    splits = {name: mikasa.split_tasks(name) for name in ("short", "medium", "long")}
+    assert {k: len(v) for k, v in splits.items()} == {"short": 38, "medium": 30, "long": 22}
+    assert sorted(sum(splits.values(), [])) == sorted(mikasa.split_tasks("all")) == mikasa.task_ids()  # 90, disjoint
+    assert {"InterceptSlow-VLA-v0", *SPLIT} <= set(splits["short"])
+    assert {"RememberColor3-Long-VLA-v0", "BunchOfColors3-VLA-v0"} <= set(splits["medium"])
+    assert {"BatteriesCheckerHard-6-VLA-v0", "GatherAndRecall9-VLA-v0"} <= set(splits["long"])
+    assert mikasa.protocol()["splits"] == ["short", "medium", "long", "all"]
+    # the copy agrees with the installed tasks: every horizon but one, whose manifest row says 25
+    differ = {r.env_id: (r.max_episode_steps, REGISTERED_ENVS[r.env_id].max_episode_steps) for r in rows
+              if r.max_episode_steps != REGISTERED_ENVS[r.env_id].max_episode_steps}
+    assert differ == {"FindImposterShapeAndColor5x3-VLA-v0": (25, 40)}
+    with pytest.raises(ValueError, match=r"mikasa-vla.*Unknown split='tiny'"):
+        mikasa.split_tasks("tiny")
+
+
 @needs_mikasa
 @pytest.mark.timeout(300)
-def test_nativemem_eval_suite_scores_with_the_suite_protocol(tmp_path):
+def test_nativemem_eval_suite_split_scores_with_the_benchmark_seeds(tmp_path, monkeypatch):
+    from nativemem_rl.cli import main
+    from nativemem_rl.envs import maniskill_env, seeding
+
+    played = []
+
+    def spy(*args):  # the seed each env reset computes and hands to the gym env (num_envs=1: in this process)
+        played.append(seeding.reset_seed(*args))
+        return played[-1]
+
+    monkeypatch.setattr(maniskill_env, "reset_seed", spy)
+    monkeypatch.setattr(mikasa, "split_tasks", lambda split: SPLIT if split == "short" else pytest.fail(split))
+    out = tmp_path / "eval"
+    assert main(["eval", "--suite", "mikasa-vla", "--split", "short", "--policy", "random", "--episodes", "2",
+                 "--num-envs", "1", "--out", str(out), "--no-progress"]) == 0
+    start = mikasa.protocol()["start_seed"]
+    assert played == [start, start + 1] * len(SPLIT)  # what the envs were reset with, task after task
+    for task in SPLIT:
+        report = json.loads((out / task / "eval.json").read_text())
+        assert report["task_kwargs"] == {"suite": "mikasa-vla", "reset_seed_base": start}
+        records = report["episode_records"]
+        assert [r["seed"] for r in records] == [start, start + 1]  # the seeds played, not episode_seed(i, 1000)
+        assert all(r["length"] == 25 or r["success"] for r in records)  # the task's own horizon
+        result = json.loads((out / f"{task}.json").read_text())  # MIKASA's per-task result file
+        assert result["episode_seeds"] == [start, start + 1] and result["start_seed"] == start
+        assert result["split"] == "Short" and result["n_episodes"] == 2
+        assert result["returns"] == [r["return"] for r in records] and all(isinstance(x, float) for x in result["returns"])
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["split"] == "Short" and summary["tasks"] == SPLIT
+    assert set(summary["sr_per_memory_type"]) == {"Negative", "Object"}
+
+
+@needs_mikasa
+def test_eval_split_needs_a_suite_and_checks_every_task_first(tmp_path):
     from nativemem_rl.cli import main
 
-    out = tmp_path / "eval"
-    assert main(["eval", "--suite", "mikasa-vla", "--task", "InterceptSlow-VLA-v0", "--policy", "random",
-                 "--episodes", "2", "--num-envs", "1", "--out", str(out), "--no-progress"]) == 0
-    report = json.loads((out / "eval.json").read_text())
-    assert report["task_kwargs"] == {"suite": "mikasa-vla"} and len(report["episode_records"]) == 2
-    assert all(r["length"] == 60 or r["success"] for r in report["episode_records"])  # the task's own horizon
+    with pytest.raises(SystemExit, match="--split needs --suite"):
+        main(["eval", "--split", "short", "--policy", "random", "--out", str(tmp_path)])
+    with pytest.raises(SystemExit, match="not both"):
+        main(["eval", "--suite", "mikasa-vla", "--split", "short", "--task", SPLIT[0], "--policy", "random"])
+    # every task is checked before the first episode: the wheel's missing lamp mesh stops the split at once
+    with pytest.raises(SystemExit, match=r"of the 38 tasks of mikasa-vla split 'short' cannot run here:(.|\n)*"
+                                         r"TimedTransferEasy-VLA-v0: .*low_poly_light_bulb\.glb"):
+        main(["eval", "--suite", "mikasa-vla", "--split", "short", "--policy", "random", "--out", str(tmp_path)])
+    assert not any(tmp_path.iterdir())
+
+
+@needs_mikasa
+@pytest.mark.timeout(300)
+def test_nativemem_collect_suite_with_a_policy_writes_mcap_on_collection_seeds(tmp_path):
+    from nativemem_rl.cli import main
+    from nativemem_rl.collectors.dataset import build_cache
+    from nativemem_rl.collectors.mcap_episodes import read_metadata
+
+    out = tmp_path / "demos"
+    assert main(["collect", "--suite", "mikasa-vla", "--task", "RememberColor3-VLA-v0", "--policy", "random",
+                 "--episodes", "2", "--seed", "3", "--image-size", "16", "--out", str(out)]) == 0
+    metas = [read_metadata(out / f"episode_{i:06d}.mcap") for i in range(2)]
+    assert [m["seed"] for m in metas] == [3 * 1_000_003, 3 * 1_000_003 + 1]  # episode_seed(i, 3): no benchmark seed
+    assert all(m["controller"] == "pd_ee_delta_pose" and m["env_kwargs"]["suite"] == "mikasa-vla" for m in metas)
+    assert metas[0]["instruction"] == "Observe the cube's color, wait, then touch the cube of the same color."
+    result = build_cache(out, tmp_path / "cache")
+    assert result.episodes == 2 and result.steps == 50
+
+
+@needs_mikasa
+@pytest.mark.parametrize("task, collector", [
+    ("RememberColor3-Long-VLA-v0", r"motion-planning oracle \(mikasa_robo_suite/vla/utils/motion_planning/"
+                                   r"motion_planning_remember_long\.py.*gymnasium 1\.x.*SIGSEGV"),
+    ("InterceptSlow-VLA-v0", r"PPO checkpoints \(dataset_collectors/get_mikasa_robo_datasets\.py")],
+    ids=["motion-planning", "ppo"])
+def test_mikasa_expert_collection_names_mikasas_collector_and_why_it_cannot_act(tmp_path, task, collector):
+    from nativemem_rl.collectors.collect import CollectConfig
+
+    with pytest.raises(ValueError, match=rf"no expert for suite 'mikasa-vla': {task}: .*{collector}.*"
+                                         r"policy-only collection works: --policy random"):
+        CollectConfig(task=task, episodes=1, out=str(tmp_path), task_kwargs={"suite": "mikasa-vla"})
+
+
+@needs_mikasa
+def test_mikasa_lamp_task_with_cameras_names_the_mesh_the_wheel_lacks():
+    with pytest.raises(FileNotFoundError, match=r"'TimedTransferEasy-VLA-v0' with cameras needs .*"
+                                                r"mikasa_robo_suite/vla/utils/objects/low_poly_light_bulb\.glb.*"
+                                                r"obs_mode='state' runs the task without it"):
+        make_env("TimedTransferEasy-VLA-v0", suite="mikasa-vla", image_size=16)

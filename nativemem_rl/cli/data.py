@@ -44,6 +44,8 @@ def collect_cmd(args) -> int:
     given = {k: v for k, v in vars(args).items() if k in CollectConfig.__dataclass_fields__ and v is not None}
     if args.delay_steps is not None:
         given["task_kwargs"] = {"delay_steps": args.delay_steps}
+    if args.suite is not None:  # the suite's controller, reward and wrappers; the collection's own seeds
+        given["task_kwargs"] = {**given.get("task_kwargs", {}), "suite": args.suite}
     if args.config:
         cfg = CollectConfig.from_yaml(args.config, **given)
     else:
@@ -155,6 +157,8 @@ def add_data_verbs(sub) -> None:
     p.add_argument("--image-format", choices=["png", "jpeg"], help="default png")
     p.add_argument("--jpeg-quality", type=int, help="default 90")
     p.add_argument("--delay-steps", type=int, default=None, help="task delay_steps option")
+    p.add_argument("--suite", choices=["mikasa-vla"], help="a benchmark suite's task under its controller, reward and "
+                   "wrappers (task_kwargs suite); episode i still gets the collection seed's reset seed")
     p.add_argument("--video", type=int, help="mp4 files of the first N episodes in <out>/videos (default 0)")
     add_schedule_flags(p, default=None)
     p.set_defaults(func=collect_cmd)

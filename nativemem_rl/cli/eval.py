@@ -12,23 +12,50 @@ from .flags import add_max_episode_steps, add_schedule_flags
 
 def eval_cmd(args) -> int:
     """Evaluate a policy on held-out episodes with vectorized envs: success with its 95 percent interval, stages, failures, latency."""
-    from nativemem_rl.envs.suites import suite_protocol
+    from nativemem_rl.envs.suites import suite_module, suite_protocol, suite_split
     from nativemem_rl.eval.evaluation import EvalConfig, evaluate, time_limit
 
-    out = args.out or str(Path(args.policy if Path(args.policy).is_dir() else "runs") / f"eval_{args.task}")
+    if args.split and not args.suite:
+        raise SystemExit("nativemem eval: --split needs --suite (a benchmark's split, e.g. --suite mikasa-vla --split short)")
+    if bool(args.split) == bool(args.task):
+        raise SystemExit("nativemem eval: give --task, or --suite with --split (not both)")
+    name = args.task or f"{args.suite}_{args.split}"
+    out = args.out or str(Path(args.policy if Path(args.policy).is_dir() else "runs") / f"eval_{name}")
     protocol = suite_protocol(args.suite) if args.suite else {}  # a suite's own episode count and reset seeds
-    cfg = EvalConfig(task=args.task, policy=args.policy, episodes=args.episodes or protocol.get("episodes", 50),
-                     num_envs=args.num_envs, seed=args.seed, query_every=args.query_every, capacity=args.capacity,
-                     update_every=args.update_every, override_schedule=args.override_schedule,
-                     use_memory=not args.no_memory, sampling=args.sampling, out=out,
-                     check_heldout=not args.no_heldout_check, progress=not args.no_progress,
-                     task_kwargs={**time_limit(args.max_episode_steps), **({"suite": args.suite} if args.suite else {})},
-                     video=args.video)
-    report = evaluate(cfg)
-    print(Path(out, "eval.md").read_text().split("\n| episode")[0])
-    print(f"written: {out}/eval.json, eval.md, eval.png, episodes.png")
-    report.pop("episode_records")
-    print(json.dumps(report))
+    tasks = suite_split(args.suite, args.split) if args.split else [args.task]
+    if args.split:  # every task's assets, before the first episode: a split stops at none of them half-way
+        from nativemem_rl.envs.maniskill_env import ManiSkillEnv
+
+        unable = []
+        for task in tasks:
+            try:
+                ManiSkillEnv.validate_args(task, suite=args.suite)
+            except (FileNotFoundError, ValueError) as err:
+                unable.append(f"{task}: {err}")
+        if unable:
+            raise SystemExit(f"nativemem eval: {len(unable)} of the {len(tasks)} tasks of {args.suite} split "
+                             f"{args.split!r} cannot run here:\n  " + "\n  ".join(unable))
+    results = []
+    for task in tasks:
+        task_out = str(Path(out, task)) if args.split else out
+        cfg = EvalConfig(task=task, policy=args.policy, episodes=args.episodes or protocol.get("episodes", 50),
+                         num_envs=args.num_envs, seed=args.seed, query_every=args.query_every, capacity=args.capacity,
+                         update_every=args.update_every, override_schedule=args.override_schedule,
+                         use_memory=not args.no_memory, sampling=args.sampling, out=task_out,
+                         check_heldout=not args.no_heldout_check, progress=not args.no_progress,
+                         task_kwargs={**time_limit(args.max_episode_steps),
+                                      **({"suite": args.suite} if args.suite else {})},
+                         video=args.video)
+        report = evaluate(cfg)
+        print(Path(task_out, "eval.md").read_text().split("\n| episode")[0])
+        print(f"written: {task_out}/eval.json, eval.md, eval.png, episodes.png")
+        results.append(report.get("benchmark"))
+        report.pop("episode_records")
+        print(json.dumps(report))
+    if args.suite:  # the suite's own result files: <task>.json per task and summary.json
+        summary = suite_module(args.suite).write_benchmark(out, results)
+        print(f"{args.suite} {summary['split']}: success rate {summary['sr_split']:.3f} over {len(results)} task(s); "
+              f"written: {out}/summary.json and {out}/<task>.json")
     return 0
 
 
@@ -37,11 +64,14 @@ def add_eval_verbs(sub) -> None:
 
     p = sub.add_parser("eval", help=eval_cmd.__doc__, description=eval_cmd.__doc__)
     p.add_argument("--policy", required=True, help="checkpoint folder, or expert | memory-free | random")
-    p.add_argument("--task", required=True, help="e.g. PutBackBlock-v1")
+    p.add_argument("--task", help="e.g. PutBackBlock-v1 (or --suite with --split)")
     p.add_argument("--episodes", type=int, default=0, help="held-out episodes 0..N-1 of --seed (default 50, or the suite's)")
     p.add_argument("--num-envs", type=int, default=2, help="env worker processes (CPU) or batched envs (GPU)")
     p.add_argument("--suite", choices=["mikasa-vla"], help="a benchmark suite's own protocol: controller, reward, "
-                   "wrappers, reset seeds (mikasa-vla: START_SEED + i) and episode count")
+                   "wrappers, reset seeds (mikasa-vla: START_SEED + i) and episode count; also writes the suite's "
+                   "result files (<out>/<task>.json, <out>/summary.json)")
+    p.add_argument("--split", help="with --suite: every task of one of the benchmark's splits, each in <out>/<task> "
+                   "(mikasa-vla: short, medium, long, all)")
     p.add_argument("--seed", type=int, default=HELDOUT_SEED,
                    help=f"evaluation collection seed (default {HELDOUT_SEED}); checked against the training seeds")
     p.add_argument("--query-every", type=int, default=0,

@@ -16,7 +16,7 @@ from tqdm import tqdm
 
 from ..collectors.policies import SAMPLING
 from ..envs.factory import make_scheduled_env
-from ..envs.maniskill_env import episode_seed
+from ..envs.seeding import reset_seed
 from ..memory.tokens import MemoryTokens
 
 HELDOUT_SEED = 1000  # collection seed of evaluation episodes; training collections use small seeds
@@ -128,7 +128,10 @@ def _stuck(trajectory: TensorDictBase, steps_per_frame: int) -> tuple[int | None
     return stuck_since(runs, len(command) * steps_per_frame), sum(n for _, n in runs)
 
 
-def _episode_record(trajectory: TensorDictBase, seed: int, steps_per_frame: int) -> dict:
+def _episode_record(trajectory: TensorDictBase, seed: int, steps_per_frame: int,
+                    reset_seed_base: int | None = None) -> dict:
+    """One episode's record. Its ``seed`` is the reset seed the episode played: ``seeding.reset_seed`` of its
+    index, the evaluation ``seed`` and the env's ``reset_seed_base``, as the env computes it."""
     nxt = trajectory.get("next")
     stuck, stuck_steps = _stuck(trajectory, steps_per_frame)
     stage = int(nxt.get("stage")[-1])
@@ -152,16 +155,19 @@ def _episode_record(trajectory: TensorDictBase, seed: int, steps_per_frame: int)
     else:
         reason = f"time limit at S{stage}" + (", arm stuck" if stuck is not None else "")
     index = int(trajectory.get("episode_index")[0])
-    return {"episode_index": index, "seed": episode_seed(index, seed), "success": reason is None, "stage": stage,
-            "length": int(nxt.get("step_count")[-1]), "failure": reason, "failure_detail": detail, "stuck_since": stuck,
-            "stuck_steps": stuck_steps}
+    reward = nxt.get("reward", None)  # every control step's reward, summed (a chunk's frame holds its steps' sum)
+    return {"episode_index": index, "seed": reset_seed(index, seed, reset_seed_base), "success": reason is None,
+            "stage": stage, "length": int(nxt.get("step_count")[-1]), "failure": reason, "failure_detail": detail,
+            "stuck_since": stuck, "stuck_steps": stuck_steps,
+            "return": float(reward.sum()) if reward is not None else None}
 
 
 def run_episodes(task: str, policy, *, episodes: int, num_envs: int = 2, seed: int = HELDOUT_SEED,
                  image_size: int = 64, obs_mode: str = "rgb", memory: MemoryTokens | None = None,
                  progress: bool = True, keep: int = 0, task_kwargs=None,
                  sampling: str = "deterministic"):
-    """Roll ``policy`` (a ``StepPolicy`` or ``ChunkPolicy``) over episodes ``0..episodes-1`` of ``seed``.
+    """Roll ``policy`` (a ``StepPolicy`` or ``ChunkPolicy``) over episodes ``0..episodes-1`` of ``seed``
+    (reset seeds ``seeding.reset_seed(i, seed, task_kwargs["reset_seed_base"])``, as the env resets them).
 
     -> (records sorted by episode index, the first ``keep`` trajectories, env steps/s)."""
     workers = max(1, min(num_envs, episodes))
@@ -172,7 +178,7 @@ def run_episodes(task: str, policy, *, episodes: int, num_envs: int = 2, seed: i
         policy.policy.action_dim = env.action_spec.shape[-1]
     transforms = ([memory] if memory is not None else []) + [StepCounter()]
     if isinstance(policy, ChunkPolicy):  # transforms before MultiAction run at every control step
-        transforms.append(MultiAction(action_key="action", chunk_key=CHUNK_KEY, stack_rewards=False))
+        transforms.append(MultiAction(action_key="action", chunk_key=CHUNK_KEY, reward_aggregation="sum"))
     env = TransformedEnv(env, Compose(*transforms))
     collector = Collector(env, policy, frames_per_batch=16 * workers, total_frames=-1, trajs_per_batch=1,
                           traj_format="cat", auto_register_policy_transforms=False,
@@ -186,7 +192,7 @@ def run_episodes(task: str, policy, *, episodes: int, num_envs: int = 2, seed: i
                 index = int(trajectory.get("episode_index")[0])
                 if index not in wanted:
                     continue
-                record = _episode_record(trajectory, seed, policy.query_every)
+                record = _episode_record(trajectory, seed, policy.query_every, (task_kwargs or {}).get("reset_seed_base"))
                 records[index] = record
                 steps += record["length"]
                 if index < keep:

@@ -2,7 +2,8 @@
 
 Episodes are the indices ``0..episodes-1`` of an evaluation seed (default
 ``HELDOUT_SEED``); episode ``i`` is reset with ``episode_seed(i, seed)`` whichever
-worker plays it, so two policies evaluated with the same seed meet the same
+worker plays it (under a benchmark suite, with the suite's own seed ``start_seed + i``;
+every record names the seed its episode played), so two policies evaluated with the same seed meet the same
 scenes episode by episode (``torchrl.collectors.paired_comparison`` then
 compares them). Before running, the reset seeds are checked against every
 episode seed of the checkpoint's training data (the dataset manifests of each
@@ -36,7 +37,8 @@ from pathlib import Path
 from ..collectors.dataset import MANIFEST
 from ..collectors.policies import SAMPLING, SCRIPTED, is_checkpoint, make_policy
 from ..collectors.video import write_episode_videos
-from ..envs.maniskill_env import episode_seed
+from ..envs.seeding import reset_seed
+from ..envs.suites import evaluation_kwargs, suite_module
 from ..memory.schedule import MemorySchedule
 from ..memory.tokens import MemoryTokens
 from .episodes import HELDOUT_SEED, ChunkPolicy, StepPolicy, UniformRandom, num_stages, run_episodes
@@ -75,8 +77,13 @@ class EvalConfig:
         bad = [f"{name}={getattr(self, name)!r} (must be {rule})" for name, ok, rule in checks if not ok]
         if bad:
             raise ValueError("eval config: " + "; ".join(bad))
-        episode_seed(self.episodes - 1, self.seed)  # every reset seed must fit ManiSkill's seeding
+        self.task_kwargs = evaluation_kwargs(self.task_kwargs)  # a suite's own reset seeds (registers its tasks)
+        self.reset_seed(self.episodes - 1)  # every reset seed must fit ManiSkill's seeding
         num_stages(self.task)
+
+    def reset_seed(self, index: int) -> int:
+        """The seed episode ``index`` is reset with (the env computes the same)."""
+        return reset_seed(index, self.seed, self.task_kwargs.get("reset_seed_base"))
 
 
 # -- held-out check -------------------------------------------------------------------------------------
@@ -141,7 +148,7 @@ def build_policy(cfg: EvalConfig):
 
 def evaluate(cfg: EvalConfig) -> dict:
     """Run the evaluation; writes ``eval.json``, ``eval.md``, ``eval.png`` and ``episodes.png`` under ``cfg.out``."""
-    reset_seeds = {episode_seed(i, cfg.seed) for i in range(cfg.episodes)}
+    reset_seeds = {cfg.reset_seed(i) for i in range(cfg.episodes)}
     heldout = {"checked": False}
     if is_checkpoint(cfg.policy) and cfg.check_heldout:
         seeds, manifests = training_seeds(cfg.policy)
@@ -159,6 +166,11 @@ def evaluate(cfg: EvalConfig) -> dict:
               "sampling": cfg.sampling, "task_kwargs": cfg.task_kwargs,
               "heldout": heldout, "env_steps_per_s": round(steps_per_s, 2),
               **summarize(records, num_stages(cfg.task), policy.latencies), "episode_records": records}
+    suite = cfg.task_kwargs.get("suite")
+    if suite is not None:  # the task's result as the suite's own benchmark writes it
+        report["benchmark"] = suite_module(suite).benchmark_result(
+            cfg.task, records, start_seed=cfg.task_kwargs["reset_seed_base"], obs_mode="rgb",
+            chunk_size=policy.query_every, model={"policy": cfg.policy, **how})
     if cfg.out:
         report["videos"] = write_episode_videos(kept[:cfg.video], cfg.out, fps=20 / policy.query_every)
         write_report(report, kept[:cfg.sheet_episodes], Path(cfg.out))
@@ -180,7 +192,7 @@ def periodic_evaluator(task: str, schedule: MemorySchedule, *, episodes: int = 1
         chunked = ChunkPolicy(policy, query_every or default_query_every(policy.config.chunk_size))
         records, _, _ = run_episodes(task, chunked, episodes=episodes, num_envs=num_envs, seed=seed,
                                      image_size=policy.config.image_size, memory=memory, progress=False,
-                                     task_kwargs=task_kwargs)
+                                     task_kwargs=evaluation_kwargs(task_kwargs))
         s = summarize(records, num_stages(task), chunked.latencies)
         return {"success_rate": s["success_rate"], "mean_length": s["mean_length"],
                 **{f"stage_{k}": v for k, v in s["stage_success"].items()}}
