@@ -31,13 +31,13 @@ the base and wrist views, ``observation.state`` and ``action`` are required, the
 from __future__ import annotations
 
 import json
-import shutil
 from pathlib import Path
 
 import numpy as np
 import torch
 from tensordict import NonTensorStack, TensorDict
 
+from .disk import atomic_folder
 from .frames_later import check_has_frames
 from .mcap_episodes import read_episode
 from .video import read_video, write_video
@@ -136,88 +136,83 @@ def export_lerobot(src: str | Path, out: str | Path, *, fps: float | None = None
     scene_width = max((td.get(("label", "scene")).shape[-1] for td, _ in episodes), default=0) \
         if ("label", "scene") in vector_keys else 0
     tasks = list(dict.fromkeys(meta.get("instruction", "") or meta["task"] for _, meta in episodes))
-    tmp = out.with_name(f".{out.name}.exporting")
-    shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir(parents=True)
-    columns: dict[str, list] = {}
-    episode_rows, frames_by_key, start = [], {VIDEO_KEYS[k]: [] for k in video_keys}, 0
+    with atomic_folder(out, what="LeRobot dataset") as tmp:  # all or nothing: no scratch folder left
+        columns: dict[str, list] = {}
+        episode_rows, frames_by_key, start = [], {VIDEO_KEYS[k]: [] for k in video_keys}, 0
 
-    def vector(td, key):
-        v = td.get(key).float()
-        if key == ("label", "scene") and v.shape[-1] < scene_width:  # tasks label different numbers of things
-            v = torch.nn.functional.pad(v, (0, scene_width - v.shape[-1]), value=float("nan"))
-        return v.numpy()
+        def vector(td, key):
+            v = td.get(key).float()
+            if key == ("label", "scene") and v.shape[-1] < scene_width:  # tasks label different numbers of things
+                v = torch.nn.functional.pad(v, (0, scene_width - v.shape[-1]), value=float("nan"))
+            return v.numpy()
 
-    for episode_index, (td, meta) in enumerate(episodes):
-        length, task = td.shape[0], meta.get("instruction", "") or meta["task"]
-        values = {"timestamp": (np.arange(length) / fps).astype(np.float32),
-                  "frame_index": np.arange(length, dtype=np.int64),
-                  "episode_index": np.full(length, episode_index, np.int64),
-                  "index": np.arange(start, start + length, dtype=np.int64),
-                  "task_index": np.full(length, tasks.index(task), np.int64)}
-        values.update({VECTOR_KEYS[k]: vector(td, k) for k in vector_keys})
-        values.update({STEP_KEYS[k][0]: td.get(k).reshape(length).numpy().astype(STEP_KEYS[k][1])
-                       for k in step_keys})
-        for name, v in values.items():
-            columns.setdefault(name, []).append(v)
-        row = {"episode_index": episode_index, "tasks": [task], "length": length,
-               "data/chunk_index": 0, "data/file_index": 0,
-               "dataset_from_index": start, "dataset_to_index": start + length}
+        for episode_index, (td, meta) in enumerate(episodes):
+            length, task = td.shape[0], meta.get("instruction", "") or meta["task"]
+            values = {"timestamp": (np.arange(length) / fps).astype(np.float32),
+                      "frame_index": np.arange(length, dtype=np.int64),
+                      "episode_index": np.full(length, episode_index, np.int64),
+                      "index": np.arange(start, start + length, dtype=np.int64),
+                      "task_index": np.full(length, tasks.index(task), np.int64)}
+            values.update({VECTOR_KEYS[k]: vector(td, k) for k in vector_keys})
+            values.update({STEP_KEYS[k][0]: td.get(k).reshape(length).numpy().astype(STEP_KEYS[k][1])
+                           for k in step_keys})
+            for name, v in values.items():
+                columns.setdefault(name, []).append(v)
+            row = {"episode_index": episode_index, "tasks": [task], "length": length,
+                   "data/chunk_index": 0, "data/file_index": 0,
+                   "dataset_from_index": start, "dataset_to_index": start + length}
+            for key in video_keys:
+                name, frames = VIDEO_KEYS[key], td.get(key)
+                offset = sum(len(f) for f in frames_by_key[name])
+                row.update({f"videos/{name}/chunk_index": 0, f"videos/{name}/file_index": 0,
+                            f"videos/{name}/from_timestamp": offset / fps,
+                            f"videos/{name}/to_timestamp": (offset + length) / fps})
+                frames_by_key[name].append(frames)
+                row.update({f"stats/{name}/{s}": v for s, v in _stats(frames.numpy(), image=True).items()})
+            for name in [VECTOR_KEYS[k] for k in vector_keys] + [STEP_KEYS[k][0] for k in step_keys]:
+                row.update({f"stats/{name}/{s}": v for s, v in _stats(values[name]).items()})
+            scene = td.get(("label", "scene")).shape[-1] if ("label", "scene") in vector_keys else None
+            row[META_COLUMN] = json.dumps({**meta, "scene_width": scene})
+            episode_rows.append(row)
+            start += length
+
+        features = {}
         for key in video_keys:
-            name, frames = VIDEO_KEYS[key], td.get(key)
-            offset = sum(len(f) for f in frames_by_key[name])
-            row.update({f"videos/{name}/chunk_index": 0, f"videos/{name}/file_index": 0,
-                        f"videos/{name}/from_timestamp": offset / fps,
-                        f"videos/{name}/to_timestamp": (offset + length) / fps})
-            frames_by_key[name].append(frames)
-            row.update({f"stats/{name}/{s}": v for s, v in _stats(frames.numpy(), image=True).items()})
-        for name in [VECTOR_KEYS[k] for k in vector_keys] + [STEP_KEYS[k][0] for k in step_keys]:
-            row.update({f"stats/{name}/{s}": v for s, v in _stats(values[name]).items()})
-        scene = td.get(("label", "scene")).shape[-1] if ("label", "scene") in vector_keys else None
-        row[META_COLUMN] = json.dumps({**meta, "scene_width": scene})
-        episode_rows.append(row)
-        start += length
+            _, c, h, w = episodes[0][0].get(key).shape
+            features[VIDEO_KEYS[key]] = {"dtype": "video", "shape": [int(h), int(w), int(c)],
+                                         "names": ["height", "width", "channels"]}
+        for key in vector_keys:
+            width = columns[VECTOR_KEYS[key]][0].shape[-1]
+            features[VECTOR_KEYS[key]] = {"dtype": "float32", "shape": [int(width)], "names": None}
+        for key in step_keys:
+            features[STEP_KEYS[key][0]] = {"dtype": STEP_KEYS[key][1], "shape": [1], "names": None}
+        features.update(DEFAULT_FEATURES)
 
-    features = {}
-    for key in video_keys:
-        _, c, h, w = episodes[0][0].get(key).shape
-        features[VIDEO_KEYS[key]] = {"dtype": "video", "shape": [int(h), int(w), int(c)],
-                                     "names": ["height", "width", "channels"]}
-    for key in vector_keys:
-        width = columns[VECTOR_KEYS[key]][0].shape[-1]
-        features[VECTOR_KEYS[key]] = {"dtype": "float32", "shape": [int(width)], "names": None}
-    for key in step_keys:
-        features[STEP_KEYS[key][0]] = {"dtype": STEP_KEYS[key][1], "shape": [1], "names": None}
-    features.update(DEFAULT_FEATURES)
-
-    data = {name: np.concatenate(parts) for name, parts in columns.items()}
-    (tmp / DATA_PATH.format(chunk_index=0, file_index=0)).parent.mkdir(parents=True)
-    pq.write_table(pa.table({name: _column(v) for name, v in data.items()}),
-                   tmp / DATA_PATH.format(chunk_index=0, file_index=0))
-    episodes_path = tmp / EPISODES_PATH.format(chunk_index=0, file_index=0)
-    episodes_path.parent.mkdir(parents=True)
-    pq.write_table(pa.Table.from_pylist(episode_rows), episodes_path)
-    pq.write_table(_tasks_table(tasks), tmp / TASKS_PATH)
-    stats = {}
-    for name, parts in frames_by_key.items():
-        frames = torch.cat(parts)
-        path = write_video(tmp / VIDEO_PATH.format(video_key=name, chunk_index=0, file_index=0), frames, fps,
-                           crf=crf, pix_fmt=pix_fmt, gop=2)
-        stats[name] = _stats(frames.numpy(), image=True)
-        features[name]["info"] = _video_info(path, fps)
-    for name in features:
-        if name not in stats and features[name]["dtype"] != "video":
-            stats[name] = _stats(data[name])
-    info = {"codebase_version": CODEBASE_VERSION, "robot_type": robot_type, "total_episodes": len(episodes),
-            "total_frames": start, "total_tasks": len(tasks), "chunks_size": 1000, "data_files_size_in_mb": 100,
-            "video_files_size_in_mb": 200, "fps": fps if fps != int(fps) else int(fps),
-            "splits": {"train": f"0:{len(episodes)}"}, "data_path": DATA_PATH,
-            "video_path": VIDEO_PATH if video_keys else None, "features": features}
-    (tmp / INFO_PATH).write_text(json.dumps(info, indent=4))
-    (tmp / STATS_PATH).write_text(json.dumps(stats, indent=4))
-    if out.exists():
-        out.rmdir()
-    tmp.rename(out)
+        data = {name: np.concatenate(parts) for name, parts in columns.items()}
+        (tmp / DATA_PATH.format(chunk_index=0, file_index=0)).parent.mkdir(parents=True)
+        pq.write_table(pa.table({name: _column(v) for name, v in data.items()}),
+                       tmp / DATA_PATH.format(chunk_index=0, file_index=0))
+        episodes_path = tmp / EPISODES_PATH.format(chunk_index=0, file_index=0)
+        episodes_path.parent.mkdir(parents=True)
+        pq.write_table(pa.Table.from_pylist(episode_rows), episodes_path)
+        pq.write_table(_tasks_table(tasks), tmp / TASKS_PATH)
+        stats = {}
+        for name, parts in frames_by_key.items():
+            frames = torch.cat(parts)
+            path = write_video(tmp / VIDEO_PATH.format(video_key=name, chunk_index=0, file_index=0), frames, fps,
+                               crf=crf, pix_fmt=pix_fmt, gop=2)
+            stats[name] = _stats(frames.numpy(), image=True)
+            features[name]["info"] = _video_info(path, fps)
+        for name in features:
+            if name not in stats and features[name]["dtype"] != "video":
+                stats[name] = _stats(data[name])
+        info = {"codebase_version": CODEBASE_VERSION, "robot_type": robot_type, "total_episodes": len(episodes),
+                "total_frames": start, "total_tasks": len(tasks), "chunks_size": 1000, "data_files_size_in_mb": 100,
+                "video_files_size_in_mb": 200, "fps": fps if fps != int(fps) else int(fps),
+                "splits": {"train": f"0:{len(episodes)}"}, "data_path": DATA_PATH,
+                "video_path": VIDEO_PATH if video_keys else None, "features": features}
+        (tmp / INFO_PATH).write_text(json.dumps(info, indent=4))
+        (tmp / STATS_PATH).write_text(json.dumps(stats, indent=4))
     return info
 
 

@@ -16,8 +16,6 @@ trajectory: its stages could not be known. Files are named by each episode's own
 from __future__ import annotations
 
 import json
-import os
-import shutil
 from pathlib import Path
 
 import numpy as np
@@ -28,6 +26,7 @@ from nativemem_rl.envs import VIEWS, ManiSkillEnv
 from nativemem_rl.envs.maniskill_env import CONTROL_MODE
 from . import frames_later
 from .collect import CONTROL_FREQ, stored_episode
+from .disk import atomic_folder
 from .maniskill_trajectory import CAMERAS, DERIVED_META, state_layout
 from .mcap_episodes import EpisodeFileError, read_metadata, write_episode
 from .replay import replay_env
@@ -57,19 +56,10 @@ def import_maniskill(src: str | Path, out: str | Path, *, image_format: str = "p
     files = trajectory_files(src)
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
         raise FileExistsError(f"{out} exists and is not an empty folder; give a new one")
-    tmp = out.with_name(f".{out.name}.importing")
-    shutil.rmtree(tmp, ignore_errors=True)
     written: dict[str, str] = {}
-    try:
-        tmp.mkdir(parents=True)
+    with atomic_folder(out, what="imported episodes") as tmp:  # all or nothing, the previous empty folder kept
         for path in files:
             _import_file(path, tmp, written, image_format)
-        if out.exists():
-            out.rmdir()
-        os.replace(tmp, out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return [out / name for name in sorted(written)]
 
 

@@ -27,8 +27,6 @@ The episodes are reset with their own seeds, so a replay of the actions alone st
 from __future__ import annotations
 
 import json
-import os
-import shutil
 from pathlib import Path
 
 import numpy as np
@@ -37,6 +35,7 @@ import torch
 from nativemem_rl.envs import VIEWS, ManiSkillEnv
 from nativemem_rl.envs.rendering import resolve_render_backend
 from .dataset import episode_files
+from .disk import atomic_folder
 from .folder_lock import make_folder
 from .mcap_episodes import EpisodeFileError, read_episode, read_metadata
 from .replay import episode_states, recorded_views, replay_env
@@ -107,17 +106,9 @@ def export_maniskill(src: str | Path, out: str | Path) -> list[Path]:
             raise EpisodeFileError(path, "holds no /sim/state channel (written before episodes recorded the env "
                                          "state): a ManiSkill trajectory needs the env state of every frame")
         by_task.setdefault(meta["task"], []).append((path, meta))
-    tmp = out.with_name(f".{out.name}.exporting")
-    shutil.rmtree(tmp, ignore_errors=True)
-    try:
+    make_folder(out.parent)
+    with atomic_folder(out, what="ManiSkill trajectories") as tmp:  # all or nothing
         written = [_export_task(items, tmp / task) for task, items in by_task.items()]
-        make_folder(out.parent)
-        if out.exists():
-            out.rmdir()
-        os.replace(tmp, out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return [out / p.relative_to(tmp) for p in written]
 
 

@@ -28,7 +28,7 @@ from nativemem_rl.collectors.dataset import EpisodeDataset, build_cache
 from nativemem_rl.collectors.folder_lock import LOCK_FILE
 from nativemem_rl.collectors.disk import DiskFullError, atomic_file, atomic_folder, free_space, write_bytes
 from nativemem_rl.collectors.mcap_episodes import read_episode, write_episode
-from tiny_models import TINY_MODEL, one_thread, tiny_policy  # noqa: F401  (module fixture)
+from tiny_models import TINY_MODEL, one_thread, synthetic_steps, tiny_policy  # noqa: F401  (module fixture)
 
 TASK = "PutBackBlock-v1"
 CONFIGS = Path(__file__).resolve().parents[1] / "configs" / "train"
@@ -80,21 +80,7 @@ def listing(folder: Path) -> dict[str, bytes]:
 
 
 def synthetic_episode(seed: int, n: int = 8) -> TensorDict:
-    """An episode in the shape of a real 32x32 one (random frames: PNG does not shrink them)."""
-    gen = torch.Generator().manual_seed(seed)
-    images = torch.randint(0, 256, (n + 1, 3, 32, 32), dtype=torch.uint8, generator=gen)
-    state = torch.randn(n + 1, 16, generator=gen)
-    flags = torch.zeros(n, 1, dtype=torch.bool)
-    last = flags.clone()
-    last[-1] = True
-    stage = torch.zeros(n, 1, dtype=torch.long)
-    return TensorDict({"observation": {"image": images[:-1], "wrist_image": images[:-1].flip(-1), "state": state[:-1]},
-                       "action": torch.rand(n, 4, generator=gen) * 2 - 1, "stage": stage, "success": flags,
-                       "fail": flags, "done": flags, "terminated": flags, "truncated": flags,
-                       "next": {"observation": {"image": images[1:], "wrist_image": images[1:].flip(-1),
-                                                "state": state[1:]},
-                                "reward": torch.zeros(n, 1), "stage": stage, "success": last, "fail": flags,
-                                "done": last, "terminated": last, "truncated": flags}}, [n])
+    return synthetic_steps(n, torch.Generator().manual_seed(seed))
 
 
 def write_demos(folder: Path, count: int, n: int = 8) -> Path:

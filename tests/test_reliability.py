@@ -373,25 +373,11 @@ def _kill_a_worker_mid_rollout(env):
 # -- kill -9 during training --------------------------------------------------------------------------
 def synthetic_cache(root: Path) -> Path:
     """Three episodes in the shape of real 32x32 ones (written by write_episode, built by build_cache)."""
-    from tensordict import TensorDict
+    from tiny_models import synthetic_steps
 
     gen = torch.Generator().manual_seed(0)
     for i in range(3):
-        n = 30
-        images = torch.randint(0, 256, (n + 1, 3, 32, 32), dtype=torch.uint8, generator=gen)
-        state = torch.randn(n + 1, 16, generator=gen)
-        flags = torch.zeros(n, 1, dtype=torch.bool)
-        last = flags.clone()
-        last[-1] = True
-        stage = torch.zeros(n, 1, dtype=torch.long)
-        td = TensorDict({"observation": {"image": images[:-1], "wrist_image": images[:-1].flip(-1),
-                                         "state": state[:-1]},
-                         "action": torch.rand(n, 4, generator=gen) * 2 - 1, "stage": stage, "success": flags,
-                         "fail": flags, "done": flags, "terminated": flags, "truncated": flags,
-                         "next": {"observation": {"image": images[1:], "wrist_image": images[1:].flip(-1),
-                                                  "state": state[1:]},
-                                  "reward": torch.zeros(n, 1), "stage": stage, "success": last, "fail": flags,
-                                  "done": last, "terminated": last, "truncated": flags}}, [n])
+        td = synthetic_steps(30, gen)
         write_episode(root / "demos" / f"episode_{i:06d}.mcap", td,
                       {"task": TASK, "instruction": "put the block back", "control_freq": 20, "episode_index": i})
     build_cache(root / "demos", root / "cache")

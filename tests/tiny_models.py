@@ -78,3 +78,21 @@ def fit(loss, td, steps: int, lr: float = 3e-3, repeats: int = 2):
         value.backward()
         optimizer.step()
     return before, evaluate(loss, td)
+
+
+def synthetic_steps(n: int, gen: torch.Generator) -> TensorDict:
+    """An episode of ``n`` steps in the shape of a real 32x32 one, as ``write_episode`` takes it (random frames:
+    PNG does not shrink them), drawn from ``gen``; it succeeds at its last step."""
+    images = torch.randint(0, 256, (n + 1, 3, 32, 32), dtype=torch.uint8, generator=gen)
+    state = torch.randn(n + 1, 16, generator=gen)
+    flags = torch.zeros(n, 1, dtype=torch.bool)
+    last = flags.clone()
+    last[-1] = True
+    stage = torch.zeros(n, 1, dtype=torch.long)
+    return TensorDict({"observation": {"image": images[:-1], "wrist_image": images[:-1].flip(-1), "state": state[:-1]},
+                       "action": torch.rand(n, 4, generator=gen) * 2 - 1, "stage": stage, "success": flags,
+                       "fail": flags, "done": flags, "terminated": flags, "truncated": flags,
+                       "next": {"observation": {"image": images[1:], "wrist_image": images[1:].flip(-1),
+                                                "state": state[1:]},
+                                "reward": torch.zeros(n, 1), "stage": stage, "success": last, "fail": flags,
+                                "done": last, "terminated": last, "truncated": flags}}, [n])
