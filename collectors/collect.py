@@ -38,6 +38,7 @@ from .fields import from_dict
 from .folder_lock import lock_folder
 from .mcap_episodes import SIM_STATE_KEY, EpisodeFileError, read_metadata, write_episode
 from .policies import SAMPLING, SCRIPTED, is_checkpoint, make_policy
+from .supervise import DEFAULT_MAX_RESTARTS, Restarts, WorkerLost, release_after_loss
 from .video import write_episode_video
 
 EPISODE_FILE = re.compile(r"^episode_(\d{6})\.mcap$")
@@ -77,10 +78,11 @@ class CollectConfig:
     beta: float = 0.0           # checkpoint policy: probability that the expert acts instead (DAgger)
     sampling: str = "random"    # checkpoint policy: chunks from Gaussian noise (random) or zero noise (deterministic)
     video: int = 0              # also write <out>/videos/episode_NNNNNN_S<stage>_<outcome>.mp4 of episodes 0..video-1
+    max_restarts: int = DEFAULT_MAX_RESTARTS  # dead env workers survived per run (envs rebuilt, episodes replayed)
     # (a checkpoint's memory queue is not set here: it runs with the schedule it was trained with)
 
     def __post_init__(self):
-        integers = ("episodes", "workers", "seed", "image_size", "jpeg_quality", "video")
+        integers = ("episodes", "workers", "seed", "image_size", "jpeg_quality", "video", "max_restarts")
         bad = [f"{name}={getattr(self, name)!r} (must be an integer)" for name in integers
                if isinstance(getattr(self, name), bool) or not isinstance(getattr(self, name), int)]
         if bad:
@@ -101,6 +103,7 @@ class CollectConfig:
                   ("image_format", self.image_format in ("png", "jpeg"), "'png' or 'jpeg'"),
                   ("jpeg_quality", 1 <= self.jpeg_quality <= 100, "in 1..100"),
                   ("image_size", self.image_size >= 8, ">= 8"),
+                  ("max_restarts", self.max_restarts >= 0, ">= 0"),
                   ("video", self.video >= 0 and (self.video == 0 or self.obs_mode == "rgb"),
                    ">= 0, and 0 with obs_mode 'state' (no camera)")]
         bad = [f"{name}={getattr(self, name)!r} (must be {rule})" for name, ok, rule in checks if not ok]
@@ -138,6 +141,7 @@ class CollectResult:
     env_steps: int
     seconds: float
     invalid: dict[int, str] = field(default_factory=dict)  # episode index -> why it was not stored
+    restarts: list[dict] = field(default_factory=list)  # one per dead env worker survived (see supervise.Restarts)
 
     @property
     def steps_per_second(self) -> float:
@@ -221,12 +225,21 @@ def _collect_into(cfg: CollectConfig, run: "_Run", out: Path) -> CollectResult:
     bar = tqdm(total=cfg.episodes, initial=cfg.episodes - len(todo), desc=f"collect {cfg.task}", unit="ep",
                disable=not cfg.progress)
     start = time.perf_counter()
-    for _ in range(3):  # a pass can only miss an episode if a worker reset was spent elsewhere
-        if not todo:
-            break
-        _collect_pass(cfg, run, out, todo, result, bar, start)
-        todo = [i for i in todo if i not in set(result.written) and i not in result.invalid]
-    bar.close()
+    restarts = Restarts(cfg.max_restarts, f"collect {cfg.task} into {out}",
+                        resume_hint=f"; the complete episode files in {out} are kept: rerun with --resume")
+    result.restarts = restarts.events
+    passes = 0
+    try:
+        while todo and passes < 3:  # a pass can only miss an episode if a worker reset was spent elsewhere
+            try:
+                _collect_pass(cfg, run, out, todo, result, bar, start)
+                passes += 1
+            except WorkerLost as err:  # a dead worker: rebuild for the episodes left, replayed from their seeds
+                done = set(result.written) | set(result.invalid)
+                restarts.record(err, left=sum(1 for i in todo if i not in done))
+            todo = [i for i in todo if i not in set(result.written) and i not in result.invalid]
+    finally:
+        bar.close()
     result.seconds = time.perf_counter() - start
     if todo:
         raise RuntimeError(f"collection into {out} left episodes {todo} unwritten")
@@ -255,7 +268,7 @@ def _collect_pass(cfg: CollectConfig, run: _Run, out: Path, todo: list[int], res
     collector = Collector(env, policy, frames_per_batch=64 * workers, total_frames=-1, trajs_per_batch=1,
                           traj_format="cat", auto_register_policy_transforms=False,
                           exploration_type=SAMPLING[cfg.sampling])
-    wanted, unscheduled, interrupted = set(todo), 0, False
+    wanted, unscheduled, interrupted, lost = set(todo), 0, False, False
 
     def on_ctrl_c(signum, frame):  # the workers ignore SIGINT: end them before anything waits on them
         _terminate_workers(env)
@@ -307,10 +320,15 @@ def _collect_pass(cfg: CollectConfig, run: _Run, out: Path, todo: list[int], res
         interrupted = True
         _terminate_workers(env)
         raise
+    except WorkerLost:  # the episodes in flight are dropped: the caller replays them in fresh envs
+        lost = True
+        raise
     finally:
         if previous is not None:
             signal.signal(signal.SIGINT, previous)
-        if not interrupted:  # after a Ctrl-C the process ends: a polite close of the ended workers only waits
+        if lost:
+            release_after_loss(env, collector)
+        elif not interrupted:  # after a Ctrl-C the process ends: a polite close of the ended workers only waits
             collector.shutdown()
             if not env.is_closed:
                 env.close()

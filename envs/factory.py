@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import functools
 import multiprocessing
+import re
 import signal
 import time
 
@@ -13,55 +14,152 @@ from .maniskill_env import ManiSkillEnv, check_views
 from .rendering import resolve_sim_backend
 
 
-class WorkerEnvs(ParallelEnv):
-    """``ParallelEnv`` whose lost worker is always a ``RuntimeError`` naming it.
+def exit_cause(exitcode: int | None) -> str:
+    """A worker's ``multiprocessing`` exit code in words: negative = the signal that ended it."""
+    if exitcode is None:
+        return "exit not reaped"
+    if exitcode < 0:
+        try:
+            return f"signal {-exitcode} ({signal.Signals(-exitcode).name})"
+        except ValueError:
+            return f"signal {-exitcode}"
+    return f"exit code {exitcode}"
 
-    TorchRL reports a dead worker as "worker N dead" when it notices the exit first, but as a bare
-    ``EOFError`` / ``BrokenPipeError`` when the pipe breaks first (a race on the kill's timing).
+
+class WorkerLost(RuntimeError):
+    """An env worker process died. ``dead``: one dict per dead worker, ``{"worker", "pid", "exitcode",
+    "cause"}`` (``exitcode`` as ``multiprocessing`` reports it: negative = the signal that ended it)."""
+
+    def __init__(self, message: str, dead: list[dict]):
+        super().__init__(message)
+        self.dead = dead
+
+
+# how TorchRL itself names a dead worker: when it notices the exit, or when its start check finds it
+_WORKER_DEAD = (re.compile(r"Cannot proceed, worker (\d+) dead"), re.compile(r"process failed: worker (\d+)"))
+
+
+def _process_state(process) -> tuple[bool, int | None]:
+    """(alive, exit code) of a worker process, also of one TorchRL has closed (then: not alive, unknown)."""
+    try:
+        alive = bool(process.is_alive())
+    except ValueError:  # "process object is closed"
+        alive = False
+    try:
+        code = getattr(process, "exitcode", None)
+    except ValueError:
+        code = None
+    return alive, code
+
+
+class WorkerEnvs(ParallelEnv):
+    """``ParallelEnv`` whose lost worker is always a ``WorkerLost`` (a ``RuntimeError``) naming it.
+
+    TorchRL reports a dead worker as "worker N dead" when it notices the exit first, as "At least one
+    process failed: worker N" (or a ``ValueError`` closing the others) when its start check does, and as a
+    bare ``EOFError`` / ``BrokenPipeError`` when the pipe breaks first (a race on the kill's timing).
     The kernel closes a killed worker's pipe a moment before its exit can be reaped, so the dead
-    worker is looked for for up to ``_REAP_WAIT_S`` seconds.
+    worker is looked for for up to ``_REAP_WAIT_S`` seconds. Its exit code (negative: the signal)
+    is in the message and in ``WorkerLost.dead``; the worker processes are kept for that after
+    TorchRL's own shutdown has let go of them.
     """
 
     _PIPE_ERRORS = (EOFError, BrokenPipeError, ConnectionResetError)
     _REAP_WAIT_S = 5.0
 
+    def _start_workers(self) -> None:
+        super()._start_workers()
+        self._processes = list(self._workers)
+
+    def worker_processes(self) -> list:
+        """This env's worker processes (also after a shutdown), in worker order."""
+        return self.__dict__.get("_processes") or list(self.__dict__.get("_workers", []))
+
+    def _dead_now(self) -> list[int]:
+        """The dead workers; those ended by TorchRL (SIGTERM) after another died count only if none else is."""
+        states = [_process_state(w) for w in self.worker_processes()]
+        dead = [i for i, (alive, _) in enumerate(states) if not alive]
+        first = [i for i in dead if states[i][1] is not None and states[i][1] != -signal.SIGTERM]
+        return first or dead
+
     def _dead_workers(self) -> list[int]:
-        workers = getattr(self, "_workers", [])
         deadline = time.monotonic() + self._REAP_WAIT_S
         while True:
-            dead = [i for i, w in enumerate(workers) if not w.is_alive()]
+            dead = self._dead_now()
             if dead or time.monotonic() > deadline:
                 return dead
             time.sleep(0.05)
 
-    def _lost_worker(self, err: Exception) -> RuntimeError:
-        dead = self._dead_workers()
-        return RuntimeError(f"Cannot proceed, worker {', '.join(map(str, dead)) or '?'} dead "
-                            f"({type(err).__name__} on its pipe)")
+    def _dead_info(self, dead: list[int]) -> list[dict]:
+        workers = self.worker_processes()
+        info = []
+        for i in dead:
+            process = workers[i] if i < len(workers) else None
+            code = _process_state(process)[1] if process is not None else None
+            info.append({"worker": i, "pid": getattr(process, "pid", None), "exitcode": code,
+                         "cause": exit_cause(code)})
+        return info
+
+    def _lost(self, dead: list[int], how: str) -> WorkerLost:
+        info = self._dead_info(dead)
+        codes = "; ".join(d["cause"] for d in info if d["exitcode"] is not None)
+        return WorkerLost(f"Cannot proceed, worker {', '.join(map(str, dead)) or '?'} dead "
+                          f"({f'{codes}; ' if codes else ''}{how})", info)
+
+    def _lost_worker(self, err: Exception) -> WorkerLost:
+        return self._lost(self._dead_workers(), f"{type(err).__name__} on its pipe")
+
+    def _reported(self, err: Exception) -> WorkerLost | None:
+        """TorchRL's own report of a dead worker (or an error a dead worker caused) as a ``WorkerLost``;
+        None for an error with every worker alive."""
+        for pattern in _WORKER_DEAD:
+            match = pattern.search(str(err))
+            if match:
+                return self._lost([int(match.group(1))], "reported by TorchRL")
+        dead = self._dead_now()
+        return self._lost(dead, f"{type(err).__name__}: {err}") if dead else None
+
+    def _guarded(self, method, *args, **kwargs):
+        try:
+            return method(*args, **kwargs)
+        except WorkerLost:
+            raise
+        except self._PIPE_ERRORS as err:
+            raise self._lost_worker(err) from err
+        except (RuntimeError, ValueError) as err:
+            lost = self._reported(err)
+            if lost is None:
+                raise
+            raise lost from err
 
     def _step(self, *args, **kwargs):
-        try:
-            return super()._step(*args, **kwargs)
-        except self._PIPE_ERRORS as err:
-            raise self._lost_worker(err) from err
+        return self._guarded(super()._step, *args, **kwargs)
 
     def _reset(self, *args, **kwargs):
-        try:
-            return super()._reset(*args, **kwargs)
-        except self._PIPE_ERRORS as err:
-            raise self._lost_worker(err) from err
+        return self._guarded(super()._reset, *args, **kwargs)
 
     def step_and_maybe_reset(self, *args, **kwargs):
-        try:
-            return super().step_and_maybe_reset(*args, **kwargs)
-        except self._PIPE_ERRORS as err:
-            raise self._lost_worker(err) from err
+        return self._guarded(super().step_and_maybe_reset, *args, **kwargs)
 
     def _shutdown_workers(self, *args, **kwargs):
-        try:
-            return super()._shutdown_workers(*args, **kwargs)
-        except self._PIPE_ERRORS as err:
-            raise self._lost_worker(err) from err
+        return self._guarded(super()._shutdown_workers, *args, **kwargs)
+
+    def end_workers(self) -> None:
+        """After a lost worker: end the others at once and release the env, raising nothing (a polite
+        close would first wait on the dead one)."""
+        live = [p for p in self.worker_processes() if _process_state(p)[0]]
+        for process in live:
+            process.terminate()
+        for process in live:
+            process.join(timeout=5)
+            if process.is_alive():
+                process.kill()
+                process.join(timeout=2)
+        if not self.is_closed:
+            try:
+                self.close()
+            except Exception:  # noqa: BLE001 - the workers are gone; what is left is TorchRL's bookkeeping
+                self.is_closed = True
 
 
 def _worker(task: str, kwargs: dict) -> ManiSkillEnv:

@@ -54,7 +54,15 @@ class ManiSkillEnv(EnvBase):
             with seed ``episode_seed(index, seed)``; after the last one the env
             plays unscheduled episodes with ``episode_index == -1``. This makes an
             episode's content a function of its index alone, whichever worker
-            plays it (collection with ``--resume`` relies on it).
+            plays it (collection with ``--resume`` relies on it). Up to PhysX's solver
+            state, which one process carries from episode to episode: the actions of
+            an episode played after others differ by 1e-5 to 1e-2 from the same
+            episode played first (measured, 40-step PutBackBlock-v1 episodes).
+        fresh_scene: rebuild the scene at every reset (ManiSkill's ``reconfigure``),
+            so that an episode is bit-for-bit a function of its index alone,
+            whatever the process played before (a restarted or resumed collection
+            then equals an undisturbed one exactly); about twice the time per
+            episode with state observations.
         frame_every: render the cameras only every this many control steps (and
             at reset); in between the images hold the last rendered frame. Match
             it to the memory update rate when nothing else reads the frames.
@@ -97,7 +105,8 @@ class ManiSkillEnv(EnvBase):
                  record_sim_state: bool = False,
                  max_object_speed: float = MAX_OBJECT_SPEED, workspace_radius: float = WORKSPACE_RADIUS,
                  control_mode: str | None = None, reward_mode: str | None = None, wrappers=(),
-                 suite: str | None = None, reset_seed_base: int | None = None, **task_kwargs):
+                 suite: str | None = None, reset_seed_base: int | None = None, fresh_scene: bool = False,
+                 **task_kwargs):
         self.validate_args(task, obs_mode=obs_mode, views=views, nonfinite_action=nonfinite_action,
                            image_size=image_size, suite=suite)
         if suite is not None:
@@ -171,6 +180,7 @@ class ManiSkillEnv(EnvBase):
         self._schedule = None if episode_schedule is None else [int(i) for i in episode_schedule]
         self._seed_base = 0 if seed is None else int(seed)
         self._episode_index = -1
+        self.fresh_scene = bool(fresh_scene)
         self._make_specs(image_size)
 
     @staticmethod
@@ -333,6 +343,9 @@ class ManiSkillEnv(EnvBase):
         if mask is not None and not mask.all() and self.base.num_envs > 1:
             options["env_idx"] = mask.nonzero().squeeze(-1).to(self.device)
         seed, self._pending_seed = self._pending_seed, None
+        if self.fresh_scene:  # a new scene: nothing of the previous episodes' physics carries over
+            options["reconfigure"] = True
+            self._dynamic_actors = self._start_pos = None
         if self._schedule is not None:
             self._episode_index = self._schedule.pop(0) if self._schedule else -1
             if self._episode_index >= 0:

@@ -51,9 +51,14 @@ def collect_cmd(args) -> int:
         if missing:
             raise SystemExit(f"nativemem collect: {', '.join(missing)} required (or --config FILE)")
         cfg = CollectConfig(**given)
+    from nativemem_rl.collectors.supervise import RestartsExhausted
+
     try:
         result = collect(cfg, capacity=args.capacity, update_every=args.update_every,
                          override_schedule=args.override_schedule)
+    except RestartsExhausted as err:  # the folder is resumable: one clear line, no traceback
+        print(f"nativemem collect: error: {err}", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         from nativemem_rl.collectors.collect import EPISODE_FILE
 
@@ -68,7 +73,8 @@ def collect_cmd(args) -> int:
     args.out = cfg.out
     report = {"out": args.out, "written": len(result.written), "already_there": result.skipped_existing,
               "successes": result.successes, "env_steps": result.env_steps,
-              "env_steps_per_s": round(result.steps_per_second, 2)}
+              "env_steps_per_s": round(result.steps_per_second, 2), "restarts": len(result.restarts),
+              "restart_causes": [e["error"] for e in result.restarts]}
     print(json.dumps(report))
     return 0
 
@@ -156,6 +162,8 @@ def add_data_verbs(sub) -> None:
     p.add_argument("--jpeg-quality", type=int, help="default 90")
     p.add_argument("--delay-steps", type=int, default=None, help="task delay_steps option")
     p.add_argument("--video", type=int, help="mp4 files of the first N episodes in <out>/videos (default 0)")
+    p.add_argument("--max-restarts", type=int, help="dead env workers survived (envs rebuilt, the episodes left "
+                   "replayed from their seeds) before the run stops, resumable (default 3)")
     add_schedule_flags(p, default=None)
     p.set_defaults(func=collect_cmd)
     p = sub.add_parser("dataset", help=dataset_cmd.__doc__, description=dataset_cmd.__doc__)

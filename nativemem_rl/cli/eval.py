@@ -23,7 +23,7 @@ def eval_cmd(args) -> int:
                      use_memory=not args.no_memory, sampling=args.sampling, out=out,
                      check_heldout=not args.no_heldout_check, progress=not args.no_progress,
                      task_kwargs={**time_limit(args.max_episode_steps), **({"suite": args.suite} if args.suite else {})},
-                     video=args.video)
+                     video=args.video, max_restarts=args.max_restarts)
     report = evaluate(cfg)
     print(Path(out, "eval.md").read_text().split("\n| episode")[0])
     print(f"written: {out}/eval.json, eval.md, eval.png, episodes.png")
@@ -53,6 +53,8 @@ def add_eval_verbs(sub) -> None:
     add_max_episode_steps(p)
     p.add_argument("--no-heldout-check", action="store_true", help="skip the training-seed overlap check")
     p.add_argument("--video", type=int, default=0, help="mp4 files of the first N episodes in <out>/videos")
+    p.add_argument("--max-restarts", type=int, default=3, help="dead env workers survived (envs rebuilt, the "
+                   "episodes left replayed from their seeds) before the evaluation stops (default 3)")
     p.add_argument("--out", help="report folder (default <policy>/eval_<task>)")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=eval_cmd)

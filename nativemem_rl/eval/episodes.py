@@ -15,6 +15,7 @@ from torchrl.envs import Compose, MultiAction, StepCounter, TransformedEnv
 from tqdm import tqdm
 
 from ..collectors.policies import SAMPLING
+from ..collectors.supervise import DEFAULT_MAX_RESTARTS, Restarts, WorkerLost, release_after_loss
 from ..envs.factory import make_scheduled_env
 from ..envs.maniskill_env import episode_seed
 from ..memory.tokens import MemoryTokens
@@ -160,12 +161,46 @@ def _episode_record(trajectory: TensorDictBase, seed: int, steps_per_frame: int)
 def run_episodes(task: str, policy, *, episodes: int, num_envs: int = 2, seed: int = HELDOUT_SEED,
                  image_size: int = 64, obs_mode: str = "rgb", memory: MemoryTokens | None = None,
                  progress: bool = True, keep: int = 0, task_kwargs=None,
-                 sampling: str = "deterministic"):
+                 sampling: str = "deterministic", max_restarts: int = DEFAULT_MAX_RESTARTS,
+                 restarts: list | None = None):
     """Roll ``policy`` (a ``StepPolicy`` or ``ChunkPolicy``) over episodes ``0..episodes-1`` of ``seed``.
 
+    A dead env worker is survived up to ``max_restarts`` times (``collectors.supervise``): the envs are
+    built anew for the episodes not yet recorded, which are replayed from their seeds; each restart (its
+    cause, the dead worker's exit code) is appended to ``restarts`` when a list is given. One more raises
+    ``RestartsExhausted``.
+
     -> (records sorted by episode index, the first ``keep`` trajectories, env steps/s)."""
-    workers = max(1, min(num_envs, episodes))
-    schedules = [list(range(episodes))[w::workers] for w in range(workers)]
+    supervisor = Restarts(max_restarts, f"eval {task}")
+    records, kept, steps = {}, {}, 0
+    bar = tqdm(total=episodes, desc=f"eval {task}", unit="ep", disable=not progress)
+    began = time.perf_counter()
+    try:
+        with torch.no_grad():
+            while len(records) < episodes:
+                todo = [i for i in range(episodes) if i not in records]
+                try:
+                    steps += _episodes_pass(task, policy, todo, records, kept, bar, seed=seed, num_envs=num_envs,
+                                            image_size=image_size, obs_mode=obs_mode,
+                                            memory=memory.clone() if supervisor and memory is not None else memory,
+                                            keep=keep, task_kwargs=task_kwargs, sampling=sampling)
+                except WorkerLost as err:  # rebuild for the episodes left, replayed from their seeds
+                    supervisor.record(err, left=episodes - len(records))
+                    steps += sum(records[i]["length"] for i in records if i in todo)
+                finally:
+                    if restarts is not None:
+                        restarts[:] = supervisor.events
+    finally:
+        bar.close()
+    seconds = time.perf_counter() - began
+    return [records[i] for i in sorted(records)], [kept[i] for i in sorted(kept)], steps / max(seconds, 1e-9)
+
+
+def _episodes_pass(task: str, policy, todo: list[int], records: dict, kept: dict, bar, *, seed: int,
+                   num_envs: int, image_size: int, obs_mode: str, memory, keep: int, task_kwargs, sampling) -> int:
+    """Play the episode indices ``todo`` on fresh envs into ``records`` / ``kept``; -> env steps recorded."""
+    workers = max(1, min(num_envs, len(todo)))
+    schedules = [todo[w::workers] for w in range(workers)]
     env = make_scheduled_env(task, schedules, seed=seed, obs_mode=obs_mode, image_size=image_size,
                              **(task_kwargs or {}))
     if isinstance(getattr(policy, "policy", None), UniformRandom):  # the env's action size (a suite's may differ)
@@ -177,32 +212,33 @@ def run_episodes(task: str, policy, *, episodes: int, num_envs: int = 2, seed: i
     collector = Collector(env, policy, frames_per_batch=16 * workers, total_frames=-1, trajs_per_batch=1,
                           traj_format="cat", auto_register_policy_transforms=False,
                           exploration_type=SAMPLING[sampling])
-    records, kept, wanted, steps = {}, {}, set(range(episodes)), 0
-    bar = tqdm(total=episodes, desc=f"eval {task}", unit="ep", disable=not progress)
-    began = time.perf_counter()
+    wanted, steps, lost = set(todo), 0, False
     try:
-        with torch.no_grad():
-            for trajectory in collector:
-                index = int(trajectory.get("episode_index")[0])
-                if index not in wanted:
-                    continue
-                record = _episode_record(trajectory, seed, policy.query_every)
-                records[index] = record
-                steps += record["length"]
-                if index < keep:
-                    kept[index] = trajectory.exclude("memory").clone()
-                wanted.discard(index)
-                bar.update(1)
-                bar.set_postfix(success=f"{sum(r['success'] for r in records.values()) / len(records):.2f}")
-                if not wanted:
-                    break
+        for trajectory in collector:
+            index = int(trajectory.get("episode_index")[0])
+            if index not in wanted:
+                continue
+            record = _episode_record(trajectory, seed, policy.query_every)
+            records[index] = record
+            steps += record["length"]
+            if index < keep:
+                kept[index] = trajectory.exclude("memory").clone()
+            wanted.discard(index)
+            bar.update(1)
+            bar.set_postfix(success=f"{sum(r['success'] for r in records.values()) / len(records):.2f}")
+            if not wanted:
+                break
+    except WorkerLost:  # the episodes in flight are dropped: the caller replays them in fresh envs
+        lost = True
+        raise
     finally:
-        bar.close()
-        collector.shutdown()
-        if not env.is_closed:
-            env.close()
-    seconds = time.perf_counter() - began
-    return [records[i] for i in sorted(records)], [kept[i] for i in sorted(kept)], steps / max(seconds, 1e-9)
+        if lost:
+            release_after_loss(env, collector)
+        else:
+            collector.shutdown()
+            if not env.is_closed:
+                env.close()
+    return steps
 
 
 __all__ = ["HELDOUT_SEED", "num_stages", "StepPolicy", "ChunkPolicy", "UniformRandom", "run_episodes", "stuck_runs",

@@ -35,6 +35,7 @@ from pathlib import Path
 
 from ..collectors.dataset import MANIFEST
 from ..collectors.policies import SAMPLING, SCRIPTED, is_checkpoint, make_policy
+from ..collectors.supervise import DEFAULT_MAX_RESTARTS
 from ..collectors.video import write_episode_videos
 from ..envs.maniskill_env import episode_seed
 from ..memory.schedule import MemorySchedule
@@ -63,12 +64,14 @@ class EvalConfig:
     check_heldout: bool = True
     progress: bool = True
     task_kwargs: dict = field(default_factory=dict)
+    max_restarts: int = DEFAULT_MAX_RESTARTS  # dead env workers survived (envs rebuilt, episodes replayed)
 
     def __post_init__(self):
         checks = [("episodes", self.episodes >= 1, ">= 1"), ("num_envs", self.num_envs >= 1, ">= 1"),
                   ("query_every", self.query_every >= 0, ">= 0"), ("seed", self.seed >= 0, ">= 0"),
                   ("capacity", self.capacity == 0 or self.capacity >= 2, "0 or >= 2"),
                   ("update_every", self.update_every >= 0, ">= 0"), ("video", self.video >= 0, ">= 0"),
+                  ("max_restarts", self.max_restarts >= 0, ">= 0"),
                   ("sampling", self.sampling in SAMPLING, f"one of {list(SAMPLING)}"),
                   ("policy", self.policy in SCRIPTED or is_checkpoint(self.policy),
                    f"one of {list(SCRIPTED)} or a checkpoint folder")]
@@ -151,13 +154,15 @@ def evaluate(cfg: EvalConfig) -> dict:
                              f"(e.g. {overlap[:3]}) of {manifests}: choose another --seed")
         heldout = {"checked": True, "training_episodes": len(seeds), "manifests": manifests, "overlap": 0}
     policy, memory, image_size, how = build_policy(cfg)
+    restarts: list[dict] = []
     records, kept, steps_per_s = run_episodes(
         cfg.task, policy, episodes=cfg.episodes, num_envs=cfg.num_envs, seed=cfg.seed, image_size=image_size,
         memory=memory, progress=cfg.progress, keep=max(cfg.sheet_episodes, cfg.video),
-        task_kwargs=cfg.task_kwargs, sampling=cfg.sampling)
+        task_kwargs=cfg.task_kwargs, sampling=cfg.sampling, max_restarts=cfg.max_restarts, restarts=restarts)
     report = {"task": cfg.task, "policy": cfg.policy, "seed": cfg.seed, "num_envs": cfg.num_envs, **how,
               "sampling": cfg.sampling, "task_kwargs": cfg.task_kwargs,
               "heldout": heldout, "env_steps_per_s": round(steps_per_s, 2),
+              "restarts": len(restarts), "restart_events": restarts,
               **summarize(records, num_stages(cfg.task), policy.latencies), "episode_records": records}
     if cfg.out:
         report["videos"] = write_episode_videos(kept[:cfg.video], cfg.out, fps=20 / policy.query_every)
