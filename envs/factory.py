@@ -125,12 +125,25 @@ class WorkerEnvs(ParallelEnv):
         except WorkerLost:
             raise
         except self._PIPE_ERRORS as err:
-            raise self._lost_worker(err) from err
+            lost, cause = self._lost_worker(err), err
         except (RuntimeError, ValueError) as err:
-            lost = self._reported(err)
+            lost, cause = self._reported(err), err
             if lost is None:
                 raise
-            raise lost from err
+        # the env cannot go on without the dead worker: end the others now, so none is left running or
+        # unreaped (TorchRL's own check terminates them, but gives up joining one that takes > 0.1 s)
+        self._end_processes()
+        raise lost from cause
+
+    def _end_processes(self) -> None:
+        live = [p for p in self.worker_processes() if _process_state(p)[0]]
+        for process in live:
+            process.terminate()
+        for process in live:
+            process.join(timeout=5)
+            if process.is_alive():
+                process.kill()
+                process.join(timeout=2)
 
     def _step(self, *args, **kwargs):
         return self._guarded(super()._step, *args, **kwargs)
@@ -147,14 +160,7 @@ class WorkerEnvs(ParallelEnv):
     def end_workers(self) -> None:
         """After a lost worker: end the others at once and release the env, raising nothing (a polite
         close would first wait on the dead one)."""
-        live = [p for p in self.worker_processes() if _process_state(p)[0]]
-        for process in live:
-            process.terminate()
-        for process in live:
-            process.join(timeout=5)
-            if process.is_alive():
-                process.kill()
-                process.join(timeout=2)
+        self._end_processes()
         if not self.is_closed:
             try:
                 self.close()
