@@ -68,7 +68,12 @@ class WorkerEnvs(ParallelEnv):
     _REAP_WAIT_S = 5.0
 
     def _start_workers(self) -> None:
-        super()._start_workers()
+        try:
+            super()._start_workers()
+        except self._PIPE_ERRORS as err:  # a worker died while starting
+            lost = self._lost_worker(err)
+            self._end_processes()
+            raise lost from err
         self._processes = list(self._workers)
 
     def worker_processes(self) -> list:
