@@ -117,11 +117,11 @@ class WorkerEnvs(ParallelEnv):
     def _reported(self, err: Exception) -> WorkerLost | None:
         """TorchRL's own report of a dead worker (or an error a dead worker caused) as a ``WorkerLost``;
         None for an error with every worker alive."""
+        dead = self._dead_now()  # TorchRL may name a survivor it has just ended (SIGTERM): the first death wins
         for pattern in _WORKER_DEAD:
             match = pattern.search(str(err))
             if match:
-                return self._lost([int(match.group(1))], "reported by TorchRL")
-        dead = self._dead_now()
+                return self._lost(dead or [int(match.group(1))], "reported by TorchRL")
         return self._lost(dead, f"{type(err).__name__}: {err}") if dead else None
 
     def _guarded(self, method, *args, **kwargs):

@@ -1,7 +1,7 @@
 """Soak test of supervised collection: SIGKILL env workers and the parent during a long collection.
 
     .venv/bin/python scripts/soak.py [--episodes 200] [--worker-kills 5] [--parent-kills 1] [--out DIR]
-    .venv/bin/python scripts/soak.py --short     # 12 episodes, 2 worker kills + 1 parent kill, tiny episodes
+    .venv/bin/python scripts/soak.py --short     # 12 episodes of 20 steps, 2 worker kills + 1 parent kill
 
 Runs ``nativemem collect`` (2 workers) twice into ``DIR``: once undisturbed (``reference/``) and once
 (``soaked/``) while a killer SIGKILLs a random env worker ``--worker-kills`` times (the run restarts the
@@ -59,7 +59,8 @@ def env_workers(pid: int) -> list[int]:
 def run_soaked(config: Path, out: Path, args, rng: random.Random, log) -> dict:
     """The disturbed collection: worker kills and parent kills at random episode counts."""
     n = args.episodes
-    points = sorted(rng.sample(range(1, max(2, n - 2)), min(max(1, n - 3), args.worker_kills + args.parent_kills)))
+    # kill points leave a few episodes to play, so that every worker kill lands in a running collection
+    points = sorted(rng.sample(range(1, max(2, n - 4)), min(max(1, n - 5), args.worker_kills + args.parent_kills)))
     kinds = ["worker"] * args.worker_kills + ["parent"] * args.parent_kills
     rng.shuffle(kinds)
     plan = list(zip(points, kinds))
@@ -76,11 +77,15 @@ def run_soaked(config: Path, out: Path, args, rng: random.Random, log) -> dict:
             proc = subprocess.Popen(collect_cmd(config, out, args, resume=resume), stdout=subprocess.PIPE,
                                     stderr=err, text=True, start_new_session=True)
             before = len(episode_files(out))
-            parent_killed = False
+            parent_killed, awaited, waited_since, kills_this_run = False, 0, 0.0, 0
             try:
                 while proc.poll() is None:
                     done = len(episode_files(out))
-                    if plan and done >= plan[0][0]:
+                    if awaited:  # the next kill only once the last worker kill's restart is logged
+                        logged = sum(1 for line in stderr_path.read_text().splitlines() if RESTART_LINE.search(line))
+                        if logged >= awaited or time.monotonic() - waited_since > 300:
+                            awaited = 0
+                    if plan and not awaited and done >= plan[0][0]:
                         kind = plan[0][1]
                         if kind == "parent":
                             os.killpg(proc.pid, signal.SIGKILL)  # the collect process and its workers
@@ -98,6 +103,8 @@ def run_soaked(config: Path, out: Path, args, rng: random.Random, log) -> dict:
                             except ProcessLookupError:
                                 continue
                             killed_pids.add(victim)
+                            kills_this_run += 1
+                            awaited, waited_since = kills_this_run, time.monotonic()
                             plan.pop(0)
                             stats["worker_kills"] += 1
                             log(f"SIGKILL worker {victim} at {done} episode files")
@@ -183,10 +190,10 @@ def main(argv=None) -> int:
     parser.add_argument("--seed", type=int, default=0, help="the killer's random seed")
     parser.add_argument("--out", default="runs/soak")
     parser.add_argument("--short", action="store_true",
-                        help="12 episodes of 10 steps, 2 worker kills + 1 parent kill (a test runs it)")
+                        help="12 episodes of 20 steps, 2 worker kills + 1 parent kill (a test runs it)")
     args = parser.parse_args(argv)
     if args.short:
-        args.episodes, args.worker_kills, args.parent_kills, args.max_episode_steps = 12, 2, 1, 10
+        args.episodes, args.worker_kills, args.parent_kills, args.max_episode_steps = 12, 2, 1, 20
     out = Path(args.out)
     if out.exists() and any(out.iterdir()):
         raise SystemExit(f"soak: {out} is not empty; choose another --out")
