@@ -32,13 +32,13 @@ from torchrl.collectors import Collector
 from torchrl.envs import Transform, TransformedEnv
 
 from nativemem_rl.envs import SCENE_LABEL_KEY, scene_labels, strip_privileged
-from nativemem_rl.envs.factory import make_scheduled_env
+from nativemem_rl.envs.factory import WorkerLost, make_scheduled_env
 from nativemem_rl.envs.maniskill_env import check_task, episode_seed, invalid_reason
 from .fields import from_dict
 from .folder_lock import lock_folder
 from .mcap_episodes import SIM_STATE_KEY, EpisodeFileError, read_metadata, write_episode
 from .policies import SAMPLING, SCRIPTED, is_checkpoint, make_policy
-from .supervise import DEFAULT_MAX_RESTARTS, Restarts, WorkerLost, release_after_loss
+from .supervise import DEFAULT_MAX_RESTARTS, Restarts, release_after_loss
 from .video import write_episode_video
 
 EPISODE_FILE = re.compile(r"^episode_(\d{6})\.mcap$")
@@ -226,7 +226,8 @@ def _collect_into(cfg: CollectConfig, run: "_Run", out: Path) -> CollectResult:
                disable=not cfg.progress)
     start = time.perf_counter()
     restarts = Restarts(cfg.max_restarts, f"collect {cfg.task} into {out}",
-                        resume_hint=f"; the complete episode files in {out} are kept: rerun with --resume")
+                        resume_hint=f"; the complete episode files in {out} are kept: the same collection with "
+                                    "--resume plays only the missing ones")
     result.restarts = restarts.events
     passes = 0
     try:

@@ -50,6 +50,10 @@ class BlowUpCheck:
         self.max_object_speed, self.workspace_radius = max_object_speed, workspace_radius
         self._dynamic, self._names, self._start = None, None, None
 
+    def forget(self) -> None:
+        """The scene was rebuilt (ManiSkill's ``reconfigure``): its actors are new objects, looked up again."""
+        self._dynamic, self._names, self._start = None, None, None
+
     def actors(self) -> list:
         if self._dynamic is None:
             self._dynamic = [a for a in self.base.scene.actors.values() if a.px_body_type == "dynamic"]

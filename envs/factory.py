@@ -35,12 +35,18 @@ class WorkerLost(RuntimeError):
         self.dead = dead
 
 
-# how TorchRL itself names a dead worker: when it notices the exit, or when its start check finds it
-_WORKER_DEAD = (re.compile(r"Cannot proceed, worker (\d+) dead"), re.compile(r"process failed: worker (\d+)"))
+# how TorchRL itself names a dead worker: when it notices the exit, when its start check finds it, when a
+# worker's pipe closes before its metadata came
+_WORKER_DEAD = (re.compile(r"Cannot proceed, worker (\d+) dead"), re.compile(r"process failed: worker (\d+)"),
+                re.compile(r"ParallelEnv worker (\d+) exited"))
 
 
-def _process_state(process) -> tuple[bool, int | None]:
-    """(alive, exit code) of a worker process, also of one TorchRL has closed (then: not alive, unknown)."""
+def _process_state(process, popen=None) -> tuple[bool, int | None]:
+    """(alive, exit code) of a worker process. ``popen``: the process's own handle, kept because TorchRL
+    closes the ``Process`` objects of a failed env (whose exit code then reads as unknown)."""
+    if popen is not None:
+        code = popen.poll()
+        return code is None, code
     try:
         alive = bool(process.is_alive())
     except ValueError:  # "process object is closed"
@@ -56,73 +62,116 @@ class WorkerEnvs(ParallelEnv):
     """``ParallelEnv`` whose lost worker is always a ``WorkerLost`` (a ``RuntimeError``) naming it.
 
     TorchRL reports a dead worker as "worker N dead" when it notices the exit first, as "At least one
-    process failed: worker N" (or a ``ValueError`` closing the others) when its start check does, and as a
-    bare ``EOFError`` / ``BrokenPipeError`` when the pipe breaks first (a race on the kill's timing).
-    The kernel closes a killed worker's pipe a moment before its exit can be reaped, so the dead
-    worker is looked for for up to ``_REAP_WAIT_S`` seconds. Its exit code (negative: the signal)
-    is in the message and in ``WorkerLost.dead``; the worker processes are kept for that after
-    TorchRL's own shutdown has let go of them.
+    process failed: worker N" (or a ``ValueError`` closing the others) when its start check does, as
+    "worker N exited before sending metadata" while the env starts, and as a bare ``EOFError`` /
+    ``BrokenPipeError`` when the pipe breaks first (a race on the kill's timing). The kernel closes a
+    killed worker's pipe a moment before its exit can be reaped, so the dead worker is looked for for up
+    to ``_REAP_WAIT_S`` seconds.
+
+    The cause is the exit of the worker that died first: the workers' exits are read (and kept) the
+    first time a dead one is seen, before TorchRL or this class ends the others (TorchRL closes a
+    survivor politely, terminates it, or kills one that does not stop); a worker ended by SIGTERM is
+    counted only where no other died. Its exit code (negative: the signal) is in the message and in
+    ``WorkerLost.dead``.
     """
 
     _PIPE_ERRORS = (EOFError, BrokenPipeError, ConnectionResetError)
-    _REAP_WAIT_S = 5.0
+    _REAP_WAIT_S = 10.0
 
     def _start_workers(self) -> None:
+        self.__dict__.update(_deaths=None, _start_cleaned=False)
         try:
             super()._start_workers()
-        except self._PIPE_ERRORS as err:  # a worker died while starting
-            lost = self._lost_worker(err)
+        except Exception as err:  # noqa: BLE001 - only a dead worker becomes WorkerLost; the rest is re-raised
+            if not self.__dict__["_start_cleaned"]:  # (else the clean-up below has read the exits)
+                self._keep_processes()
+                if isinstance(err, self._PIPE_ERRORS):
+                    self._wait_for_dead()
+            if not self._first_dead():
+                raise
             self._end_processes()
-            raise lost from err
-        self._processes = list(self._workers)
+            raise self._lost(f"while the envs started: {type(err).__name__}: {err}") from err
+        self._keep_processes()
+
+    def _cleanup_failed_worker_startup(self) -> None:
+        # TorchRL's clean-up of a failed start forgets the workers and closes the live ones politely: read the
+        # exits first, and where a worker died, end the others at once (TorchRL would wait on each in turn)
+        self.__dict__["_start_cleaned"] = True
+        self._keep_processes()
+        if self._wait_for_dead():
+            self._end_processes()
+        super()._cleanup_failed_worker_startup()
+
+    def _keep_processes(self) -> None:
+        workers = list(self.__dict__.get("_workers") or [])
+        if workers:
+            self.__dict__["_processes"] = workers
+            self.__dict__["_popens"] = [getattr(w, "_popen", None) for w in workers]
 
     def worker_processes(self) -> list:
         """This env's worker processes (also after a shutdown), in worker order."""
         return self.__dict__.get("_processes") or list(self.__dict__.get("_workers", []))
 
-    def _dead_now(self) -> list[int]:
-        """The dead workers; those ended by TorchRL (SIGTERM) after another died count only if none else is."""
-        states = [_process_state(w) for w in self.worker_processes()]
-        dead = [i for i, (alive, _) in enumerate(states) if not alive]
-        first = [i for i in dead if states[i][1] is not None and states[i][1] != -signal.SIGTERM]
-        return first or dead
+    def _states(self) -> list[tuple[bool, int | None]]:
+        workers = self.worker_processes()
+        popens = self.__dict__.get("_popens") or [None] * len(workers)
+        return [_process_state(w, p) for w, p in zip(workers, popens)]
+
+    def _first_dead(self) -> dict:
+        """{worker: exit code} of the workers found dead the first time any was (empty while none was)."""
+        return self.__dict__.get("_deaths") or {}
+
+    def _note_dead(self) -> bool:
+        """Read the dead workers' exits the first time one is dead (before anyone ends the others)."""
+        if not self._first_dead():
+            self.__dict__["_deaths"] = {i: code for i, (alive, code) in enumerate(self._states()) if not alive}
+        return bool(self._first_dead())
+
+    def _wait_for_dead(self) -> bool:
+        deadline = time.monotonic() + self._REAP_WAIT_S
+        while not self._note_dead() and time.monotonic() < deadline:
+            time.sleep(0.05)
+        return bool(self._first_dead())
 
     def _dead_workers(self) -> list[int]:
-        deadline = time.monotonic() + self._REAP_WAIT_S
-        while True:
-            dead = self._dead_now()
-            if dead or time.monotonic() > deadline:
-                return dead
-            time.sleep(0.05)
+        self._wait_for_dead()
+        return self._culprits()
+
+    def _culprits(self) -> list[int]:
+        dead = self._first_dead()
+        first = [i for i, code in dead.items() if code is not None and code != -signal.SIGTERM]
+        return sorted(first or dead)
 
     def _dead_info(self, dead: list[int]) -> list[dict]:
-        workers = self.worker_processes()
+        workers, codes = self.worker_processes(), self._first_dead()
         info = []
         for i in dead:
             process = workers[i] if i < len(workers) else None
-            code = _process_state(process)[1] if process is not None else None
+            code = codes.get(i)
             info.append({"worker": i, "pid": getattr(process, "pid", None), "exitcode": code,
                          "cause": exit_cause(code)})
         return info
 
-    def _lost(self, dead: list[int], how: str) -> WorkerLost:
+    def _lost(self, how: str, dead: list[int] | None = None) -> WorkerLost:
+        dead = self._culprits() if dead is None else dead
         info = self._dead_info(dead)
         codes = "; ".join(d["cause"] for d in info if d["exitcode"] is not None)
-        return WorkerLost(f"Cannot proceed, worker {', '.join(map(str, dead)) or '?'} dead "
-                          f"({f'{codes}; ' if codes else ''}{how})", info)
+        named = ", ".join(f"{d['worker']} (pid {d['pid']})" if d["pid"] is not None else str(d["worker"])
+                          for d in info)
+        return WorkerLost(f"Cannot proceed, worker {named or '?'} dead ({f'{codes}; ' if codes else ''}{how})", info)
 
     def _lost_worker(self, err: Exception) -> WorkerLost:
-        return self._lost(self._dead_workers(), f"{type(err).__name__} on its pipe")
+        return self._lost(f"{type(err).__name__} on its pipe", self._dead_workers())
 
     def _reported(self, err: Exception) -> WorkerLost | None:
         """TorchRL's own report of a dead worker (or an error a dead worker caused) as a ``WorkerLost``;
         None for an error with every worker alive."""
-        dead = self._dead_now()  # TorchRL may name a survivor it has just ended (SIGTERM): the first death wins
         for pattern in _WORKER_DEAD:
             match = pattern.search(str(err))
             if match:
-                return self._lost(dead or [int(match.group(1))], "reported by TorchRL")
-        return self._lost(dead, f"{type(err).__name__}: {err}") if dead else None
+                self._wait_for_dead()
+                return self._lost("reported by TorchRL", self._culprits() or [int(match.group(1))])
+        return self._lost(f"{type(err).__name__}: {err}") if self._note_dead() else None
 
     def _guarded(self, method, *args, **kwargs):
         try:
@@ -141,7 +190,7 @@ class WorkerEnvs(ParallelEnv):
         raise lost from cause
 
     def _end_processes(self) -> None:
-        live = [p for p in self.worker_processes() if _process_state(p)[0]]
+        live = [w for w, (alive, _) in zip(self.worker_processes(), self._states()) if alive]
         for process in live:
             process.terminate()
         for process in live:
@@ -160,6 +209,7 @@ class WorkerEnvs(ParallelEnv):
         return self._guarded(super().step_and_maybe_reset, *args, **kwargs)
 
     def _shutdown_workers(self, *args, **kwargs):
+        self._note_dead()  # TorchRL shuts down on seeing a dead worker: read the exits before it ends the others
         return self._guarded(super()._shutdown_workers, *args, **kwargs)
 
     def end_workers(self) -> None:

@@ -55,14 +55,16 @@ class ManiSkillEnv(EnvBase):
             plays unscheduled episodes with ``episode_index == -1``. This makes an
             episode's content a function of its index alone, whichever worker
             plays it (collection with ``--resume`` relies on it). Up to PhysX's solver
-            state, which one process carries from episode to episode: the actions of
-            an episode played after others differ by 1e-5 to 1e-2 from the same
-            episode played first (measured, 40-step PutBackBlock-v1 episodes).
+            state, which one process carries from episode to episode: the same
+            episode played first in a process and after others differs (PutBackBlock-v1,
+            40 steps: actions by 1.6e-5), and on some tasks by what was played before
+            (SwapBlocks-v1: in every episode of a reversed schedule).
         fresh_scene: rebuild the scene at every reset (ManiSkill's ``reconfigure``),
             so that an episode is bit-for-bit a function of its index alone,
-            whatever the process played before (a restarted or resumed collection
-            then equals an undisturbed one exactly); about twice the time per
-            episode with state observations.
+            whatever the process played before (a collection restarted after a dead
+            worker, or resumed, then equals an undisturbed one exactly, file bytes
+            included); slower resets. Needs ``num_envs=1`` (a rebuilt scene resets
+            every sub-env).
         frame_every: render the cameras only every this many control steps (and
             at reset); in between the images hold the last rendered frame. Match
             it to the memory update rate when nothing else reads the frames.
@@ -123,6 +125,9 @@ class ManiSkillEnv(EnvBase):
         self._reset_seed_base = reset_seed_base
         if unbatched and num_envs != 1:
             raise ValueError("unbatched=True needs num_envs=1")
+        if fresh_scene and num_envs != 1:
+            raise ValueError(f"fresh_scene=True needs num_envs=1, got num_envs={num_envs}: a rebuilt scene resets "
+                             "every sub-env, also those still in an episode")
         self.task = task
         self.nonfinite_action = nonfinite_action
         self.record_sim_state = bool(record_sim_state)
@@ -345,13 +350,14 @@ class ManiSkillEnv(EnvBase):
         seed, self._pending_seed = self._pending_seed, None
         if self.fresh_scene:  # a new scene: nothing of the previous episodes' physics carries over
             options["reconfigure"] = True
-            self._dynamic_actors = self._start_pos = None
         if self._schedule is not None:
             self._episode_index = self._schedule.pop(0) if self._schedule else -1
             if self._episode_index >= 0:
                 seed = (episode_seed(self._episode_index, self._seed_base) if self._reset_seed_base is None
                         else self._reset_seed_base + self._episode_index)
         obs, info = self._gym_env.reset(seed=seed, options=options)
+        if self.fresh_scene:  # the blow-up check must watch the new scene's actors, not the old ones
+            self._blow_up.forget()
         self._blow_up.record_start(options.get("env_idx"))
         td = self._observation(obs, info)
         zeros = torch.zeros((*self.batch_size, 1), dtype=torch.bool, device=self.device)

@@ -191,6 +191,9 @@ def test_dagger_aggregates_labelled_rollouts_and_fine_tunes(tiny_run, tmp_path, 
     assert row["dataset_episodes"] == {"read": 5, "reused": 0}  # a new cache: every file and row
     assert row["q_hat_rows"] == {"computed": row["expert_labels"], "reused": 0}
     assert set(row["seconds_this_run"]) == {"rollouts", "dataset", "q_hat", "train", "eval"}
+    # dead env workers survived (none here): per iteration, and for the run (tests/test_supervise.py kills one)
+    assert row["restarts_this_run"] == {"rollouts": [], "eval": []}
+    assert report["restarts"] == 0 and report["restart_events"] == []
     capfd.readouterr()
     # go on for one more iteration: iteration 0 is not collected, trained or evaluated again and its row
     # (counted before iteration 1's episodes joined the cache) stays the same
@@ -203,7 +206,8 @@ def test_dagger_aggregates_labelled_rollouts_and_fine_tunes(tiny_run, tmp_path, 
     rows = json.loads((out / "dagger.json").read_text())["rows"]
 
     def without_run_record(r):
-        return {k: v for k, v in r.items() if k not in ("seconds_this_run", "dataset_episodes", "q_hat_rows")}
+        return {k: v for k, v in r.items()
+                if k not in ("seconds_this_run", "dataset_episodes", "q_hat_rows", "restarts_this_run")}
 
     assert [without_run_record(r) for r in rows[:2]] == [without_run_record(r) for r in report["rows"]]
     assert rows[1]["dataset_episodes"] == {"read": 0, "reused": 5}  # nothing new

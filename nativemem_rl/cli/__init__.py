@@ -12,6 +12,7 @@ import sys
 
 from nativemem_rl.baselines.sb3_baseline import add_sb3_verb
 from nativemem_rl.collectors.folder_lock import FolderInUseError
+from nativemem_rl.collectors.supervise import RestartsExhausted
 from nativemem_rl.cli.data import add_data_verbs
 from nativemem_rl.cli.eval import add_eval_verbs
 from nativemem_rl.cli.tools import add_bench_verb, add_diag_verb, add_ship_verb
@@ -43,6 +44,9 @@ def main(argv=None) -> int:
         message = err.args[0] if isinstance(err, KeyError) and err.args else err
         print(f"nativemem {args.command}: error: {message}", file=sys.stderr)
         return 2
+    except RestartsExhausted as err:  # env workers kept dying: one clear line, no traceback (a collection resumes)
+        print(f"nativemem {args.command}: error: {err}", file=sys.stderr)
+        return 1
 
 
 __all__ = ["build_parser", "main", "USER_ERRORS"]

@@ -7,6 +7,8 @@ import os
 import sys
 from pathlib import Path
 
+from nativemem_rl.collectors.supervise import summary as restart_summary
+
 from .flags import add_schedule_flags
 
 
@@ -29,7 +31,7 @@ def quickstart(args) -> int:
         episodes.append((f"ep {meta['episode_index']}", td))
     sheet = contact_sheet(episodes, out / "contact_sheet.png")
     summary = {"task": args.task, "dataset": info, "collected_now": len(result.written),
-               "env_steps_per_s": result.steps_per_second}
+               "env_steps_per_s": result.steps_per_second, **restart_summary(result.restarts)}
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     rate = info["tasks"][args.task]["success_rate"]
     print(f"success rate {rate:.2f}; demos: {demos}; contact sheet: {sheet}; summary: {out / 'summary.json'}")
@@ -51,14 +53,9 @@ def collect_cmd(args) -> int:
         if missing:
             raise SystemExit(f"nativemem collect: {', '.join(missing)} required (or --config FILE)")
         cfg = CollectConfig(**given)
-    from nativemem_rl.collectors.supervise import RestartsExhausted
-
     try:
         result = collect(cfg, capacity=args.capacity, update_every=args.update_every,
                          override_schedule=args.override_schedule)
-    except RestartsExhausted as err:  # the folder is resumable: one clear line, no traceback
-        print(f"nativemem collect: error: {err}", file=sys.stderr)
-        return 1
     except KeyboardInterrupt:
         from nativemem_rl.collectors.collect import EPISODE_FILE
 
@@ -73,8 +70,7 @@ def collect_cmd(args) -> int:
     args.out = cfg.out
     report = {"out": args.out, "written": len(result.written), "already_there": result.skipped_existing,
               "successes": result.successes, "env_steps": result.env_steps,
-              "env_steps_per_s": round(result.steps_per_second, 2), "restarts": len(result.restarts),
-              "restart_causes": [e["error"] for e in result.restarts]}
+              "env_steps_per_s": round(result.steps_per_second, 2), **restart_summary(result.restarts)}
     print(json.dumps(report))
     return 0
 

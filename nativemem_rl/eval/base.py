@@ -76,7 +76,7 @@ def run_base(preset: str, out: str | Path, *, tasks: list[str] | None = None, ep
         result = collect(CollectConfig(task=task, out=str(out / "demos" / task), obs_mode="rgb", resume=True,
                                        progress=progress, **c))
         record(f"collect {task}", t0, episodes=c["episodes"], written=len(result.written),
-               successes=result.successes)
+               successes=result.successes, restarts=len(result.restarts))
     t0 = time.perf_counter()
     linked = link_mix(out / "demos", tasks, out / "mix")
     built = build_cache(out / "mix", out / "cache")

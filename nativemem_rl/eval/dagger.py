@@ -35,6 +35,7 @@ from pathlib import Path
 from ..collectors.collect import CollectConfig
 from ..collectors.dataset import build_cache, episode_files
 from ..collectors.policies import SAMPLING
+from ..collectors.supervise import summary as restart_summary
 from ..memory.schedule import upgrade_train_config
 from ..model.checkpoint import read_meta
 from ..train.config import TrainConfig
@@ -133,8 +134,9 @@ def _continue_config(start: str, cache: Path, out: Path, steps: int, overrides) 
     return load_train_config(None, list(overrides), base=base)
 
 
-def _evaluate_once(cfg: DaggerConfig, policy: str, out: Path) -> dict:
-    """``out/eval.json`` when it scored the same policy on the same held-out episodes, else a new evaluation."""
+def _evaluate_once(cfg: DaggerConfig, policy: str, out: Path) -> tuple[dict, bool]:
+    """(``out/eval.json`` when it scored the same policy on the same held-out episodes, else a new
+    evaluation; whether it was reused)."""
     eval_cfg = EvalConfig(task=cfg.task, policy=policy, episodes=cfg.eval_episodes, num_envs=cfg.workers,
                           seed=cfg.eval_seed, query_every=cfg.eval_query_every, sampling=cfg.eval_sampling,
                           out=str(out), progress=cfg.progress, task_kwargs=cfg.task_kwargs)
@@ -147,8 +149,8 @@ def _evaluate_once(cfg: DaggerConfig, policy: str, out: Path) -> dict:
         wanted["query_every"] = cfg.eval_query_every or default_query_every(read_meta(policy)["model"]["chunk_size"])
         if all(report.get(k) == v for k, v in wanted.items()):
             print(f"[dagger] reusing {report_path}")
-            return report
-    return evaluate(eval_cfg)
+            return report, True
+    return evaluate(eval_cfg), False
 
 
 def _chain(cfg: DaggerConfig, name: str, label: str, seed_offset: int, demos: Path) -> list[dict]:
@@ -177,7 +179,7 @@ def _chain(cfg: DaggerConfig, name: str, label: str, seed_offset: int, demos: Pa
                                         workers=cfg.workers, policy="expert", noise_std=cfg.noise_std,
                                         expert_labels=True, seed=seed, image_size=image_size, resume=True,
                                         progress=cfg.progress, task_kwargs=cfg.task_kwargs)
-        collect(collect_cfg)
+        collected = collect(collect_cfg)
         clock.lap("rollouts")
         _link_episodes(it / "rollouts", data, first + i)
         built = build_cache(data, cache)
@@ -192,7 +194,7 @@ def _chain(cfg: DaggerConfig, name: str, label: str, seed_offset: int, demos: Pa
             train(train_cfg)
         clock.lap("train")
         current = str(it / "train" / "model")
-        report = _evaluate_once(cfg, current, it / "eval")
+        report, reused = _evaluate_once(cfg, current, it / "eval")
         clock.lap("eval")
         manifest = json.loads((cache / "manifest.json").read_text())
         # counted per iteration: on a rerun the cache already holds the later iterations' episodes too
@@ -203,7 +205,10 @@ def _chain(cfg: DaggerConfig, name: str, label: str, seed_offset: int, demos: Pa
                         "rollout_successes": sum(bool(f.get("success")) for f in rollouts), "episodes": len(so_far),
                         "expert_labels": sum(f["length"] for f in so_far), **_scores(report),
                         "dataset_episodes": {"read": built.read, "reused": built.reused}, "q_hat_rows": q_hat_rows,
-                        "seconds_this_run": clock.seconds})
+                        "seconds_this_run": clock.seconds,
+                        # dead env workers survived this run: in the rollouts, and in the evaluation if it ran now
+                        "restarts_this_run": {"rollouts": collected.restarts,
+                                              "eval": [] if reused else report.get("restart_events", [])}})
         q_hat = f", q̂ {q_hat_rows['computed']} rows computed, {q_hat_rows['reused']} reused" if q_hat_rows else ""
         print(f"[dagger] {label} iteration {i}: beta {beta}, {history[-1]['expert_labels']} labels, "
               f"success {report['success_rate']:.2f} [{report['ci_low']:.2f}, {report['ci_high']:.2f}]; "
@@ -240,15 +245,18 @@ def run_dagger(cfg: DaggerConfig) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     saved = read_meta(cfg.policy)["extra"]["train_config"]
     demos = Path(json.loads((Path(saved["data"]["cache"]) / "manifest.json").read_text())["source"])
-    start = _evaluate_once(cfg, cfg.policy, out / "eval_start")
+    start, start_reused = _evaluate_once(cfg, cfg.policy, out / "eval_start")
     start_labels = json.loads((Path(saved["data"]["cache"]) / "manifest.json").read_text())["total_steps"]
     first = {"iteration": -1, "beta": None, "model": cfg.policy, "expert_labels": start_labels, **_scores(start)}
     rows = [] if cfg.bc_only else [{"chain": "dagger", **first}] + _chain(cfg, "dagger", "dagger", 0, demos)
     if cfg.bc_baseline or cfg.bc_only:
         rows += [{"chain": "bc", **first}] + _chain(cfg, "bc", "bc", 500, demos)
+    events = ([] if start_reused else start.get("restart_events", [])) + [
+        e for r in rows for part in r.get("restarts_this_run", {}).values() for e in part]
     report = {"task": cfg.task, "start": cfg.policy, "betas": cfg.betas, "eval_sampling": cfg.eval_sampling,
               "eval_query_every": start["query_every"], "rollout_sampling": cfg.rollout_sampling,
-              "max_episode_steps": cfg.max_episode_steps, "rows": rows}
+              "max_episode_steps": cfg.max_episode_steps, "rows": rows,
+              **restart_summary(events)}  # every dead env worker this run survived, rollouts and evaluations
     (out / "dagger.json").write_text(json.dumps(report, indent=2))
     plot_dagger(rows, out / "dagger.png", cfg.task)
     lines = [f"# DAgger {cfg.task} from {cfg.policy}", "",

@@ -15,8 +15,8 @@ from torchrl.envs import Compose, MultiAction, StepCounter, TransformedEnv
 from tqdm import tqdm
 
 from ..collectors.policies import SAMPLING
-from ..collectors.supervise import DEFAULT_MAX_RESTARTS, Restarts, WorkerLost, release_after_loss
-from ..envs.factory import make_scheduled_env
+from ..collectors.supervise import DEFAULT_MAX_RESTARTS, Restarts, release_after_loss
+from ..envs.factory import WorkerLost, make_scheduled_env
 from ..envs.maniskill_env import episode_seed
 from ..memory.tokens import MemoryTokens
 
@@ -171,7 +171,8 @@ def run_episodes(task: str, policy, *, episodes: int, num_envs: int = 2, seed: i
     ``RestartsExhausted``.
 
     -> (records sorted by episode index, the first ``keep`` trajectories, env steps/s)."""
-    supervisor = Restarts(max_restarts, f"eval {task}")
+    supervisor = Restarts(max_restarts, f"eval {task}",
+                          resume_hint="; no episode record is kept: run the evaluation again")
     records, kept, steps = {}, {}, 0
     bar = tqdm(total=episodes, desc=f"eval {task}", unit="ep", disable=not progress)
     began = time.perf_counter()
@@ -179,11 +180,12 @@ def run_episodes(task: str, policy, *, episodes: int, num_envs: int = 2, seed: i
         with torch.no_grad():
             while len(records) < episodes:
                 todo = [i for i in range(episodes) if i not in records]
+                # (a transform belongs to one env: a rebuilt env gets a copy of the memory queue)
+                queue = memory.clone() if len(supervisor) and memory is not None else memory
                 try:
                     steps += _episodes_pass(task, policy, todo, records, kept, bar, seed=seed, num_envs=num_envs,
-                                            image_size=image_size, obs_mode=obs_mode,
-                                            memory=memory.clone() if supervisor and memory is not None else memory,
-                                            keep=keep, task_kwargs=task_kwargs, sampling=sampling)
+                                            image_size=image_size, obs_mode=obs_mode, memory=queue, keep=keep,
+                                            task_kwargs=task_kwargs, sampling=sampling)
                 except WorkerLost as err:  # rebuild for the episodes left, replayed from their seeds
                     supervisor.record(err, left=episodes - len(records))
                     steps += sum(records[i]["length"] for i in records if i in todo)

@@ -36,6 +36,7 @@ from pathlib import Path
 from ..collectors.dataset import MANIFEST
 from ..collectors.policies import SAMPLING, SCRIPTED, is_checkpoint, make_policy
 from ..collectors.supervise import DEFAULT_MAX_RESTARTS
+from ..collectors.supervise import summary as restart_summary
 from ..collectors.video import write_episode_videos
 from ..envs.maniskill_env import episode_seed
 from ..memory.schedule import MemorySchedule
@@ -162,7 +163,7 @@ def evaluate(cfg: EvalConfig) -> dict:
     report = {"task": cfg.task, "policy": cfg.policy, "seed": cfg.seed, "num_envs": cfg.num_envs, **how,
               "sampling": cfg.sampling, "task_kwargs": cfg.task_kwargs,
               "heldout": heldout, "env_steps_per_s": round(steps_per_s, 2),
-              "restarts": len(restarts), "restart_events": restarts,
+              **restart_summary(restarts),
               **summarize(records, num_stages(cfg.task), policy.latencies), "episode_records": records}
     if cfg.out:
         report["videos"] = write_episode_videos(kept[:cfg.video], cfg.out, fps=20 / policy.query_every)

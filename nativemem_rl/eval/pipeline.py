@@ -183,7 +183,7 @@ def run_pipeline(task: str, preset: str, out: str | Path, *, progress: bool = Tr
     result = collect(CollectConfig(task=task, out=str(out / "demos"), obs_mode="rgb", resume=True, progress=progress,
                                    **c))
     record("collect", not result.written, t0, episodes=c["episodes"], written=len(result.written),
-           successes=result.successes)
+           successes=result.successes, restarts=len(result.restarts))
     t0 = time.perf_counter()
     built = build_cache(out / "demos", out / "cache")
     record("dataset", not built.rebuilt, t0, rows=built.steps, read=built.read, reused=built.reused)

@@ -63,6 +63,8 @@ def markdown(report: dict) -> str:
              f"env steps/s {r['env_steps_per_s']}",
              f"- memory: {_memory_line(r)}",
              f"- held out: {'checked against %d training episodes' % r['heldout']['training_episodes'] if r['heldout']['checked'] else 'not checked'}",
+             *([f"- env worker restarts: {r['restarts']} (the episodes in flight replayed from their seeds): "
+                + "; ".join(e["error"] for e in r["restart_events"])] if r.get("restarts") else []),
              *([video_links(r["videos"])] if r.get("videos") else []),
              "", "| episode | seed | success | stage | length | failure |", "|---|---|---|---|---|---|"]
     lines += [f"| {e['episode_index']} | {e['seed']} | {e['success']} | S{e['stage']} | {e['length']} | "
