@@ -31,6 +31,7 @@ import json
 import os
 import random
 import re
+import shutil
 import signal
 import subprocess
 import sys
@@ -109,12 +110,12 @@ class SmallDisk:
 
 def plan_events(args, rng: random.Random) -> list[tuple[int, str]]:
     """(episode files on disk, what happens then), in order. A worker kill leaves more episodes to play than
-    the collector's batch in progress can finish (so that it lands in a running collection: a worker that
-    dies after the last step anyone needs costs nothing and is not noticed); the other events need one
-    more episode to write."""
+    the collector's batch in progress can end (episodes at their time limit), so that it lands in a running
+    collection: a worker that dies after the last step anyone needs costs nothing and is not noticed (the
+    check "restarts != worker kills" then fails the soak). The other events need one more episode to write."""
     kinds = ["worker"] * args.worker_kills + ["parent"] * args.parent_kills + ["enospc"] * args.enospc
     rng.shuffle(kinds)
-    per_batch = 2 * (-(-BATCH_STEPS // args.max_episode_steps))  # episodes 2 workers can end in one batch
+    per_batch = 2 * (BATCH_STEPS // args.max_episode_steps + 1)  # episodes 2 workers can end in one batch
     bounds = {"worker": args.episodes - per_batch - 1, "parent": args.episodes - 1, "enospc": args.episodes - 1}
     points: list[tuple[int, str]] = []
     for kind in kinds:
@@ -173,7 +174,10 @@ def run_soaked(config: Path, out: Path, args, plan: list, disk: SmallDisk | None
                             plan.pop(0)
                             run["ended_by"] = "ENOSPC"
                             log(f"disk full at {done} episode files (tmpfs shrunk to {size} bytes)")
-                            proc.wait()
+                            try:
+                                proc.wait(timeout=900)
+                            except subprocess.TimeoutExpired:
+                                raise SystemExit(f"soak: run {number} went on for 15 minutes on a full disk") from None
                             break
                         workers = env_workers(proc.pid)
                         if len(workers) >= 2:  # a ParallelEnv running or starting (not one being rebuilt)
@@ -341,6 +345,8 @@ def main(argv=None) -> int:
                                 str(cache)], capture_output=True, text=True)
         built = (len(json.loads((cache / "manifest.json").read_text())["files"])
                  if build.returncode == 0 else None)
+        if disk is not None and disk.mounted:  # the files outlive the tmpfs, for a look after a failed check
+            shutil.copytree(soaked, out / "soaked.files")
     finally:
         if disk is not None:
             disk.unmount()
