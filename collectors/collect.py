@@ -2,7 +2,9 @@
 
 Episode ``i`` always gets the reset seed ``episode_seed(i, seed)``, whichever
 worker plays it, so an interrupted collection resumed with ``resume=True``
-completes the set with no duplicate and no gap.
+completes the set with no duplicate and no gap. A task of a benchmark suite (``task_kwargs["suite"]``,
+``nativemem collect --suite``) runs under the suite's controller, reward and wrappers with these collection
+seeds, never the suite's evaluation seeds.
 
 An episode the env marks invalid (``("privileged", "invalid")``: a simulation
 blow-up) is never stored as a demonstration: index ``i`` gets
@@ -18,7 +20,6 @@ from __future__ import annotations
 
 import json
 import multiprocessing
-import os
 import re
 import signal
 import threading
@@ -27,13 +28,17 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import torch
+from tensordict import TensorDictBase
 from tqdm import tqdm
 from torchrl.collectors import Collector
 from torchrl.envs import Transform, TransformedEnv
 
-from nativemem_rl.envs import SCENE_LABEL_KEY, scene_labels, strip_privileged
+from nativemem_rl.envs import SCENE_LABEL_KEY, VIEWS, scene_labels, strip_privileged
 from nativemem_rl.envs.factory import WorkerLost, make_scheduled_env
-from nativemem_rl.envs.maniskill_env import check_task, episode_seed, invalid_reason
+from nativemem_rl.envs.maniskill_env import CONTROL_MODE, check_task, invalid_reason
+from nativemem_rl.envs.seeding import reset_seed
+from . import frames_later
+from .disk import write_text
 from .fields import from_dict
 from .folder_lock import lock_folder
 from .mcap_episodes import SIM_STATE_KEY, EpisodeFileError, read_metadata, write_episode
@@ -79,6 +84,7 @@ class CollectConfig:
     sampling: str = "random"    # checkpoint policy: chunks from Gaussian noise (random) or zero noise (deterministic)
     video: int = 0              # also write <out>/videos/episode_NNNNNN_S<stage>_<outcome>.mp4 of episodes 0..video-1
     max_restarts: int = DEFAULT_MAX_RESTARTS  # dead env workers survived per run (envs rebuilt, episodes replayed)
+    render_later: bool = False  # no cameras now: states and all but the frames, rendered later (dataset render)
     # (a checkpoint's memory queue is not set here: it runs with the schedule it was trained with)
 
     def __post_init__(self):
@@ -89,10 +95,19 @@ class CollectConfig:
             raise TypeError("collect config: " + "; ".join(bad))
         if not isinstance(self.task_kwargs, dict):
             raise TypeError(f"collect config: task_kwargs={self.task_kwargs!r} (must be a mapping of task options)")
+        suite = self.task_kwargs.get("suite")
         try:
+            if suite is not None:
+                from nativemem_rl.envs.suites import suite_env_kwargs
+
+                suite_env_kwargs(suite, self.task)  # registers the suite's tasks and checks the id
             check_task(self.task)
         except ValueError as err:
             raise ValueError(f"collect config: task: {err}") from err
+        if suite is not None and (self.policy in ("expert", "memory-free") or self.expert_labels or self.beta > 0):
+            from nativemem_rl.envs.suites import suite_expert_error
+
+            raise ValueError(f"collect config: no expert for suite {suite!r}: {suite_expert_error(suite, self.task)}")
         checks = [("episodes", self.episodes >= 1, ">= 1"), ("workers", self.workers >= 1, ">= 1"),
                   ("seed", self.seed >= 0, ">= 0"),
                   ("policy", self.policy in SCRIPTED or is_checkpoint(self.policy),
@@ -104,15 +119,32 @@ class CollectConfig:
                   ("jpeg_quality", 1 <= self.jpeg_quality <= 100, "in 1..100"),
                   ("image_size", self.image_size >= 8, ">= 8"),
                   ("max_restarts", self.max_restarts >= 0, ">= 0"),
-                  ("video", self.video >= 0 and (self.video == 0 or self.obs_mode == "rgb"),
-                   ">= 0, and 0 with obs_mode 'state' (no camera)")]
+                  ("video", self.video >= 0 and (self.video == 0 or (self.obs_mode == "rgb" and not self.render_later)),
+                   ">= 0, and 0 with obs_mode 'state' or render_later (no camera)"),
+                  ("render_later", not (self.render_later and self.obs_mode == "state"),
+                   "False with obs_mode 'state', which asks for no frames at all")]
         bad = [f"{name}={getattr(self, name)!r} (must be {rule})" for name, ok, rule in checks if not ok]
         if bad:
             raise ValueError("collect config: " + "; ".join(bad))
         try:
-            episode_seed(self.episodes - 1, self.seed)  # every reset seed must fit ManiSkill's seeding
+            self.reset_seed(self.episodes - 1)  # every reset seed must fit ManiSkill's seeding
         except ValueError as err:
             raise ValueError(f"collect config: {err}") from err
+
+    def reset_seed(self, index: int) -> int:
+        """The seed episode ``index`` is reset with (the env computes the same), which its file records."""
+        return reset_seed(index, self.seed, self.task_kwargs.get("reset_seed_base"))
+
+    def controller(self) -> str:
+        """The control mode the episodes are played with: given, the suite's, or ours."""
+        suite = self.task_kwargs.get("suite")
+        if self.task_kwargs.get("control_mode"):
+            return self.task_kwargs["control_mode"]
+        if suite is not None:
+            from nativemem_rl.envs.suites import suite_env_kwargs
+
+            return suite_env_kwargs(suite, self.task)["control_mode"]
+        return CONTROL_MODE
 
     @classmethod
     def from_yaml(cls, path: str | Path, **overrides) -> "CollectConfig":
@@ -126,6 +158,8 @@ class CollectConfig:
         if old:
             raise KeyError(f"{path}: {old} are no collection settings any more: a checkpoint runs with the memory "
                            "schedule it was trained with (nativemem collect --capacity / --update-every check it)")
+        if isinstance(values.get("task_kwargs"), dict) and "task_kwargs" in overrides:  # flags add task options
+            overrides = {**overrides, "task_kwargs": {**values["task_kwargs"], **overrides["task_kwargs"]}}
         try:
             return from_dict(cls, {**values, **overrides})
         except (KeyError, TypeError, ValueError) as err:
@@ -172,6 +206,9 @@ def completed_indices(out: Path, cfg: CollectConfig, behaviour: dict | None = No
                    if key in meta and not _same_setting(meta[key], wanted)}
         if "env_kwargs" in meta and meta["env_kwargs"] != env_kwargs:  # e.g. another time limit
             differs["env_kwargs"] = (meta["env_kwargs"], env_kwargs)
+        later = bool(meta.get(frames_later.RENDER_LATER))
+        if path.suffix == ".mcap" and later != cfg.render_later:  # frames now, or later: one of the two per folder
+            differs["render_later"] = (later, cfg.render_later)
         if differs:  # a resumed set must come from one behaviour policy (e.g. one DAgger beta)
             found = ", ".join(f"{key}={was!r} (this run: {now!r})" for key, (was, now) in differs.items())
             raise EpisodeFileError(path, f"was collected with {found}: use another --out, or the same settings")
@@ -185,9 +222,19 @@ def _behaviour(cfg: CollectConfig) -> dict:
             **({"sampling": cfg.sampling} if is_checkpoint(cfg.policy) else {})}
 
 
+def _env_obs_mode(cfg: CollectConfig) -> str:
+    """What the env renders: nothing for a ``render_later`` collection (its frames come from the states later)."""
+    return "state" if cfg.render_later else cfg.obs_mode
+
+
+def _frames_later(cfg: CollectConfig) -> dict:
+    """A ``render_later`` episode's record of the views to render (``dataset render`` reads it, a build refuses it)."""
+    return frames_later.marker(VIEWS) if cfg.render_later else {}
+
+
 def _env_kwargs(cfg: CollectConfig) -> dict:
     """The env's settings as an episode file records them (a JSON round trip, so a resume compares like with like)."""
-    return json.loads(json.dumps({"obs_mode": cfg.obs_mode, "image_size": cfg.image_size, **cfg.task_kwargs}))
+    return json.loads(json.dumps({"obs_mode": _env_obs_mode(cfg), "image_size": cfg.image_size, **cfg.task_kwargs}))
 
 
 def _same_setting(recorded, wanted) -> bool:
@@ -259,7 +306,7 @@ def _collect_pass(cfg: CollectConfig, run: _Run, out: Path, todo: list[int], res
                   start: float):
     workers = max(1, min(cfg.workers, len(todo)))
     schedules = [todo[w::workers] for w in range(workers)]
-    env = make_scheduled_env(cfg.task, schedules, seed=cfg.seed, obs_mode=cfg.obs_mode, image_size=cfg.image_size,
+    env = make_scheduled_env(cfg.task, schedules, seed=cfg.seed, obs_mode=_env_obs_mode(cfg), image_size=cfg.image_size,
                              record_sim_state=True,
                              **cfg.task_kwargs)
     policy = make_policy(cfg.policy, cfg.task, env.action_spec, seed=cfg.seed, expert_labels=cfg.expert_labels,
@@ -293,19 +340,14 @@ def _collect_pass(cfg: CollectConfig, run: _Run, out: Path, todo: list[int], res
                 if not wanted:
                     break
                 continue
-            episode = strip_privileged(trajectory.exclude("collector", "episode_index", "memory", "vla_action"))
-            labels = scene_labels(trajectory.get("privileged"))
-            if labels.shape[-1]:  # where things are at each step: a training label, never a policy input
-                episode.set(SCENE_LABEL_KEY, labels)
-            for root in ((), ("next",)):  # the env state of every frame, so the episode can be replayed
-                episode.set((*root, *SIM_STATE_KEY), trajectory.get((*root, "privileged", "sim_state")))
+            episode = stored_episode(trajectory)
             success = bool(episode["next", "success"][-1])
             write_episode(episode_path(out, index), episode, {
-                "task": cfg.task, "episode_index": index, "seed": episode_seed(index, cfg.seed),
+                "task": cfg.task, "episode_index": index, "seed": cfg.reset_seed(index),
                 "collection_seed": cfg.seed, **_behaviour(cfg), **run.behaviour,  # what a resume checks again
                 "env_kwargs": _env_kwargs(cfg),
-                "controller": "pd_ee_delta_pos", "control_freq": CONTROL_FREQ,
-                "instruction": episode["language_instruction"][0], "success": success,
+                "controller": cfg.controller(), "control_freq": CONTROL_FREQ,
+                "instruction": episode["language_instruction"][0], "success": success, **_frames_later(cfg),
             }, image_format=cfg.image_format, jpeg_quality=cfg.jpeg_quality)
             if index < cfg.video:
                 write_episode_video(out / VIDEO_DIR, index, episode, fps=CONTROL_FREQ)
@@ -335,6 +377,18 @@ def _collect_pass(cfg: CollectConfig, run: _Run, out: Path, todo: list[int], res
                 env.close()
 
 
+def stored_episode(trajectory: TensorDictBase) -> TensorDictBase:
+    """What an episode file keeps of a [T] trajectory of the env (``record_sim_state=True``): no privileged
+    state but its scene labels and the env state of every frame."""
+    episode = strip_privileged(trajectory.exclude("collector", "episode_index", "memory", "vla_action"))
+    labels = scene_labels(trajectory.get("privileged"))
+    if labels.shape[-1]:  # where things are at each step: a training label, never a policy input
+        episode.set(SCENE_LABEL_KEY, labels)
+    for root in ((), ("next",)):  # the env state of every frame, so the episode can be replayed
+        episode.set((*root, *SIM_STATE_KEY), trajectory.get((*root, "privileged", "sim_state")))
+    return episode
+
+
 def _terminate_workers(env) -> None:
     """End the env worker processes at once (closing them politely mid-step takes ~10 s): this process's
     multiprocessing children, which during a collection are the ParallelEnv workers."""
@@ -351,11 +405,9 @@ def _record_invalid(cfg: CollectConfig, out: Path, index: int, trajectory, resul
     step = int(trajectory["next", "privileged", "invalid"].reshape(-1).nonzero()[0])
     nxt = trajectory["next", "privileged"][step]
     reason = invalid_reason(float(nxt["object_speed"]), float(nxt["object_distance"]), name=nxt.get("blow_up_object", None))
-    marker = {"task": cfg.task, "episode_index": index, "seed": episode_seed(index, cfg.seed),
+    marker = {"task": cfg.task, "episode_index": index, "seed": cfg.reset_seed(index),
               "collection_seed": cfg.seed, **_behaviour(cfg), **behaviour, "step": step, "reason": reason}
     path = invalid_path(out, index)
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(marker, indent=2))
-    os.replace(tmp, path)
+    write_text(path, json.dumps(marker, indent=2), what="invalid-episode marker")
     result.invalid[index] = reason
     tqdm.write(f"collect {cfg.task}: episode {index} is invalid and not stored ({reason}); see {path}")

@@ -43,7 +43,7 @@ sys.path.insert(0, str(ROOT))
 EPISODE = re.compile(r"^episode_(\d{6})\.mcap$")
 RESTART_LINE = re.compile(r"; restart (\d+)/(\d+): ")
 LOCK_FILE = ".nativemem.lock"
-NO_SPACE = ("No space left on device", "ENOSPC", "Errno 28")
+NO_SPACE = ("no space left", "enospc", "errno 28")  # how a full disk is reported, in lower case
 BATCH_STEPS = 64  # steps per worker in one batch of collect's Collector: the episodes a kill can land after
 
 
@@ -213,8 +213,9 @@ def run_soaked(config: Path, out: Path, args, plan: list, disk: SmallDisk | None
             resume = True
             continue
         if run["ended_by"] == "ENOSPC":
-            text = "\n".join(lines)
-            check = {"run": number, "exit": proc.returncode, "reported": any(s in text for s in NO_SPACE),
+            said = [line for line in lines if any(s in line.lower() for s in NO_SPACE)]
+            check = {"run": number, "exit": proc.returncode, "reported": bool(said),
+                     "message": said[-1] if said else None,
                      "left": sorted(p.name for p in out.iterdir() if p.name != LOCK_FILE and not EPISODE.match(p.name))}
             from nativemem_rl.collectors.mcap_episodes import read_metadata
 

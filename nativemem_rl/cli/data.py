@@ -46,6 +46,8 @@ def collect_cmd(args) -> int:
     given = {k: v for k, v in vars(args).items() if k in CollectConfig.__dataclass_fields__ and v is not None}
     if args.delay_steps is not None:
         given["task_kwargs"] = {"delay_steps": args.delay_steps}
+    if args.suite is not None:  # the suite's controller, reward and wrappers; the collection's own seeds
+        given["task_kwargs"] = {**given.get("task_kwargs", {}), "suite": args.suite}
     if args.config:
         cfg = CollectConfig.from_yaml(args.config, **given)
     else:
@@ -83,7 +85,8 @@ def _some(names: list[str], shown: int = 3) -> str:
 
 def dataset_cmd(args) -> int:
     """Inspect an MCAP episode folder, build its TensorDict memmap cache (a rebuild reads only the added and
-    changed files) or render its episodes anew from their stored states (render --out NEW --image-size S)."""
+    changed files), render its episodes anew from their stored states (render --out NEW --image-size S), export
+    it (LeRobot, ManiSkill trajectories) or import ManiSkill trajectories."""
     from dataclasses import asdict
 
     from nativemem_rl.collectors.dataset import build_cache, dataset_info, format_info
@@ -92,18 +95,23 @@ def dataset_cmd(args) -> int:
         report = dataset_info(args.dir, skip_bad=args.skip_bad)
         print(json.dumps(report, indent=2) if args.json else format_info(report))
         return 0
-    if args.action == "export":
+    if args.action == "export" and (args.format or "lerobot") == "lerobot":
         from nativemem_rl.collectors.lerobot import export_cmd
 
         return export_cmd(args)
+    if args.action in ("export", "import"):  # ManiSkill's .h5 + .json trajectories
+        if (args.format or "maniskill") != "maniskill":
+            raise SystemExit(f"dataset import: --format {args.format}: a LeRobot dataset is read by dataset build as "
+                             "it is; import reads --format maniskill")
+        if args.action == "export":
+            from nativemem_rl.collectors.maniskill_trajectory import export_cmd as command
+        else:
+            from nativemem_rl.collectors.maniskill_import import import_cmd as command
+        return command(args)
     if not args.out:
         raise SystemExit(f"dataset {args.action} needs --out FOLDER")
     if args.action == "render":  # new episode files with frames rendered from the stored states
-        from nativemem_rl.collectors.replay import render_dataset
-
-        written = render_dataset(args.dir, args.out, image_size=args.image_size)
-        print(f"rendered {len(written)} episode(s) at {args.image_size}x{args.image_size} into {args.out}")
-        return 0
+        return _render(args)
     result = build_cache(args.dir, args.out, skip_bad=args.skip_bad, force=args.force)
     if args.json:
         print(json.dumps(asdict(result), indent=2))
@@ -115,6 +123,25 @@ def dataset_cmd(args) -> int:
                       [("added", result.added), ("changed", result.changed), ("removed", result.removed)] if names)
     print(f"cache {args.out} {state}: {result.episodes} episodes ({result.read} read, {result.reused} reused), "
           f"{result.steps} steps{changes}")
+    return 0
+
+
+def _render(args) -> int:
+    from nativemem_rl.collectors.collect import EPISODE_FILE
+    from nativemem_rl.collectors.render import render_dataset
+
+    try:
+        result = render_dataset(args.dir, args.out, image_size=args.image_size, views=args.views,
+                                workers=args.workers, resume=args.resume, progress=True)
+    except KeyboardInterrupt:
+        kept = sum(1 for p in Path(args.out).glob("episode_*.mcap") if EPISODE_FILE.match(p.name))
+        print(f"\nnativemem dataset render: interrupted; the {kept} complete episode file(s) in {args.out} are kept "
+              "(no partial file); complete the set with the same command and --resume", file=sys.stderr)
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(130)
+    print(json.dumps({"out": args.out, "rendered": len(result.written), "already_there": result.skipped_existing,
+                      "frames": result.frames, "frames_per_s": round(result.frames_per_second, 2)}))
     return 0
 
 
@@ -157,18 +184,32 @@ def add_data_verbs(sub) -> None:
     p.add_argument("--image-format", choices=["png", "jpeg"], help="default png")
     p.add_argument("--jpeg-quality", type=int, help="default 90")
     p.add_argument("--delay-steps", type=int, default=None, help="task delay_steps option")
+    p.add_argument("--suite", choices=["mikasa-vla"], help="a benchmark suite's task under its controller, reward and "
+                   "wrappers (task_kwargs suite); episode i still gets the collection seed's reset seed")
     p.add_argument("--video", type=int, help="mp4 files of the first N episodes in <out>/videos (default 0)")
     p.add_argument("--max-restarts", type=int, help="dead env workers survived (envs rebuilt, the episodes left "
                    "replayed from their seeds) before the run stops, resumable (default 3)")
+    p.add_argument("--render-later", action="store_true", default=None,
+                   help="no cameras now: store the env states and all but the frames, rendered later by "
+                        "nativemem dataset render (a build refuses the folder until then)")
     add_schedule_flags(p, default=None)
     p.set_defaults(func=collect_cmd)
     p = sub.add_parser("dataset", help=dataset_cmd.__doc__, description=dataset_cmd.__doc__)
-    p.add_argument("action", choices=["info", "build", "export", "render"])
-    p.add_argument("dir", help="folder of episode_*.mcap files (build: or a LeRobotDataset v3 folder)")
-    p.add_argument("dest", nargs="?", help="export: the new dataset folder")
-    p.add_argument("--format", choices=["lerobot"], default="lerobot", help="export: LeRobotDataset v3.0")
+    p.add_argument("action", choices=["info", "build", "export", "import", "render"])
+    p.add_argument("dir", help="folder of episode_*.mcap files (build: or a LeRobotDataset v3 folder; import: a "
+                               "ManiSkill trajectory .h5 or a folder of them)")
+    p.add_argument("dest", nargs="?", help="export: the new dataset folder; import: the new episode folder")
+    p.add_argument("--format", choices=["lerobot", "maniskill"],
+                   help="export: LeRobotDataset v3.0 (default) or ManiSkill's trajectory .h5 + .json; import: "
+                        "maniskill (the default)")
     p.add_argument("--out", help="cache folder (build), new episode folder (render)")
-    p.add_argument("--image-size", type=int, default=64, help="render: camera resolution of the new frames")
+    p.add_argument("--image-size", type=int, help="render: camera resolution of the new frames (default: each "
+                                                  "episode's own)")
+    p.add_argument("--views", nargs="+", metavar="VIEW",
+                   help="render: the views to draw, of base and wrist (default: each episode's own, or those a "
+                        "--render-later collection records)")
+    p.add_argument("--workers", type=int, default=1, help="render: worker processes")
+    p.add_argument("--resume", action="store_true", help="render: complete an interrupted render into --out")
     p.add_argument("--skip-bad", action="store_true", help="list and skip unreadable files instead of failing")
     p.add_argument("--force", action="store_true",
                    help="build: read every episode file again (by default only added and changed files are read)")
