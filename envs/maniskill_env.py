@@ -54,7 +54,17 @@ class ManiSkillEnv(EnvBase):
             with seed ``episode_seed(index, seed)``; after the last one the env
             plays unscheduled episodes with ``episode_index == -1``. This makes an
             episode's content a function of its index alone, whichever worker
-            plays it (collection with ``--resume`` relies on it).
+            plays it (collection with ``--resume`` relies on it). Up to PhysX's solver
+            state, which one process carries from episode to episode: the same
+            episode played first in a process and after others differs (PutBackBlock-v1,
+            40 steps: actions by 1.6e-5), and on some tasks by what was played before
+            (SwapBlocks-v1: in every episode of a reversed schedule).
+        fresh_scene: rebuild the scene at every reset (ManiSkill's ``reconfigure``),
+            so that an episode is bit-for-bit a function of its index alone,
+            whatever the process played before (a collection restarted after a dead
+            worker, or resumed, then equals an undisturbed one exactly, file bytes
+            included); slower resets. Needs ``num_envs=1`` (a rebuilt scene resets
+            every sub-env).
         frame_every: render the cameras only every this many control steps (and
             at reset); in between the images hold the last rendered frame. Match
             it to the memory update rate when nothing else reads the frames.
@@ -99,7 +109,8 @@ class ManiSkillEnv(EnvBase):
                  record_sim_state: bool = False,
                  max_object_speed: float = MAX_OBJECT_SPEED, workspace_radius: float = WORKSPACE_RADIUS,
                  control_mode: str | None = None, reward_mode: str | None = None, wrappers=(),
-                 suite: str | None = None, reset_seed_base: int | None = None, **task_kwargs):
+                 suite: str | None = None, reset_seed_base: int | None = None, fresh_scene: bool = False,
+                 **task_kwargs):
         self.validate_args(task, obs_mode=obs_mode, views=views, nonfinite_action=nonfinite_action,
                            image_size=image_size, suite=suite)
         if suite is not None:
@@ -115,6 +126,9 @@ class ManiSkillEnv(EnvBase):
         self._reset_seed_base = reset_seed_base
         if unbatched and num_envs != 1:
             raise ValueError("unbatched=True needs num_envs=1")
+        if fresh_scene and num_envs != 1:
+            raise ValueError(f"fresh_scene=True needs num_envs=1, got num_envs={num_envs}: a rebuilt scene resets "
+                             "every sub-env, also those still in an episode")
         self.task = task
         self.nonfinite_action = nonfinite_action
         self.record_sim_state = bool(record_sim_state)
@@ -172,6 +186,7 @@ class ManiSkillEnv(EnvBase):
         self._schedule = None if episode_schedule is None else [int(i) for i in episode_schedule]
         self._seed_base = 0 if seed is None else int(seed)
         self._episode_index = -1
+        self.fresh_scene = bool(fresh_scene)
         self._make_specs(image_size)
 
     @staticmethod
@@ -335,11 +350,15 @@ class ManiSkillEnv(EnvBase):
         if mask is not None and not mask.all() and self.base.num_envs > 1:
             options["env_idx"] = mask.nonzero().squeeze(-1).to(self.device)
         seed, self._pending_seed = self._pending_seed, None
+        if self.fresh_scene:  # a new scene: nothing of the previous episodes' physics carries over
+            options["reconfigure"] = True
         if self._schedule is not None:
             self._episode_index = self._schedule.pop(0) if self._schedule else -1
             if self._episode_index >= 0:
                 seed = reset_seed(self._episode_index, self._seed_base, self._reset_seed_base)
         obs, info = self._gym_env.reset(seed=seed, options=options)
+        if self.fresh_scene:  # the blow-up check must watch the new scene's actors, not the old ones
+            self._blow_up.forget()
         self._blow_up.record_start(options.get("env_idx"))
         td = self._observation(obs, info)
         zeros = torch.zeros((*self.batch_size, 1), dtype=torch.bool, device=self.device)

@@ -7,6 +7,8 @@ import os
 import sys
 from pathlib import Path
 
+from nativemem_rl.collectors.supervise import summary as restart_summary
+
 from .flags import add_schedule_flags
 
 
@@ -29,7 +31,7 @@ def quickstart(args) -> int:
         episodes.append((f"ep {meta['episode_index']}", td))
     sheet = contact_sheet(episodes, out / "contact_sheet.png")
     summary = {"task": args.task, "dataset": info, "collected_now": len(result.written),
-               "env_steps_per_s": result.steps_per_second}
+               "env_steps_per_s": result.steps_per_second, **restart_summary(result.restarts)}
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     rate = info["tasks"][args.task]["success_rate"]
     print(f"success rate {rate:.2f}; demos: {demos}; contact sheet: {sheet}; summary: {out / 'summary.json'}")
@@ -70,7 +72,7 @@ def collect_cmd(args) -> int:
     args.out = cfg.out
     report = {"out": args.out, "written": len(result.written), "already_there": result.skipped_existing,
               "successes": result.successes, "env_steps": result.env_steps,
-              "env_steps_per_s": round(result.steps_per_second, 2)}
+              "env_steps_per_s": round(result.steps_per_second, 2), **restart_summary(result.restarts)}
     print(json.dumps(report))
     return 0
 
@@ -185,6 +187,8 @@ def add_data_verbs(sub) -> None:
     p.add_argument("--suite", choices=["mikasa-vla"], help="a benchmark suite's task under its controller, reward and "
                    "wrappers (task_kwargs suite); episode i still gets the collection seed's reset seed")
     p.add_argument("--video", type=int, help="mp4 files of the first N episodes in <out>/videos (default 0)")
+    p.add_argument("--max-restarts", type=int, help="dead env workers survived (envs rebuilt, the episodes left "
+                   "replayed from their seeds) before the run stops, resumable (default 3)")
     p.add_argument("--render-later", action="store_true", default=None,
                    help="no cameras now: store the env states and all but the frames, rendered later by "
                         "nativemem dataset render (a build refuses the folder until then)")

@@ -36,6 +36,8 @@ from pathlib import Path
 
 from ..collectors.dataset import MANIFEST
 from ..collectors.policies import SAMPLING, SCRIPTED, is_checkpoint, make_policy
+from ..collectors.supervise import DEFAULT_MAX_RESTARTS
+from ..collectors.supervise import summary as restart_summary
 from ..collectors.video import write_episode_videos
 from ..envs.seeding import reset_seed
 from ..envs.suites import evaluation_kwargs, suite_module
@@ -65,12 +67,14 @@ class EvalConfig:
     check_heldout: bool = True
     progress: bool = True
     task_kwargs: dict = field(default_factory=dict)
+    max_restarts: int = DEFAULT_MAX_RESTARTS  # dead env workers survived (envs rebuilt, episodes replayed)
 
     def __post_init__(self):
         checks = [("episodes", self.episodes >= 1, ">= 1"), ("num_envs", self.num_envs >= 1, ">= 1"),
                   ("query_every", self.query_every >= 0, ">= 0"), ("seed", self.seed >= 0, ">= 0"),
                   ("capacity", self.capacity == 0 or self.capacity >= 2, "0 or >= 2"),
                   ("update_every", self.update_every >= 0, ">= 0"), ("video", self.video >= 0, ">= 0"),
+                  ("max_restarts", self.max_restarts >= 0, ">= 0"),
                   ("sampling", self.sampling in SAMPLING, f"one of {list(SAMPLING)}"),
                   ("policy", self.policy in SCRIPTED or is_checkpoint(self.policy),
                    f"one of {list(SCRIPTED)} or a checkpoint folder")]
@@ -158,13 +162,15 @@ def evaluate(cfg: EvalConfig) -> dict:
                              f"(e.g. {overlap[:3]}) of {manifests}: choose another --seed")
         heldout = {"checked": True, "training_episodes": len(seeds), "manifests": manifests, "overlap": 0}
     policy, memory, image_size, how = build_policy(cfg)
+    restarts: list[dict] = []
     records, kept, steps_per_s = run_episodes(
         cfg.task, policy, episodes=cfg.episodes, num_envs=cfg.num_envs, seed=cfg.seed, image_size=image_size,
         memory=memory, progress=cfg.progress, keep=max(cfg.sheet_episodes, cfg.video),
-        task_kwargs=cfg.task_kwargs, sampling=cfg.sampling)
+        task_kwargs=cfg.task_kwargs, sampling=cfg.sampling, max_restarts=cfg.max_restarts, restarts=restarts)
     report = {"task": cfg.task, "policy": cfg.policy, "seed": cfg.seed, "num_envs": cfg.num_envs, **how,
               "sampling": cfg.sampling, "task_kwargs": cfg.task_kwargs,
               "heldout": heldout, "env_steps_per_s": round(steps_per_s, 2),
+              **restart_summary(restarts),
               **summarize(records, num_stages(cfg.task), policy.latencies), "episode_records": records}
     suite = cfg.task_kwargs.get("suite")
     if suite is not None:  # the task's result as the suite's own benchmark writes it
