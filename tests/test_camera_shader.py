@@ -1,5 +1,6 @@
 """The minimal camera shader without SAPIEN's BRDF look-up table: same frames, built once, safe fallbacks."""
 
+import os
 import shutil
 from pathlib import Path
 
@@ -26,8 +27,30 @@ def _frames(env: ManiSkillEnv, steps: int = 8) -> list[torch.Tensor]:
     return frames
 
 
+@pytest.fixture(scope="module")
+def render_device_kept_up():
+    """One small stock-shader env open for the module's tests.
+
+    The stock shader computes SAPIEN's BRDF look-up table each time the render device comes up (about 7 s of CPU
+    here), and the device goes down with the last env of a process: without an env that outlives each test,
+    every task below would pay for the table again. A process that makes its envs one after another, as
+    collection does, pays it once; so does this module."""
+    previous = os.environ.get(LUT_FREE_SHADER_ENV)
+    os.environ[LUT_FREE_SHADER_ENV] = "0"
+    try:
+        env = ManiSkillEnv("PutBackBlock-v1", image_size=16)
+    finally:
+        if previous is None:
+            del os.environ[LUT_FREE_SHADER_ENV]
+        else:
+            os.environ[LUT_FREE_SHADER_ENV] = previous
+    env.reset()  # renders once: the table is computed here
+    yield env
+    env.close()
+
+
 @pytest.mark.parametrize("task", [*MEMORY_TASKS, *STANDARD_TASKS])
-def test_the_lut_free_shader_renders_the_frames_of_sapiens_stock_shader(task, monkeypatch):
+def test_the_lut_free_shader_renders_the_frames_of_sapiens_stock_shader(task, monkeypatch, render_device_kept_up):
     lut_free = ManiSkillEnv(task, image_size=64, seed=5)
     monkeypatch.setenv(LUT_FREE_SHADER_ENV, "0")
     stock = ManiSkillEnv(task, image_size=64, seed=5)
