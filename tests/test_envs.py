@@ -31,10 +31,39 @@ def test_task_resets_steps_and_renders_both_views(task):
     env.close()
 
 
+LEARNER_KEYS = {("observation", "state"), "language_instruction", "success", "fail", "stage", "episode_index"}
+IMAGE_KEYS = {("observation", "image"), ("observation", "wrist_image")}
+
+
+def assert_vla_specs(env, obs_mode: str, image_size: int = 64):
+    """The specs state the VLA schema, and a real rollout matches them.
+
+    ``check_env_specs`` rolls the env out and raises on any tensor that its spec does not describe (key, shape,
+    dtype); on top of it: which keys a learner sees (the images only in rgb mode), their shapes, dtypes and
+    bounds, the action box and the three done flags."""
+    check_env_specs(env)
+    observation = env.observation_spec
+    visible = {k for k in observation.keys(True, True) if not (isinstance(k, tuple) and k[0] == "privileged")}
+    assert visible == LEARNER_KEYS | (IMAGE_KEYS if obs_mode == "rgb" else set()), visible
+    state = observation["observation", "state"]
+    assert state.shape == (1, 16) and state.dtype == torch.float32
+    for key in IMAGE_KEYS & visible:
+        spec = observation[key]
+        assert spec.shape == (1, 3, image_size, image_size) and spec.dtype == torch.uint8, key
+        assert spec.space.low.min() == 0 and spec.space.high.max() == 255, key
+    assert observation["success"].dtype == torch.bool and observation["stage"].dtype == torch.int64
+    action = env.action_spec
+    assert action.shape == (1, 4) and action.dtype == torch.float32
+    assert (action.space.low == -1).all() and (action.space.high == 1).all()
+    done = env.full_done_spec
+    assert set(done.keys()) == {"done", "terminated", "truncated"}
+    assert all(done[k].dtype == torch.bool and done[k].shape == (1, 1) for k in done.keys())
+
+
 @pytest.mark.parametrize("task,obs_mode", [("PutBackBlock-v1", "rgb"), ("ClickButtons-v1", "state")])
 def test_check_env_specs(task, obs_mode):
     env = make_env(task, obs_mode=obs_mode, seed=1)
-    check_env_specs(env)
+    assert_vla_specs(env, obs_mode)
     env.close()
 
 
@@ -109,15 +138,21 @@ def test_delay_steps_reach_minute_level_and_expert_still_solves():
 
 
 def test_memory_free_expert_fails_where_memory_matters():
+    """On the seeds the expert solves (``test_expert_solves_fixed_seeds``) the memory-free expert does everything
+    up to the decision point, then guesses the pad: it succeeds or puts the block on a wrong pad, which the task
+    judges a failure before its time limit; a time limit or any other way to fail does not pass."""
     env = make_env("PutBackBlock-v1", obs_mode="state")
     expert = make_expert("PutBackBlock-v1", memory_free=True, seed=0)
     outcomes = []
-    for seed in range(6):
+    for seed in (0, 1, 2):
         env.set_seed(seed)
-        last = env.rollout(env.max_episode_steps, expert, break_when_any_done=True)[..., -1]["next"]
-        outcomes.append((bool(last["success"]), bool(last["fail"]), int(last["stage"])))
-    assert any(f for _, f, _ in outcomes), outcomes  # put the block on a wrong pad at least once
-    assert all(stage >= 2 for _, _, stage in outcomes), outcomes  # it did everything up to the decision point
+        rollout = env.rollout(env.max_episode_steps, expert, break_when_any_done=True)[0]
+        last = rollout[-1]["next"]
+        outcomes.append((bool(last["success"]), bool(last["fail"]), int(last["stage"]), rollout.shape[0]))
+    assert all(s != f for s, f, _, _ in outcomes), outcomes  # each episode judged: a success or a failure
+    assert any(f for _, f, _, _ in outcomes) and any(s for s, _, _, _ in outcomes), outcomes  # a guess either way
+    assert all(stage >= 2 for _, _, stage, _ in outcomes), outcomes  # it did everything up to the decision point
+    assert all(length < env.max_episode_steps for *_, length in outcomes), outcomes  # released, not timed out
     env.close()
 
 

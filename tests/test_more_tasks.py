@@ -2,11 +2,12 @@
 
 import pytest
 import torch
-from torchrl.envs.utils import check_env_specs, step_mdp
+from torchrl.envs.utils import step_mdp
 
 from nativemem_rl.envs import MEMORY_TASKS, VIEWS, make_env, make_expert
 from nativemem_rl.envs.tasks import STAGE1_EXCLUDED
 from nativemem_rl.envs.tasks.common import HIDDEN_Z, NEUTRAL_TCP, RETURN_STEPS
+from test_envs import assert_vla_specs
 
 NEW_TASKS = ("ClickButtonsHard-v1", "SwapBlocks-v1", "ObserveAndPickup-v1", "GroceryCheckout-v1")
 IMAGE_KEYS = [VIEWS[v][1] for v in ("base", "wrist")]
@@ -111,7 +112,7 @@ def test_renders_both_views_shows_cues_and_repeats_episodes(task):
 @pytest.mark.parametrize("task,obs_mode", [("ClickButtonsHard-v1", "rgb"), ("GroceryCheckout-v1", "state")])
 def test_check_env_specs(task, obs_mode):
     env = make_env(task, obs_mode=obs_mode, seed=1)
-    check_env_specs(env)
+    assert_vla_specs(env, obs_mode)
     env.close()
 
 
@@ -141,16 +142,35 @@ def test_expert_solves_fixed_seeds_from_the_same_decision_pose(task):
     env.close()
 
 
+# How the task judges a wrong guess: before the time limit (a wrong button, a second scan, another object),
+# or, SwapBlocks, when the robot holds still at home or at the time limit in any placement but the swapped one.
+JUDGED_AT_TIME_LIMIT = {"SwapBlocks-v1"}
+
+
 @pytest.mark.parametrize("task", NEW_TASKS)
 def test_memory_free_expert_fails_where_memory_matters(task):
+    """On seeds the expert solves (``test_envs.test_expert_solves_fixed_seeds``: 0, 1, 2) the memory-free expert
+    fails at least once, and every failure is the task's judgement of a guess: flagged ``fail`` after the expert
+    passed a decision point (where it guesses), never a success and a failure at once, and (but for SwapBlocks,
+    which judges at the time limit too) before the time limit. An episode that runs out of time unjudged, or
+    fails before its first guess, fails the test."""
     env = make_env(task, obs_mode="state")
     expert = make_expert(task, memory_free=True, seed=0)
     outcomes = []
-    for seed in range(4):
+    for seed in (0, 1, 2):
         env.set_seed(seed)
-        last = env.rollout(env.max_episode_steps, expert, break_when_any_done=True)[..., -1]["next"]
-        outcomes.append((bool(last["success"]), bool(last["fail"]), int(last["stage"])))
-    assert any(f for _, f, _ in outcomes), outcomes
+        rollout = env.rollout(env.max_episode_steps, expert, break_when_any_done=True)[0]
+        last, priv = rollout[-1]["next"], rollout["privileged"]
+        decisions = (priv["steps_since_event"][:, 0] == RETURN_STEPS + priv["delay_steps"][:, 0]).nonzero()
+        outcomes.append({"seed": seed, "success": bool(last["success"]), "fail": bool(last["fail"]),
+                         "stage": int(last["stage"]), "length": rollout.shape[0],
+                         "first_guess": int(decisions[0]) if len(decisions) else None})
+    assert any(o["fail"] for o in outcomes), outcomes
+    for o in outcomes:
+        assert o["success"] != o["fail"], o  # judged, one way
+        if o["fail"]:
+            assert o["first_guess"] is not None and o["first_guess"] < o["length"] - 1, o
+            assert o["length"] < env.max_episode_steps or task in JUDGED_AT_TIME_LIMIT, o
     env.close()
 
 
