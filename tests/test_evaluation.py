@@ -21,11 +21,12 @@ from nativemem_rl.model.checkpoint import read_meta
 TASK = "PutBackBlock-v1"
 # DAgger's rollouts and evaluations in this process: each env worker is a fresh Python that imports torch and
 # ManiSkill and builds its env (about 6 s here) before its first step; the worker paths are covered by the eval
-# CLI and expert/random tests (ParallelEnv) and by tests/test_collect.py (two collector workers).
+# CLI and expert tests (ParallelEnv) and by tests/test_collect.py (two collector workers).
 ONE_WORKER = ["--workers", "1"]
-# and their episodes end after 40 control steps instead of the task's 280: the smoke-size policy never
-# finishes one, so every rollout and evaluation episode would otherwise play all 280
-LIMIT = 40
+# and their episodes end after 20 control steps instead of the task's 280: the smoke-size policy never
+# finishes one, so every rollout and evaluation episode would otherwise play all 280 (20 steps: 10 queries
+# at the default cadence, 5 memory updates, already past the tiny preset's 6 memory slots with the pinned frame)
+LIMIT = 20
 SHORT = ["--max-episode-steps", str(LIMIT)]
 
 
@@ -61,7 +62,7 @@ def test_eval_refuses_episodes_that_were_trained_on(tiny_run):
 
 def test_expert_succeeds_random_fails_and_paired_comparison_says_so(tmp_path):
     expert = evaluate(EvalConfig(task=TASK, policy="expert", episodes=2, num_envs=2, progress=False))
-    random = evaluate(EvalConfig(task=TASK, policy="random", episodes=2, num_envs=2, progress=False))
+    random = evaluate(EvalConfig(task=TASK, policy="random", episodes=2, num_envs=1, progress=False))  # in-process
     assert expert["success_rate"] == 1.0 and expert["stage_success"]["S3"] == 1.0 and not expert["failures"]
     assert random["success_rate"] == 0.0 and sum(random["failures"].values()) == 2
     assert all(e["length"] == 280 for e in random["episode_records"])  # the task's time limit
@@ -118,9 +119,11 @@ def test_chunks_run_query_every_steps_per_policy_query(tiny_run):
 
     policy, _, _ = load_checkpoint(tiny_run / "stage0" / "model")
     chunked = ChunkPolicy(policy.eval(), query_every=3)
-    records, kept, _ = run_episodes(TASK, chunked, episodes=1, num_envs=1, image_size=32, progress=False, keep=1)
+    # a 20-step time limit: 7 queries, the last one cut to 2 steps by the limit
+    records, kept, _ = run_episodes(TASK, chunked, episodes=1, num_envs=1, image_size=32, progress=False, keep=1,
+                                    task_kwargs={"max_episode_steps": 20})
     length = records[0]["length"]
-    assert kept[0].shape[0] == math.ceil(length / 3)  # one outer (MultiAction) step per query
+    assert length == 20 and kept[0].shape[0] == math.ceil(length / 3) == 7  # one outer (MultiAction) step per query
     assert kept[0]["action_chunk"].shape[-2:] == (3, 4)
 
 
