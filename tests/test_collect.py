@@ -106,9 +106,11 @@ def test_existing_folder_needs_resume(tmp_path):
 
 
 def test_kill_minus_9_then_resume_completes_the_set_without_duplicates_or_gaps(tmp_path):
-    out = tmp_path / "demos"
-    cmd = [sys.executable, "-m", "nativemem_rl.cli", "collect", "--task", TASK, "--episodes", "8", "--out", str(out),
-           "--obs-mode", "state", "--workers", "1"]
+    out, config = tmp_path / "demos", tmp_path / "collect.yaml"
+    # 30-step episodes (the expert's take about 105): what is tested is the set of files, not whole demonstrations
+    config.write_text("task_kwargs: {max_episode_steps: 30}\n")
+    cmd = [sys.executable, "-m", "nativemem_rl.cli", "collect", "--config", str(config), "--task", TASK,
+           "--episodes", "8", "--out", str(out), "--obs-mode", "state", "--workers", "1"]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     deadline = time.time() + 300
     while time.time() < deadline and len(list(out.glob("episode_*.mcap"))) < 3:
@@ -168,7 +170,7 @@ def test_checkpoint_policy_with_memory_collects_with_expert_labels(tmp_path):
     _untrained_checkpoint(tmp_path / "ckpt")
     out = tmp_path / "rollouts"
     result = collect(CollectConfig(task=TASK, episodes=1, out=str(out), policy=str(tmp_path / "ckpt"),
-                                   expert_labels=True, progress=False))
+                                   expert_labels=True, task_kwargs={"max_episode_steps": 20}, progress=False))
     td, meta = read_episode(out / "episode_000000.mcap")
     assert result.written == [0] and meta["policy"] == str(tmp_path / "ckpt")
     assert ("expert", "action") in td.keys(include_nested=True)
@@ -178,12 +180,12 @@ def test_checkpoint_policy_with_memory_collects_with_expert_labels(tmp_path):
 def test_checkpoint_rollouts_sample_chunks_as_configured_and_a_resume_keeps_the_setting(tmp_path):
     ckpt = str(_untrained_checkpoint(tmp_path / "ckpt"))
 
-    def actions(name, sampling):
+    def actions(name, sampling):  # 12 steps: three chunks of 4
         collect(CollectConfig(task=TASK, episodes=1, out=str(tmp_path / name), policy=ckpt, sampling=sampling,
-                              task_kwargs={"max_episode_steps": 30},
+                              task_kwargs={"max_episode_steps": 12},
                               progress=False))
         td, meta = read_episode(tmp_path / name / "episode_000000.mcap")
-        assert meta["sampling"] == sampling and meta["length"] == 30
+        assert meta["sampling"] == sampling and meta["length"] == 12
         return td["action"]
 
     # zero-noise chunks: the same episode seed gives the same actions; Gaussian-noise chunks do not
