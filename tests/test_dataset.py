@@ -2,8 +2,6 @@
 
 import json
 import shutil
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
@@ -83,7 +81,7 @@ def test_bad_files_are_clear_errors_naming_the_file(demos, tmp_path, name, probl
     assert name in str(err.value)
 
 
-def test_build_skip_bad_lists_and_skips_and_touches_nothing(demos, tmp_path):
+def test_build_skip_bad_lists_and_skips_and_touches_nothing(demos, tmp_path, capsys):
     folder = tmp_path / "mixed"
     shutil.copytree(demos, folder)
     bad_copies(demos, folder)
@@ -95,10 +93,10 @@ def test_build_skip_bad_lists_and_skips_and_touches_nothing(demos, tmp_path):
     assert result.episodes == 3 and len(result.skipped) == 5
     assert all(any(f"episode_00010{i}.mcap" in s for s in result.skipped) for i in range(5))
     assert {p.name: p.read_bytes() for p in folder.iterdir()} == before
-    cli = subprocess.run([sys.executable, "-m", "nativemem_rl.cli", "dataset", "build", str(folder), "--out",
-                          str(tmp_path / "cache2"), "--skip-bad"], capture_output=True, text=True, timeout=300)
-    assert cli.returncode == 0 and cli.stdout.count("skipped bad file") == 5, cli.stdout + cli.stderr
-    assert "3 episodes (3 read, 0 reused)" in cli.stdout
+    capsys.readouterr()
+    assert main(["dataset", "build", str(folder), "--out", str(tmp_path / "cache2"), "--skip-bad"]) == 0
+    out = capsys.readouterr().out
+    assert out.count("skipped bad file") == 5 and "3 episodes (3 read, 0 reused)" in out, out
 
 
 def snapshot(folder):
@@ -106,7 +104,7 @@ def snapshot(folder):
 
 
 @pytest.mark.parametrize("target", ["source", "parent", "foreign", "file"])
-def test_build_refuses_an_out_it_would_damage_and_writes_nothing(demos, tmp_path, target):
+def test_build_refuses_an_out_it_would_damage_and_writes_nothing(demos, tmp_path, target, capsys):
     folder = tmp_path / "home" / "demos"
     shutil.copytree(demos, folder)
     (tmp_path / "home" / "notes.txt").write_text("keep me")
@@ -121,9 +119,10 @@ def test_build_refuses_an_out_it_would_damage_and_writes_nothing(demos, tmp_path
         build_cache(folder, out)
     assert str(out) in str(err.value)
     assert snapshot(tmp_path) == before  # nothing deleted, nothing left behind (no scratch folder either)
-    cli = subprocess.run([sys.executable, "-m", "nativemem_rl.cli", "dataset", "build", str(folder), "--out",
-                          str(out)], capture_output=True, text=True, timeout=300)
-    assert cli.returncode == 2 and "Traceback" not in cli.stderr and match in cli.stderr, cli.stderr
+    capsys.readouterr()
+    assert main(["dataset", "build", str(folder), "--out", str(out)]) == 2  # the CLI's one line, no traceback
+    err = capsys.readouterr().err
+    assert "Traceback" not in err and match in err and len(err.strip().splitlines()) == 1, err
     assert snapshot(tmp_path) == before
 
 
@@ -154,13 +153,13 @@ def test_a_failed_build_leaves_no_scratch_folder_and_the_old_cache(demos, tmp_pa
     assert snapshot(cache) == before and sorted(p.name for p in tmp_path.iterdir()) == ["cache"]
 
 
-def test_info_reports_per_task_numbers(demos):
+def test_info_reports_per_task_numbers(demos, capsys):
     info = dataset_info(demos)["tasks"][TASK]
     assert info["episodes"] == 3 and info["success_rate"] == 1.0
     assert info["frames"] == sum(2 * (read_episode(p)[0].shape[0] + 1) for p in sorted(demos.glob("*.mcap")))
-    cli = subprocess.run([sys.executable, "-m", "nativemem_rl.cli", "dataset", "info", str(demos), "--json"],
-                         capture_output=True, text=True, timeout=120)
-    assert json.loads(cli.stdout)["tasks"][TASK]["episodes"] == 3
+    capsys.readouterr()
+    assert main(["dataset", "info", str(demos), "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["tasks"][TASK]["episodes"] == 3
 
 
 def test_cache_matches_the_files_and_rebuild_detects_changes(demos, tmp_path):
