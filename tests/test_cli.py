@@ -12,10 +12,10 @@ from nativemem_rl.cli import main
 from nativemem_rl.collectors.mcap_episodes import read_episode
 
 
-def test_quickstart_collects_mcap_demos_and_draws_a_contact_sheet(tmp_path):
-    out = subprocess.run([sys.executable, "-m", "nativemem_rl.cli", "quickstart", "--episodes", "2",
-                          "--out", str(tmp_path)], capture_output=True, text=True, timeout=900)
-    assert out.returncode == 0, out.stdout + out.stderr
+def test_quickstart_collects_mcap_demos_and_draws_a_contact_sheet(tmp_path, capsys):
+    # in this process (the installed entry point's exit status is checked below, once); its env workers as in make run
+    assert main(["quickstart", "--episodes", "2", "--out", str(tmp_path)]) == 0
+    stdout = capsys.readouterr().out
     files = sorted((tmp_path / "demos").glob("episode_*.mcap"))
     assert [f.name for f in files] == ["episode_000000.mcap", "episode_000001.mcap"]
     episode, meta = read_episode(files[0])
@@ -24,16 +24,18 @@ def test_quickstart_collects_mcap_demos_and_draws_a_contact_sheet(tmp_path):
     assert summary["dataset"]["tasks"]["PutBackBlock-v1"]["episodes"] == 2
     sheet = Image.open(tmp_path / "contact_sheet.png")
     assert sheet.size[0] > 400 and sheet.size[1] > 300
-    assert "| PutBackBlock-v1 | 2 | 1.00 |" in out.stdout and "success rate 1.00" in out.stdout
+    assert "| PutBackBlock-v1 | 2 | 1.00 |" in stdout and "success rate 1.00" in stdout
 
 
 def test_help_lists_subcommands(capsys):
-    out = subprocess.run([sys.executable, "-m", "nativemem_rl.cli", "--help"], capture_output=True, text=True)
-    assert out.returncode == 0
+    with pytest.raises(SystemExit) as exit_:
+        main(["--help"])
+    assert exit_.value.code == 0
+    stdout = capsys.readouterr().out
     verbs = ("quickstart", "collect", "dataset", "tasks", "train", "cache-tokens", "pipeline", "eval", "dagger",
              "experiment", "sb3-baseline", "bench", "diag")
     for verb in verbs:
-        assert verb in out.stdout
+        assert verb in stdout
     for verb in verbs:  # every verb's --help renders (argparse chokes on a stray % in a help text)
         with pytest.raises(SystemExit) as exit_:
             main([verb, "--help"])

@@ -14,38 +14,25 @@ import torch
 from safetensors.torch import safe_open, save_file
 
 from nativemem_rl.cli import main
-from nativemem_rl.collectors.collect import CollectConfig, collect
 from nativemem_rl.collectors.dataset import build_cache
+from nativemem_rl.collectors.mcap_episodes import read_metadata
 from nativemem_rl.train.token_cache import TokenCacheError, read_token_cache, write_token_cache
-from tiny_models import TINY_MODEL, one_thread  # noqa: F401  (module fixture)
-
-CONFIGS = Path(__file__).resolve().parents[1] / "configs" / "train"
-FAST = ["data.batch_size=8", "optim.warmup_steps=5", "optim.lr=3e-3", "run.log_every=5", "run.threads=1",
-        "run.progress=false", "optim.steps=10", "run.checkpoint_every=10"]
+from tiny_models import one_thread  # noqa: F401  (module fixture)
 
 
 @pytest.fixture(scope="module")
-def episodes(tmp_path_factory):
-    """Three real PutBackBlock episode files at 32x32 (episode_000000..2)."""
-    out = tmp_path_factory.mktemp("episodes") / "demos"
-    result = collect(CollectConfig(task="PutBackBlock-v1", episodes=3, out=str(out), obs_mode="rgb", image_size=32,
-                                   workers=1, progress=False))
-    assert result.successes == 3
-    return sorted(out.glob("episode_*.mcap"))
+def episodes(tiny_run):
+    """Three real PutBackBlock episode files at 32x32 of different lengths (episode_000000..2): the session's tiny
+    pipeline demonstrations (tests/conftest.py), linked into each test's own folder, never written."""
+    files = sorted((tiny_run / "demos").glob("episode_*.mcap"))
+    assert len(files) == 3 and len({read_metadata(f)["length"] for f in files}) == 3
+    return files
 
 
 @pytest.fixture(scope="module")
-def stage1(episodes, tmp_path_factory):
-    """A tiny stage 0 -> stage 1 model (10 steps each, through the CLI): its memory tokenizer."""
-    root = tmp_path_factory.mktemp("stages")
-    build_cache(episodes[0].parent, root / "cache")
-    common = [f"data.cache={root / 'cache'}", *FAST]
-    for argv in (["--config", str(CONFIGS / "stage0.yaml"), *TINY_MODEL, *common, f"run.out={root / 's0'}"],
-                 ["--config", str(CONFIGS / "stage1.yaml"), *common, f"run.out={root / 's1'}", "data.window=2",
-                  f"stage.init={root / 's0' / 'model'}"]):
-        with contextlib.redirect_stdout(io.StringIO()):
-            assert main(["train", *argv]) == 0
-    return root / "s1" / "model"
+def stage1(tiny_run):
+    """A tiny stage 0 -> stage 1 model trained on those episodes: the tiny pipeline's, its memory tokenizer."""
+    return tiny_run / "stage1" / "model"
 
 
 def demos(folder: Path, files) -> Path:

@@ -4,6 +4,7 @@ cache's tokenizer tag, config errors, and the tiny pipeline end to end."""
 import contextlib
 import io
 import json
+import shutil
 from pathlib import Path
 
 import pytest
@@ -184,19 +185,23 @@ def test_lr_schedule_warms_up_then_decays_to_the_floor():
     assert all(a >= b for a, b in zip(f[4:], f[5:])) and f[20] == pytest.approx(0.1)
 
 
-def test_tiny_pipeline_end_to_end_then_skips_everything(tmp_path, capfd):
-    out = tmp_path / "pipe"
-    assert main(["pipeline", "--task", "PutBackBlock-v1", "--preset", "tiny", "--out", str(out), "--no-progress"]) == 0
-    report = json.loads(capfd.readouterr().out.strip().splitlines()[-1])
+def test_tiny_pipeline_end_to_end_then_skips_everything(tiny_run, tmp_path, capfd):
+    """The session's tiny pipeline (``tiny_run``, tests/conftest.py) ran every step; ``nativemem pipeline`` again on
+    its folder prints the report it writes and skips everything (on a copy: the session's folder stays as it is)."""
+    report = json.loads((tiny_run / "pipeline.json").read_text())
     assert [s["step"] for s in report["steps"]] == ["collect", "dataset", "stage0", "stage1", "cache-tokens",
                                                     "stage2"]
     assert not any(s["skipped"] for s in report["steps"])
     for stage in (0, 1, 2):
-        assert completed_model(out / f"stage{stage}")
-    assert (out / "pipeline.md").is_file() and json.loads((out / "pipeline.json").read_text()) == report
+        assert completed_model(tiny_run / f"stage{stage}")
+    assert (tiny_run / "pipeline.md").is_file()
+    out = tmp_path / "pipe"
+    shutil.copytree(tiny_run, out)
+    capfd.readouterr()
     assert main(["pipeline", "--task", "PutBackBlock-v1", "--preset", "tiny", "--out", str(out), "--no-progress"]) == 0
     again = json.loads(capfd.readouterr().out.strip().splitlines()[-1])
-    assert all(s["skipped"] for s in again["steps"])
+    assert [s["step"] for s in again["steps"]] == [s["step"] for s in report["steps"]]
+    assert all(s["skipped"] for s in again["steps"]) and json.loads((out / "pipeline.json").read_text()) == again
 
 
 def test_the_pipeline_renders_demonstrations_at_the_stage0_image_size(tmp_path):
