@@ -398,25 +398,26 @@ def test_kill_minus_9_during_training_then_resume_reproduces_the_losses(tmp_path
 
     def command(out):
         return [sys.executable, "-m", "nativemem_rl.cli", "train", "--config", str(CONFIGS / "stage0.yaml"),
-                *TINY_MODEL, f"data.cache={cache}", "data.batch_size=8", "optim.steps=300", "optim.warmup_steps=10",
-                "run.checkpoint_every=100", "run.log_every=1", "run.threads=1", "run.progress=false",
+                *TINY_MODEL, f"data.cache={cache}", "data.batch_size=8", "optim.steps=120", "optim.warmup_steps=10",
+                "run.checkpoint_every=40", "run.log_every=1", "run.threads=1", "run.progress=false",
                 "run.tensorboard=false", f"run.out={out}"]
 
     whole = subprocess.run(command(tmp_path / "whole"), capture_output=True, text=True, timeout=300)
     assert whole.returncode == 0, whole.stderr[-2000:]
     reference = losses(tmp_path / "whole")
-    assert [s for s, _ in reference] == list(range(1, 301))
+    assert [s for s, _ in reference] == list(range(1, 121))
 
     killed = tmp_path / "killed"
     proc = subprocess.Popen(command(killed), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                             start_new_session=True)
     deadline = time.time() + 240
-    while time.time() < deadline and not (killed / "checkpoints" / "step_0000100" / "trainer_state.pt").is_file():
+    # killed after the first checkpoint (step 40), 80 steps before the end (a tiny step takes ~15 ms of CPU here)
+    while time.time() < deadline and not (killed / "checkpoints" / "step_0000040" / "trainer_state.pt").is_file():
         time.sleep(0.005)
     os.killpg(proc.pid, signal.SIGKILL)  # only the group this test started
     proc.wait()
     last = latest_checkpoint(killed)
-    assert last is not None and last.name != "step_0000300" and not (killed / "model").exists(), last
+    assert last is not None and last.name != "step_0000120" and not (killed / "model").exists(), last
     logged_before = len(losses(killed))
     resumed = subprocess.run(command(killed), capture_output=True, text=True, timeout=300)
     assert resumed.returncode == 0, resumed.stderr[-2000:]
