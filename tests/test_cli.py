@@ -13,8 +13,9 @@ from nativemem_rl.collectors.mcap_episodes import read_episode
 
 
 def test_quickstart_collects_mcap_demos_and_draws_a_contact_sheet(tmp_path, capsys):
-    # in this process (the installed entry point's exit status is checked below, once); its env workers as in make run
-    assert main(["quickstart", "--episodes", "2", "--out", str(tmp_path)]) == 0
+    # in this process and one env process (the installed entry point's exit status is checked below, once;
+    # collection with env workers in tests/test_collect.py)
+    assert main(["quickstart", "--episodes", "2", "--workers", "1", "--out", str(tmp_path)]) == 0
     stdout = capsys.readouterr().out
     files = sorted((tmp_path / "demos").glob("episode_*.mcap"))
     assert [f.name for f in files] == ["episode_000000.mcap", "episode_000001.mcap"]

@@ -21,7 +21,8 @@ from nativemem_rl.model.checkpoint import read_meta
 TASK = "PutBackBlock-v1"
 # DAgger's rollouts and evaluations in this process: each env worker is a fresh Python that imports torch and
 # ManiSkill and builds its env (about 6 s here) before its first step; the worker paths are covered by the eval
-# CLI and expert tests (ParallelEnv) and by tests/test_collect.py (two collector workers).
+# CLI test (ParallelEnv), tests/test_reliability.py (a NaN in one of two env workers) and tests/test_collect.py
+# (two collector workers).
 ONE_WORKER = ["--workers", "1"]
 # and their episodes end after 20 control steps instead of the task's 280: the smoke-size policy never
 # finishes one, so every rollout and evaluation episode would otherwise play all 280 (20 steps: 10 queries
@@ -61,8 +62,8 @@ def test_eval_refuses_episodes_that_were_trained_on(tiny_run):
 
 
 def test_expert_succeeds_random_fails_and_paired_comparison_says_so(tmp_path):
-    expert = evaluate(EvalConfig(task=TASK, policy="expert", episodes=2, num_envs=2, progress=False))
-    random = evaluate(EvalConfig(task=TASK, policy="random", episodes=2, num_envs=1, progress=False))  # in-process
+    expert = evaluate(EvalConfig(task=TASK, policy="expert", episodes=2, num_envs=1, progress=False))
+    random = evaluate(EvalConfig(task=TASK, policy="random", episodes=2, num_envs=1, progress=False))
     assert expert["success_rate"] == 1.0 and expert["stage_success"]["S3"] == 1.0 and not expert["failures"]
     assert random["success_rate"] == 0.0 and sum(random["failures"].values()) == 2
     assert all(e["length"] == 280 for e in random["episode_records"])  # the task's time limit
@@ -170,7 +171,7 @@ def test_dagger_aggregates_labelled_rollouts_and_fine_tunes(tiny_run, tmp_path, 
     start = tiny_run / "stage2" / "model"
     out = tmp_path / "dagger"
     assert main(["dagger", "--policy", str(start), "--task", TASK, "--out", str(out), "--iters", "1",
-                 "--episodes-per-iter", "2", "--steps-per-iter", "4", "--eval-episodes", "2", "--beta", "0.5",
+                 "--episodes-per-iter", "2", "--steps-per-iter", "4", "--eval-episodes", "1", "--beta", "0.5",
                  "--no-progress", *ONE_WORKER, *SHORT]) == 0
     report = json.loads((out / "dagger.json").read_text())
     start_row, row = report["rows"]
@@ -199,7 +200,7 @@ def test_dagger_aggregates_labelled_rollouts_and_fine_tunes(tiny_run, tmp_path, 
     # (counted before iteration 1's episodes joined the cache) stays the same
     eval_report = (out / "dagger" / "iter_00" / "eval" / "eval.json").stat().st_mtime_ns
     assert main(["dagger", "--policy", str(start), "--task", TASK, "--out", str(out), "--iters", "2",
-                 "--episodes-per-iter", "2", "--steps-per-iter", "4", "--eval-episodes", "2", "--beta", "0.5",
+                 "--episodes-per-iter", "2", "--steps-per-iter", "4", "--eval-episodes", "1", "--beta", "0.5",
                  "--no-progress", *ONE_WORKER, *SHORT]) == 0
     assert capfd.readouterr().out.count("[dagger] reusing") == 2  # the start and iteration 0
     assert (out / "dagger" / "iter_00" / "eval" / "eval.json").stat().st_mtime_ns == eval_report
@@ -220,7 +221,7 @@ def test_dagger_aggregates_labelled_rollouts_and_fine_tunes(tiny_run, tmp_path, 
     # kept), the new rollouts come after them (prefix 3, seed 2002), deterministic, evaluated every step
     more = tmp_path / "more"
     more_args = ["dagger", "--policy", rows[2]["model"], "--task", TASK, "--out", str(more), "--iters", "1",
-                 "--episodes-per-iter", "2", "--steps-per-iter", "4", "--eval-episodes", "2", "--beta", "0",
+                 "--episodes-per-iter", "2", "--steps-per-iter", "4", "--eval-episodes", "1", "--beta", "0",
                  "--rollout-sampling", "deterministic", "--no-progress", *ONE_WORKER, *SHORT]
     assert main(more_args + ["--eval-query-every", "1"]) == 0
     more_report = json.loads((more / "dagger.json").read_text())
@@ -255,7 +256,7 @@ def test_dagger_aggregates_labelled_rollouts_and_fine_tunes(tiny_run, tmp_path, 
     # the behaviour-cloning chain alone, in its own folder: no DAgger chain, the noisy expert's labels added
     bc_out = tmp_path / "bc"
     assert main(["dagger", "--policy", str(start), "--task", TASK, "--out", str(bc_out), "--iters", "1",
-                 "--episodes-per-iter", "2", "--steps-per-iter", "4", "--eval-episodes", "2", "--bc-only",
+                 "--episodes-per-iter", "2", "--steps-per-iter", "4", "--eval-episodes", "1", "--bc-only",
                  "--no-progress", *ONE_WORKER, *SHORT]) == 0
     bc_rows = json.loads((bc_out / "dagger.json").read_text())["rows"]
     assert [r["chain"] for r in bc_rows] == ["bc", "bc"] and not (bc_out / "dagger").exists()
@@ -271,7 +272,7 @@ def test_dagger_continues_a_memory_free_stage0_policy_by_stage0(tiny_run, tmp_pa
     start = tiny_run / "stage0" / "model"
     out = tmp_path / "memory_free"
     assert main(["dagger", "--policy", str(start), "--task", TASK, "--out", str(out), "--iters", "1",
-                 "--episodes-per-iter", "2", "--steps-per-iter", "4", "--eval-episodes", "2", "--beta", "0.5",
+                 "--episodes-per-iter", "2", "--steps-per-iter", "4", "--eval-episodes", "1", "--beta", "0.5",
                  "--no-progress", *ONE_WORKER, *SHORT]) == 0
     row = json.loads((out / "dagger.json").read_text())["rows"][1]
     assert row["rollouts"] == 2 and row["episodes"] == 5

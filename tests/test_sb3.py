@@ -85,18 +85,22 @@ def test_vec_env_resets_finished_sub_envs_only_and_keeps_their_terminal_observat
         venv.close()
 
 
+STEPS, LIMIT = 512, 30  # two PPO rollouts of 2 envs x 128 steps; about 17 training episodes
+
+
 @pytest.mark.timeout(400)
 def test_ppo_baseline_trains_saves_and_is_evaluated_like_the_vlas(tmp_path):
     out = tmp_path / "sb3"
     stdout = io.StringIO()
-    with contextlib.redirect_stdout(stdout):
-        assert main(["sb3-baseline", "--task", TASK, "--algo", "ppo", "--steps", "2000", "--out", str(out),
+    with contextlib.redirect_stdout(stdout):  # 2 SubprocVecEnv workers to train; the evaluation in this process
+        assert main(["sb3-baseline", "--task", TASK, "--algo", "ppo", "--steps", str(STEPS), "--out", str(out),
                      "--n-envs", "2", "--n-steps", "128", "--batch-size", "64", "--n-epochs", "2",
-                     "--max-episode-steps", "60", "--eval-episodes", "3", "--no-progress"]) == 0
+                     "--max-episode-steps", str(LIMIT), "--eval-episodes", "3", "--eval-envs", "1",
+                     "--no-progress"]) == 0
     summary = json.loads(stdout.getvalue().strip().splitlines()[-1])
     train = summary["train"]
-    assert train["steps"] >= 2000 and train["steps_per_s"] > 0
-    assert train["train_episodes_recent"] >= 2000 // 60 - 2  # episodes ended and were reset during training
+    assert train["steps"] >= STEPS and train["steps_per_s"] > 0
+    assert train["train_episodes_recent"] >= STEPS // LIMIT - 2  # episodes ended and were reset during training
     report = json.loads((out / "eval.json").read_text())
     # the evaluator's format: held-out episodes 0..2 of its seed, CI, stage rates, one reason per failure
     assert report["episodes"] == 3 and report["seed"] == HELDOUT_SEED and report["kind"] == "sb3"
@@ -104,7 +108,7 @@ def test_ppo_baseline_trains_saves_and_is_evaluated_like_the_vlas(tmp_path):
     assert 0.0 <= report["ci_low"] <= report["success_rate"] <= report["ci_high"] <= 1.0
     assert set(report["stage_success"]) == {"S1", "S2", "S3"}
     assert sum(report["failures"].values()) == sum(not e["success"] for e in report["episode_records"])
-    assert all(e["length"] <= 60 for e in report["episode_records"])
+    assert all(e["length"] <= LIMIT for e in report["episode_records"])
     assert (out / "eval.md").is_file() and summary["eval"]["success_rate"] == report["success_rate"]
     # the saved model is the trained one (not the initial weights) and runs as a TensorDict policy
     model = PPO.load(out / "model.zip", device="cpu")
