@@ -11,5 +11,7 @@ run: setup
 	$(PY) -m nativemem_rl.cli eval --policy runs/quickstart/pipeline/stage2/model --task PutBackBlock-v1 \
 		--episodes 4 --num-envs 2 --out runs/quickstart/eval
 
+# two xdist workers, one per core; a module's tests stay on one worker (loadscope), so its module fixtures are
+# built once; tests/conftest.py shares the session's tiny pipeline run between the workers
 test: setup
-	$(PY) -m pytest -q tests
+	$(PY) -m pytest -q -n 2 --dist loadscope tests
