@@ -362,9 +362,9 @@ def test_an_eval_report_that_does_not_fit_leaves_the_whole_previous_report(small
 
 
 def test_the_cli_reports_the_os_enospc_of_any_other_writer_in_one_line(small_disk, capfd, monkeypatch):
-    """A writer outside the helper (e.g. the trainer's CSV log) meets the OS's own ENOSPC: one line and no
-    traceback at the CLI (a stand-in verb writes onto the full disk; the parser is the only thing replaced).
-    The OS names no file for a failed write(), so neither can the line."""
+    """A writer outside the helper (e.g. TorchRL's CSV logger appending a row) meets the OS's own ENOSPC: one
+    line and no traceback at the CLI (a stand-in verb writes onto the full disk; the parser is the only thing
+    replaced). The OS names no file for a failed write(), so neither can the line."""
     root = small_disk(16 * 1024)
     fill(root)
 
@@ -392,4 +392,28 @@ def test_a_video_that_does_not_fit_keeps_the_previous_one(small_disk):
     fill(root, leave=0)
     with pytest.raises(DiskFullError, match=f"for {path} \\(video\\): it needs more than"):
         write_video(path, frames.flip(0), fps=20)
+    assert listing(root) == before
+
+
+def test_run_summaries_that_do_not_fit_keep_the_previous_file(small_disk):
+    """The run summaries (a results page's generated section, the trainer's CSV log cut back on resume) go
+    through the same helper: a full disk names the file and leaves the previous version whole."""
+    from nativemem_rl.eval.experiment import write_marked_section
+    from nativemem_rl.train.hooks import Loggers
+
+    root = small_disk(256 * 1024)
+    results = root / "RESULTS.md"
+    results.write_text("# hand-written\n")
+    write_marked_section(results, "nativemem experiment ours", "| task | success |\n| a | 1/2 |")
+    logs = Loggers(root / "logs", "stage0", tensorboard=False)
+    logs.csv_dir.mkdir(parents=True, exist_ok=True)
+    csv = logs.csv_dir / "loss.csv"
+    csv.write_text("".join(f"{step},0.5\n" for step in range(0, 4000, 10)))
+    before = listing(root)
+    fill(root, leave=0)
+    with pytest.raises(DiskFullError, match=f"for {results}: it needs"):
+        write_marked_section(results, "nativemem experiment ours", "| task | success |\n| a | 2/2 |" * 100)
+    with pytest.raises(DiskFullError, match=f"for {csv}: it needs"):
+        logs.truncate_after(2000)
+    (root / "filler").unlink()
     assert listing(root) == before

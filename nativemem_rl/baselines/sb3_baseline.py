@@ -18,6 +18,8 @@ import json
 import time
 from pathlib import Path
 
+from ..collectors.disk import write_text
+
 ALGOS = ("ppo",)
 MODEL_FILE = "model.zip"
 RESULT_FILE = "sb3_baseline.json"
@@ -97,7 +99,7 @@ def train_sb3_baseline(task: str, *, steps: int, out: str | Path, algo: str = "p
                "eval": {k: report[k] for k in ("episodes", "seed", "success_rate", "ci_low", "ci_high",
                                                "stage_success", "failures", "mean_length")},
                "eval_json": str(out / "eval.json")}
-    (out / RESULT_FILE).write_text(json.dumps(summary, indent=2))
+    write_text(out / RESULT_FILE, json.dumps(summary, indent=2))
     return summary
 
 

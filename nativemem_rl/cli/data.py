@@ -10,6 +10,7 @@ from pathlib import Path
 from nativemem_rl.collectors.supervise import summary as restart_summary
 
 from .flags import add_schedule_flags
+from nativemem_rl.collectors.disk import write_text
 
 
 def quickstart(args) -> int:
@@ -32,7 +33,7 @@ def quickstart(args) -> int:
     sheet = contact_sheet(episodes, out / "contact_sheet.png")
     summary = {"task": args.task, "dataset": info, "collected_now": len(result.written),
                "env_steps_per_s": result.steps_per_second, **restart_summary(result.restarts)}
-    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    write_text(out / "summary.json", json.dumps(summary, indent=2))
     rate = info["tasks"][args.task]["success_rate"]
     print(f"success rate {rate:.2f}; demos: {demos}; contact sheet: {sheet}; summary: {out / 'summary.json'}")
     return 0 if rate > 0 else 1

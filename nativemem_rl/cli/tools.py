@@ -9,6 +9,7 @@ from pathlib import Path
 from nativemem_rl.tools.bench import BENCHMARKS, load_benchmark, machine
 from nativemem_rl.tools.bench_report import lscpu, markdown, plot
 from nativemem_rl.tools.diag_args import state_bc_arguments
+from nativemem_rl.collectors.disk import write_text
 
 
 def bench_cmd(args) -> int:
@@ -41,12 +42,12 @@ def bench_cmd(args) -> int:
         results[name] = script.run(script_args)
         results[name]["command"] = command
         json_path = figures / "benchmarks.json"
-        json_path.write_text(json.dumps(results, indent=2))  # what is done so far survives a later failure
+        write_text(json_path, json.dumps(results, indent=2))  # what is done so far survives a later failure
     results["seconds"] = round(time.time() - started, 1)
-    json_path.write_text(json.dumps(results, indent=2))
+    write_text(json_path, json.dumps(results, indent=2))
     pngs = plot(results, figures)
     md = out / "BENCHMARKS.md"
-    md.write_text(markdown(results, {k: v.relative_to(out).as_posix() for k, v in pngs.items()}))
+    write_text(md, markdown(results, {k: v.relative_to(out).as_posix() for k, v in pngs.items()}))
     print(f"wrote {md}, {json_path} and {', '.join(str(p) for p in pngs.values())} in {results['seconds']} s")
     for name in only:
         for t in results[name].get("targets", []):

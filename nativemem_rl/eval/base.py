@@ -21,6 +21,7 @@ from pathlib import Path
 
 from ..config_files import load_preset, preset_names
 from .pipeline import collect_settings, stage_config, stage_difference
+from ..collectors.disk import write_text
 
 
 def link_mix(demos: Path, tasks: list[str], mix: Path) -> int:
@@ -92,7 +93,7 @@ def run_base(preset: str, out: str | Path, *, tasks: list[str] | None = None, ep
     report = {"preset": preset, "tasks": tasks, "out": str(out), "seconds": round(time.perf_counter() - began, 1),
               "steps": steps, "base": str(out / "stage0" / "model"),
               **({"tokenizer": str(out / "stage1" / "model")} if 1 in stages else {})}
-    (out / "base.json").write_text(json.dumps(report, indent=2))
+    write_text(out / "base.json", json.dumps(report, indent=2))
     return report
 
 

@@ -43,6 +43,7 @@ from ..train.token_cache import write_token_cache
 from .episodes import HELDOUT_SEED
 from .evaluation import EvalConfig, default_query_every, evaluate, time_limit
 from .rollouts import collect
+from ..collectors.disk import write_text
 
 DAGGER_SEED = 2000  # iteration i collects with seed DAGGER_SEED + i (BC baseline: + 500; continued chains go on counting)
 
@@ -257,7 +258,7 @@ def run_dagger(cfg: DaggerConfig) -> dict:
               "eval_query_every": start["query_every"], "rollout_sampling": cfg.rollout_sampling,
               "max_episode_steps": cfg.max_episode_steps, "rows": rows,
               **restart_summary(events)}  # every dead env worker this run survived, rollouts and evaluations
-    (out / "dagger.json").write_text(json.dumps(report, indent=2))
+    write_text(out / "dagger.json", json.dumps(report, indent=2))
     plot_dagger(rows, out / "dagger.png", cfg.task)
     lines = [f"# DAgger {cfg.task} from {cfg.policy}", "",
              f"{cfg.eval_episodes} held-out episodes per evaluation (seed {cfg.eval_seed}, {cfg.eval_sampling} chunks, "
@@ -268,7 +269,7 @@ def run_dagger(cfg: DaggerConfig) -> dict:
     lines += [f"| {r['chain']} | {r['iteration']} | {r['beta']} | {r['expert_labels']} | {r['success_rate']:.0%} "
               f"({r['ci_low']:.0%}-{r['ci_high']:.0%}) | "
               + " / ".join(f"{k} {v:.0%}" for k, v in r["stage_success"].items()) + f" | {_minutes(r)} |" for r in rows]
-    (out / "dagger.md").write_text("\n".join(lines) + "\n")
+    write_text(out / "dagger.md", "\n".join(lines) + "\n")
     return report
 
 

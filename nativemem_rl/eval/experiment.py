@@ -19,6 +19,7 @@ from .episodes import HELDOUT_SEED
 from .evaluation import EvalConfig, evaluate, time_limit
 from .pipeline import run_pipeline, stage_root
 from .report import compare
+from ..collectors.disk import write_text
 
 # row key -> (label, pipeline variant or scripted policy name, model stage)
 ROWS = {
@@ -107,9 +108,9 @@ def run_experiment(suite: str, tasks: list[str], preset: str, out: str | Path, *
         if task in cells.get("nativemem", {}) and task in cells.get("memory-free-vla", {}):
             table["paired"][task] = compare(cells["nativemem"][task], cells["memory-free-vla"][task])
     out.mkdir(parents=True, exist_ok=True)
-    (out / f"results_{suite}.json").write_text(json.dumps(table, indent=2))
+    write_text(out / f"results_{suite}.json", json.dumps(table, indent=2))
     text = markdown(table)
-    (out / f"results_{suite}.md").write_text(text)
+    write_text(out / f"results_{suite}.md", text)
     plot_table(table, out / f"results_{suite}.png")
     if results:
         write_marked_section(Path(results), f"nativemem experiment {suite}", text)
@@ -135,9 +136,7 @@ def write_marked_section(path: Path, name: str, text: str) -> None:
     else:
         new = old + ("\n" if old and not old.endswith("\n") else "") + ("\n" if old else "") + section
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(new)
-    tmp.replace(path)
+    write_text(path, new)
 
 
 def markdown(table: dict) -> str:

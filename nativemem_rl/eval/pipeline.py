@@ -38,6 +38,7 @@ from pathlib import Path
 from ..config_files import config_file, load_preset, load_variants, preset_names
 from ..model.checkpoint import read_meta
 from ..train.config import load_train_config
+from ..collectors.disk import write_text
 
 CONTROL_HZ = 20
 
@@ -129,7 +130,7 @@ def write_untrained_stage1(cfg) -> Path:
     folder = Path(cfg.run.out) / MODEL_DIR
     save_checkpoint(folder, policy, tokenizer, extra={"train_config": cfg.to_dict(), "stage": 1, "step": 0,
                                                       "total_steps": 0, "complete": True, "untrained": True})
-    (Path(cfg.run.out) / "result.json").write_text(json.dumps({"stage": 1, "steps": 0, "model": str(folder)}))
+    write_text(Path(cfg.run.out) / "result.json", json.dumps({"stage": 1, "steps": 0, "model": str(folder)}))
     return folder
 
 
@@ -213,14 +214,14 @@ def run_pipeline(task: str, preset: str, out: str | Path, *, progress: bool = Tr
 
     report = {"task": task, "preset": preset, "variant": variant, "out": str(out),
               "seconds": round(time.perf_counter() - began, 1), "steps": steps, "model": str(root / "stage2" / "model")}
-    (root / "pipeline.json").write_text(json.dumps(report, indent=2))
+    write_text(root / "pipeline.json", json.dumps(report, indent=2))
     lines = [f"# pipeline {task} ({preset}, {variant})", "", "| step | skipped | seconds | steps/s | loss first -> last |",
              "|---|---|---|---|---|"]
     for s in steps:
         loss = (f"{s['loss_first']:.3f} -> {s['loss_last']:.3f}" if s.get("loss_last") is not None else "")
         lines.append(f"| {s['step']} | {s['skipped']} | {s['seconds']} | {s.get('steps_per_s') or ''} | {loss} |")
     lines.append(f"\ntotal {report['seconds']} s; final model {report['model']}")
-    (root / "pipeline.md").write_text("\n".join(lines) + "\n")
+    write_text(root / "pipeline.md", "\n".join(lines) + "\n")
     return report
 
 

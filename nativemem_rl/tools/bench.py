@@ -31,6 +31,8 @@ import sys
 import time
 from pathlib import Path
 
+from ..collectors.disk import write_text
+
 CHECKOUT = Path(__file__).resolve().parents[2]  # the repository root, which holds benchmarks/
 BENCHMARKS = ("latency", "tokenizer", "train")
 INSTRUCTION = "press the red button then the blue one"
@@ -65,7 +67,7 @@ def report(result: dict, script: str, argv, print_table, json_path: str | None) 
     result["command"] = f"python -m benchmarks.{Path(script).stem} " + " ".join(sys.argv[1:] if argv is None else argv)
     print_table(result)
     if json_path:
-        Path(json_path).write_text(json.dumps(result, indent=2))
+        write_text(Path(json_path), json.dumps(result, indent=2))
     return 0
 
 

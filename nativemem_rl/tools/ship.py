@@ -23,6 +23,7 @@ from pathlib import Path
 
 from ..collectors.dataset import MANIFEST
 from ..model.checkpoint import CHECKED, CONFIG, file_sha256, lineage, read_meta
+from ..collectors.disk import write_text
 
 SEEDS_FILE, CARD_JSON, CARD_MD = "training_seeds.json", "card.json", "MODEL_CARD.md"
 MAX_BYTES = 25 * 2**20
@@ -85,14 +86,14 @@ def ship(checkpoint: str | Path, dest: str | Path, *, name: str = "", evals=(), 
         shutil.copy2(checkpoint / f, dest / f)
     meta.setdefault("extra", {}).setdefault("train_config", {}).setdefault("stage", {})["init"] = ""
     meta["sha256"] = {f: file_sha256(dest / f) for f in CHECKED}
-    (dest / CONFIG).write_text(json.dumps(meta, indent=2))
-    (dest / SEEDS_FILE).write_text(json.dumps({"seeds": seeds}, indent=1))
+    write_text(dest / CONFIG, json.dumps(meta, indent=2))
+    write_text(dest / SEEDS_FILE, json.dumps({"seeds": seeds}, indent=1))
     card = {"name": name or dest.name, "stage": meta["extra"].get("stage"), "model": meta.get("model"),
             "memory": meta["extra"]["train_config"].get("memory"), "commit": commit or training_commit(),
             "cpu_hours": cpu_hours if cpu_hours is not None else round(sum(s["cpu_hours_last_run"] for s in chain), 2),
             "chain": chain, "evaluations": reports, "notes": notes}
-    (dest / CARD_JSON).write_text(json.dumps(card, indent=2))
-    (dest / CARD_MD).write_text(model_card(card))
+    write_text(dest / CARD_JSON, json.dumps(card, indent=2))
+    write_text(dest / CARD_MD, model_card(card))
     return card
 
 

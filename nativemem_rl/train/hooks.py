@@ -16,6 +16,7 @@ from torchrl.trainers import Trainer
 from ..model.memory_tokenizer import MemoryTokenizer
 from ..model.policy import NativeMemPolicy
 from .stages import StageModel, evaluated_weights
+from ..collectors.disk import write_text
 
 Evaluate = Callable[[NativeMemPolicy, "MemoryTokenizer | None", int], dict]
 
@@ -60,7 +61,7 @@ class Loggers:
         """On resume: drop CSV rows logged after the checkpoint (they will be logged again)."""
         for path in self.csv_dir.glob("*.csv"):
             rows = [r for r in path.read_text().splitlines() if r and int(float(r.split(",")[0])) <= step]
-            path.write_text("".join(r + "\n" for r in rows))
+            write_text(path, "".join(r + "\n" for r in rows))
 
 
 class TrainLog:

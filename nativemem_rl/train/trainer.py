@@ -63,6 +63,7 @@ from .resume import resume_state
 from .sampler import OfflineSteps, training_buffer
 from .stages import build_stage, weight_average
 from .stepper import GuardedStepper
+from ..collectors.disk import write_text
 
 
 def train(cfg: TrainConfig, *, evaluate: Evaluate | None = None, given_model: dict | None = None,
@@ -208,7 +209,7 @@ def _train(cfg: TrainConfig, ranks: Ranks, rank_device: torch.device | None, *, 
                   "model": str(out / MODEL_DIR) if completed_model(out) else None,
                   "evaluations": evaluation.results if evaluation else [], **stage.info}
         if ranks.main:
-            (out / "result.json").write_text(json.dumps(result, indent=2))
+            write_text(out / "result.json", json.dumps(result, indent=2))
         result["losses"] = log.losses
         return result
     finally:
