@@ -4,6 +4,8 @@ the expert labels (the drifted separate DDP loop trained on the executed actions
 
 import json
 import os
+import re
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -53,16 +55,20 @@ def synthetic_cache(root: Path, *, swap: bool) -> Path:
 
 def torchrun_train(cache: Path, out: Path, *overrides: str) -> dict:
     """``torchrun --nproc_per_node 2 -m nativemem_rl.cli train`` on gloo; -> rank 0's result line."""
+    proc = torchrun_process(cache, out, *overrides)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    lines = [line for line in proc.stdout.splitlines() if line.startswith("{")]
+    assert len(lines) == 1, proc.stdout[-2000:]  # rank 0 alone reports
+    return json.loads(lines[0])
+
+
+def torchrun_process(cache: Path, out: Path, *overrides: str) -> subprocess.CompletedProcess:
     cmd = [str(TORCHRUN), "--standalone", "--nproc_per_node", "2", "-m", "nativemem_rl.cli", "train",
            "--config", str(CONFIGS / "stage0.yaml"), *TINY_MODEL, f"data.cache={cache}", f"run.out={out}",
            "data.batch_size=8", "optim.steps=12", "optim.warmup_steps=2", "optim.lr=3e-3", "run.threads=1",
            "run.progress=false", "run.checkpoint_every=6", "run.log_every=1", *overrides]
     env = dict(os.environ, OMP_NUM_THREADS="1", CUDA_VISIBLE_DEVICES="")
-    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=280, env=env)
-    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
-    lines = [line for line in proc.stdout.splitlines() if line.startswith("{")]
-    assert len(lines) == 1, proc.stdout[-2000:]  # rank 0 alone reports
-    return json.loads(lines[0])
+    return subprocess.run(cmd, capture_output=True, text=True, timeout=280, env=env)
 
 
 @pytest.fixture(scope="module")
@@ -116,3 +122,54 @@ def test_without_torchrun_the_error_says_how_to_start_it(monkeypatch):
         monkeypatch.delenv(key, raising=False)
     with pytest.raises(RuntimeError, match="torchrun"):
         init_from_env()
+
+
+def folder_bytes(folder: Path) -> int:
+    return sum(p.stat().st_size for p in folder.rglob("*") if p.is_file())
+
+
+def mount_tmpfs(where: Path, size: int, remount: bool = False) -> None:
+    options = ["-o", f"{'remount,' if remount else ''}size={size},mode=0755"]
+    done = subprocess.run(["mount", "-t", "tmpfs", *options, "tmpfs", str(where)], capture_output=True, text=True)
+    if done.returncode:
+        pytest.skip(f"no small filesystem can be mounted here ({done.stderr.strip()}); this test needs a tmpfs "
+                    "mount (root or CAP_SYS_ADMIN)")
+
+
+def train_error(proc: subprocess.CompletedProcess) -> str:
+    assert proc.returncode != 0
+    errors = [line for line in proc.stderr.splitlines() if line.startswith("nativemem train: error:")]
+    assert len(errors) == 1 and "no space left on the device" in errors[0], proc.stderr[-3000:]
+    return errors[0]
+
+
+@pytest.mark.timeout(300)
+def test_ddp_ranks_on_a_full_disk_stop_with_one_line_and_resume_from_the_last_checkpoint(caches, on_actions,
+                                                                                           tmp_path):
+    """torchrun's two ranks with run.out on a tmpfs. Too small for one checkpoint: rank 0 refuses the first save
+    up front, naming its size, and torchrun ends both ranks (rank 1 does not wait forever in the next
+    all-reduce). Then with room for that size plus half a checkpoint: step 6 is saved, step 12 refused, step 6
+    stays whole, and on a larger disk the same command resumes from it to the weights of an undisturbed run."""
+    done, result = on_actions
+    disk = tmp_path / "disk"
+    disk.mkdir()
+    mount_tmpfs(disk, folder_bytes(done) // 2)
+    try:
+        out = disk / "s0"
+        error = train_error(torchrun_process(caches[1], out))
+        assert f"for {out / 'checkpoints' / 'step_0000006'} (checkpoint of step 6)" in error
+        assert not list((out / "checkpoints").iterdir())
+        need = int(re.search(r"it needs ([\d,]+) bytes", error).group(1).replace(",", ""))
+        shutil.rmtree(out)
+        checkpoint = folder_bytes(done / "checkpoints" / "step_0000006")
+        mount_tmpfs(disk, need + checkpoint // 2 + 64 * 1024, remount=True)  # + 64 KB: the logs
+        error = train_error(torchrun_process(caches[1], out))
+        assert f"for {out / 'checkpoints' / 'step_0000012'} (checkpoint of step 12)" in error
+        assert [p.name for p in (out / "checkpoints").iterdir()] == ["step_0000006"] and not (out / "model").exists()
+        moved = tmp_path / "s0"
+        shutil.copytree(out, moved)
+    finally:
+        subprocess.run(["umount", "-l", str(disk)], check=False)
+    resumed = torchrun_train(caches[1], moved)
+    assert Path(resumed["resumed_from"]) == moved / "checkpoints" / "step_0000006"
+    assert resumed["ranks"][0]["weights_hash"] == result["ranks"][0]["weights_hash"]
