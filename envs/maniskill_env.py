@@ -23,7 +23,7 @@ from .blowup import MAX_OBJECT_SPEED, OBJECT_NAME_BYTES, WORKSPACE_RADIUS, BlowU
 from .checks import (_no_download_prompt, check_assets, check_task, check_views, missing_assets,
                      nonfinite_action_error, registered_max_steps, registered_tasks)
 from .seeding import MAX_RESET_SEED, SEED_STRIDE, episode_seed, reset_seed
-from .tasks.standard import INSTRUCTIONS, STANDARD_TASKS, standard_task_kwargs
+from .tasks.standard import INSTRUCTIONS, SHOWN_OBJECTS, STANDARD_TASKS, standard_task_kwargs
 
 # Our view names -> ManiSkill sensor uid, and the TensorDict key each is written to.
 VIEWS = {
@@ -308,8 +308,12 @@ class ManiSkillEnv(EnvBase):
         ManiSkill's own rgb observation path, for our views only and without depth.
         """
         base = self.base
+        shown = [getattr(base, name, None) for name in SHOWN_OBJECTS.get(self.task, ())]
         for obj in base._hidden_objects:
-            obj.hide_visual()
+            if any(obj is s for s in shown):  # the task's instruction names it (SHOWN_OBJECTS)
+                obj.show_visual()
+            else:
+                obj.hide_visual()
         base.scene.update_render(update_sensors=True, update_human_render_cameras=False)
         sensors = [base.scene.sensors[VIEWS[view][0]] for view in self.views]
         for sensor in sensors:

@@ -205,3 +205,25 @@ def test_table_finish_is_wood_or_plain_and_only_the_table_changes():
     assert frames["plain"][bottom].std() < 0.5 * frames["wood"][bottom].std()
     with pytest.raises(ValueError, match="table must be one of.*'marble'"):
         make_env("PutBackBlock-v1", table="marble")
+
+
+def test_pick_cube_goal_the_instruction_names_is_in_the_camera_views():
+    """ManiSkill hides PickCube's green goal from its cameras (its RL observations carry the goal as state);
+    ours show it, as the instruction ("move it to the green target") asks: moving the goal changes the base view
+    where green pixels appear, and nothing else in the frame."""
+    from mani_skill.utils.structs import Pose
+
+    env = make_env("PickCube-v1", obs_mode="rgb", image_size=64, seed=3)
+    try:
+        env.reset()
+        frames = []
+        for y in (-0.1, 0.1):  # on the table, in front of the robot, left then right
+            env.base.goal_site.set_pose(Pose.create_from_pq(torch.tensor([[0.0, y, 0.05]])))
+            frames.append(env._render_views()[("observation", "image")][0].float())
+    finally:
+        env.close()
+    changed = (frames[0] - frames[1]).abs().sum(0) > 0
+    assert changed.any()
+    greenish = [(f[1] > f[0] + 40) & (f[1] > f[2] + 40) for f in frames]
+    assert all(g.sum() >= 2 for g in greenish) and not torch.equal(greenish[0], greenish[1])
+    assert not (changed & ~(greenish[0] | greenish[1])).sum() > 6  # the goal's own pixels and its edges only

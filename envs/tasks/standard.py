@@ -20,5 +20,12 @@ INSTRUCTIONS = {
 }
 
 
+# Objects ManiSkill hides from a task's cameras that its instruction names. PickCube hides its goal (its own RL
+# observations carry the goal position as state); our policies see the task through the cameras, and without the
+# green target in view the second half of every PickCube demonstration (carry the cube to the goal) depends on
+# something the policy cannot observe, which a behaviour-cloned policy learns as a flight to the average goal.
+SHOWN_OBJECTS = {"PickCube-v1": ("goal_site",)}
+
+
 def standard_task_kwargs(task: str) -> dict:
     return {"robot_uids": "panda_wristcam"}
