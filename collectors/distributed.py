@@ -14,7 +14,8 @@ at ``ray_address`` or, by default, a new local one on loopback (``RAY_LOCAL_INIT
 
 Worker ``w`` either plays free episodes (``seeds[w]``) or the episode indices ``schedules[w]``
 (each reset with ``episode_seed(index, seed)``, as collection and the evaluator do, so a
-distributed evaluation meets the same held-out episodes as a local one).
+distributed evaluation meets the same held-out episodes as a local one). ``env_transform`` wraps each
+worker's env there (the evaluator's memory queue, step counter and chunk execution: ``nativemem eval --ray``).
 """
 
 from __future__ import annotations
@@ -69,12 +70,15 @@ def _sync_collector_class():
     return SyncCollector
 
 
-def _worker_env(task: str, seed: int, schedule, kwargs: dict):
-    """Built on the worker node: one torch thread per env process, as everywhere on CPU here."""
+def _worker_env(task: str, seed: int, schedule, kwargs: dict, transform=None):
+    """Built on the worker node: one torch thread per env process, as everywhere on CPU here; ``transform``
+    (a picklable ``env -> env``) wraps it there."""
     torch.set_num_threads(1)
     if schedule is not None:
-        return make_scheduled_env(task, [list(schedule)], seed=seed, **kwargs)
-    return make_env(task, seed=seed, **kwargs)
+        env = make_scheduled_env(task, [list(schedule)], seed=seed, **kwargs)
+    else:
+        env = make_env(task, seed=seed, **kwargs)
+    return transform(env) if transform is not None else env
 
 
 def _worker_policy(policy, task: str, seed: int):
@@ -85,8 +89,8 @@ def make_distributed_collector(task: str, *, workers: int = 2, policy="expert", 
                                total_frames: int = -1, kind: str = "distributed", sync: bool = True,
                                launcher: str = "mp", backend: str = "gloo", tcp_port: int | None = None,
                                seed: int = 0, schedules: list[list[int]] | None = None, obs_mode: str = "rgb",
-                               image_size: int = 64, ray_address: str | None = None, ray_init: dict | None = None,
-                               **collector_kwargs):
+                               image_size: int = 64, task_kwargs: dict | None = None, env_transform=None,
+                               ray_address: str | None = None, ray_init: dict | None = None, **collector_kwargs):
     """A TorchRL distributed collector of ``workers`` worker nodes, one single-env collector on each.
 
     Args:
@@ -109,6 +113,11 @@ def make_distributed_collector(task: str, *, workers: int = 2, policy="expert", 
             ``num_cpus=workers``), and more ``ray.init`` kwargs (merged over those).
         seed: worker ``w`` is seeded ``seed + w`` (free episodes) or plays ``schedules[w]`` with
             episode seeds of ``seed``.
+        task_kwargs: more options of every worker's env (``max_episode_steps``, a suite's ``reset_seed_base``).
+        env_transform: a picklable callable ``env -> env`` run on each worker over the env it built (e.g. a
+            ``TransformedEnv`` with transforms built there: they are not sent over the wire either).
+        collector_kwargs: more arguments of the TorchRL collector class (``RayCollector``: ``trajs_per_batch``,
+            ``exploration_type``, its own ``collector_kwargs`` for the collector on each worker, ...).
     """
     checks = [("workers", workers, workers >= 1, ">= 1"), ("kind", kind, kind in KINDS, f"one of {list(KINDS)}"),
               ("launcher", launcher, launcher in LAUNCHERS, f"one of {list(LAUNCHERS)}"),
@@ -118,10 +127,11 @@ def make_distributed_collector(task: str, *, workers: int = 2, policy="expert", 
     bad = [f"{name}={value!r} (must be {rule})" for name, value, ok, rule in checks if not ok]
     if bad:
         raise ValueError("distributed collector: " + "; ".join(bad))
-    env_kwargs = dict(obs_mode=obs_mode, image_size=image_size)
+    env_kwargs = dict(obs_mode=obs_mode, image_size=image_size, **(task_kwargs or {}))
     ManiSkillEnv.validate_args(task, **env_kwargs)
     make_envs = [functools.partial(_worker_env, task, seed if schedules else seed + w,
-                                   schedules[w] if schedules else None, env_kwargs) for w in range(workers)]
+                                   schedules[w] if schedules else None, env_kwargs, env_transform)
+                 for w in range(workers)]
     policy_factory = functools.partial(_worker_policy, policy, task, seed)
     if kind == "ray":
         return _ray_collector(make_envs, policy_factory, workers=workers, frames_per_batch=frames_per_batch,
