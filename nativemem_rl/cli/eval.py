@@ -19,6 +19,15 @@ def eval_cmd(args) -> int:
         raise SystemExit("nativemem eval: --split needs --suite (a benchmark's split, e.g. --suite mikasa-vla --split short)")
     if bool(args.split) == bool(args.task):
         raise SystemExit("nativemem eval: give --task, or --suite with --split (not both)")
+    if args.ray is not None and args.ray < 1:
+        raise SystemExit(f"nativemem eval: --ray {args.ray}: give the number of Ray actors (>= 1), or leave --ray "
+                         "out for local env workers")
+    if args.ray is not None and args.num_envs not in (None, args.ray):
+        raise SystemExit(f"nativemem eval: --ray {args.ray} with --num-envs {args.num_envs}: with --ray the envs "
+                         "are the Ray actors' (one each); leave --num-envs out or give the same number")
+    if args.ray_address and args.ray is None:
+        raise SystemExit("nativemem eval: --ray-address needs --ray WORKERS")
+    num_envs = args.ray if args.ray is not None else 2 if args.num_envs is None else args.num_envs
     name = args.task or f"{args.suite}_{args.split}"
     out = args.out or str(Path(args.policy if Path(args.policy).is_dir() else "runs") / f"eval_{name}")
     protocol = suite_protocol(args.suite) if args.suite else {}  # a suite's own episode count and reset seeds
@@ -39,13 +48,14 @@ def eval_cmd(args) -> int:
     for task in tasks:
         task_out = str(Path(out, task)) if args.split else out
         cfg = EvalConfig(task=task, policy=args.policy, episodes=args.episodes or protocol.get("episodes", 50),
-                         num_envs=args.num_envs, seed=args.seed, query_every=args.query_every, capacity=args.capacity,
+                         num_envs=num_envs, seed=args.seed, query_every=args.query_every, capacity=args.capacity,
                          update_every=args.update_every, override_schedule=args.override_schedule,
                          use_memory=not args.no_memory, sampling=args.sampling, out=task_out,
                          check_heldout=not args.no_heldout_check, progress=not args.no_progress,
                          task_kwargs={**time_limit(args.max_episode_steps),
                                       **({"suite": args.suite} if args.suite else {})},
-                         video=args.video, max_restarts=args.max_restarts)
+                         video=args.video, max_restarts=args.max_restarts, ray_workers=args.ray or 0,
+                         ray_address=args.ray_address)
         report = evaluate(cfg)
         print(Path(task_out, "eval.md").read_text().split("\n| episode")[0])
         print(f"written: {task_out}/eval.json, eval.md, eval.png, episodes.png")
@@ -66,7 +76,11 @@ def add_eval_verbs(sub) -> None:
     p.add_argument("--policy", required=True, help="checkpoint folder, or expert | memory-free | random")
     p.add_argument("--task", help="e.g. PutBackBlock-v1 (or --suite with --split)")
     p.add_argument("--episodes", type=int, default=0, help="held-out episodes 0..N-1 of --seed (default 50, or the suite's)")
-    p.add_argument("--num-envs", type=int, default=2, help="env worker processes (CPU) or batched envs (GPU)")
+    p.add_argument("--num-envs", type=int, help="env worker processes (CPU) or batched envs (GPU); default 2")
+    p.add_argument("--ray", type=int, metavar="WORKERS", help="play the episodes on this many Ray actors, one env "
+                   "each (TorchRL's RayCollector; the same episodes and reset seeds as a local run); CPU envs only")
+    p.add_argument("--ray-address", metavar="ADDR", help="with --ray: the Ray cluster to join (HOST:PORT, or auto); "
+                   "default a new local cluster on 127.0.0.1, shut down after the run")
     p.add_argument("--suite", choices=["mikasa-vla"], help="a benchmark suite's own protocol: controller, reward, "
                    "wrappers, reset seeds (mikasa-vla: START_SEED + i) and episode count; also writes the suite's "
                    "result files (<out>/<task>.json, <out>/summary.json)")
@@ -84,7 +98,8 @@ def add_eval_verbs(sub) -> None:
     p.add_argument("--no-heldout-check", action="store_true", help="skip the training-seed overlap check")
     p.add_argument("--video", type=int, default=0, help="mp4 files of the first N episodes in <out>/videos")
     p.add_argument("--max-restarts", type=int, default=3, help="dead env workers survived (envs rebuilt, the "
-                   "episodes left replayed from their seeds) before the evaluation stops (default 3)")
+                   "episodes left replayed from their seeds) before the evaluation stops (default 3; with --ray a "
+                   "lost actor ends the run)")
     p.add_argument("--out", help="report folder (default <policy>/eval_<task>)")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=eval_cmd)

@@ -1,11 +1,16 @@
 """Held-out episodes as the evaluator plays them: the policies it runs (per step, or a chunk every
 ``query_every`` control steps through TorchRL's ``MultiAction``, each query timed), the episode records
 (success, stage, failure and its reason, stuck arm), and ``run_episodes`` over a TorchRL ``Collector``
-with a fixed set of episode indices (see ``evaluation`` for why not ``torchrl.collectors.Evaluator``)."""
+with a fixed set of episode indices (see ``evaluation`` for why not ``torchrl.collectors.Evaluator``), or
+``run_ray_episodes`` over TorchRL's ``RayCollector``, the same episodes played by Ray actors."""
 
 from __future__ import annotations
 
+import functools
+import sys
 import time
+import uuid
+import warnings
 
 import torch
 from tensordict import TensorDictBase
@@ -15,7 +20,7 @@ from torchrl.envs import Compose, MultiAction, StepCounter, TransformedEnv
 from tqdm import tqdm
 
 from ..collectors.policies import SAMPLING
-from ..collectors.supervise import DEFAULT_MAX_RESTARTS, Restarts, release_after_loss
+from ..collectors.supervise import DEFAULT_MAX_RESTARTS, Restarts, RestartsExhausted, release_after_loss
 from ..envs.factory import WorkerLost, make_scheduled_env
 from ..envs.seeding import reset_seed
 from ..memory.tokens import MemoryTokens
@@ -23,6 +28,7 @@ from ..memory.tokens import MemoryTokens
 HELDOUT_SEED = 1000  # collection seed of evaluation episodes; training collections use small seeds
 CHUNK_KEY = "action_chunk"  # the actions MultiAction executes, [*B, query_every, A]
 NONFINITE_KEY = ("eval", "nonfinite_action")
+LATENCY_KEY = ("eval", "query_latency")  # on Ray actors only: each query's seconds, brought back with its frame
 
 
 def num_stages(task: str) -> int:
@@ -38,6 +44,7 @@ class _TimedPolicy(TensorDictModuleBase):
     """Times every query; a non-finite action is replaced by 0 (hold still) and flagged for that env only."""
 
     query_every = 1  # control steps per query (one collector frame)
+    latency_key = None  # also write each query's seconds into its frame, under this key (``record_latency_in``)
 
     def __init__(self, policy, out_key):
         super().__init__()
@@ -45,6 +52,12 @@ class _TimedPolicy(TensorDictModuleBase):
         self.in_keys = list(getattr(policy, "in_keys", []))
         self.out_keys = [out_key, NONFINITE_KEY]
         self.latencies: list[float] = []
+
+    def record_latency_in(self, key) -> None:
+        """Write every query's latency into the tensordict too, under ``key``: a policy on a Ray actor times
+        its queries there, and the driver reads them from the frames it gets back."""
+        self.latency_key = key
+        self.out_keys = [*self.out_keys, key]
 
     def act(self, tensordict: TensorDictBase) -> torch.Tensor:
         return self.policy(tensordict).get("action")
@@ -59,6 +72,8 @@ class _TimedPolicy(TensorDictModuleBase):
                              torch.zeros_like(action))
         tensordict.set(self.out_key, action)
         tensordict.set(NONFINITE_KEY, (~finite).reshape(*finite.shape, 1))
+        if self.latency_key is not None:
+            tensordict.set(self.latency_key, torch.full((*finite.shape, 1), self.latencies[-1], dtype=torch.float64))
         return tensordict
 
 
@@ -211,30 +226,15 @@ def _episodes_pass(task: str, policy, todo: list[int], records: dict, kept: dict
     schedules = [todo[w::workers] for w in range(workers)]
     env = make_scheduled_env(task, schedules, seed=seed, obs_mode=obs_mode, image_size=image_size,
                              **(task_kwargs or {}))
-    if isinstance(getattr(policy, "policy", None), UniformRandom):  # the env's action size (a suite's may differ)
-        policy.policy.action_dim = env.action_spec.shape[-1]
-    transforms = ([memory] if memory is not None else []) + [StepCounter()]
-    if isinstance(policy, ChunkPolicy):  # transforms before MultiAction run at every control step
-        transforms.append(MultiAction(action_key="action", chunk_key=CHUNK_KEY, reward_aggregation="sum"))
-    env = TransformedEnv(env, Compose(*transforms))
+    env = _evaluated_env(env, policy, memory)
     collector = Collector(env, policy, frames_per_batch=16 * workers, total_frames=-1, trajs_per_batch=1,
                           traj_format="cat", auto_register_policy_transforms=False,
                           exploration_type=SAMPLING[sampling])
     wanted, steps, lost = set(todo), 0, False
     try:
         for trajectory in collector:
-            index = int(trajectory.get("episode_index")[0])
-            if index not in wanted:
-                continue
-            record = _episode_record(trajectory, seed, policy.query_every,
-                                     (task_kwargs or {}).get("reset_seed_base"))
-            records[index] = record
-            steps += record["length"]
-            if index < keep:
-                kept[index] = trajectory.exclude("memory").clone()
-            wanted.discard(index)
-            bar.update(1)
-            bar.set_postfix(success=f"{sum(r['success'] for r in records.values()) / len(records):.2f}")
+            steps += _take_episode(trajectory, wanted, records, kept, bar, seed=seed, query_every=policy.query_every,
+                                   keep=keep, task_kwargs=task_kwargs)
             if not wanted:
                 break
     except WorkerLost:  # the episodes in flight are dropped: the caller replays them in fresh envs
@@ -250,5 +250,136 @@ def _episodes_pass(task: str, policy, todo: list[int], records: dict, kept: dict
     return steps
 
 
-__all__ = ["HELDOUT_SEED", "num_stages", "StepPolicy", "ChunkPolicy", "UniformRandom", "run_episodes", "stuck_runs",
-           "stuck_since"]
+def _evaluated_env(env, policy, memory):
+    """``env`` with the evaluator's transforms: the memory queue (if any), a step counter and, for a chunk
+    policy, ``MultiAction`` (the transforms before it run at every control step)."""
+    if isinstance(getattr(policy, "policy", None), UniformRandom):  # the env's action size (a suite's may differ)
+        policy.policy.action_dim = env.action_spec.shape[-1]
+    transforms = ([memory] if memory is not None else []) + [StepCounter()]
+    if isinstance(policy, ChunkPolicy):
+        transforms.append(MultiAction(action_key="action", chunk_key=CHUNK_KEY, reward_aggregation="sum"))
+    return TransformedEnv(env, Compose(*transforms))
+
+
+def _take_episode(trajectory, wanted: set, records: dict, kept: dict, bar, *, seed: int, query_every: int,
+                  keep: int, task_kwargs) -> int:
+    """Record one whole episode if its index is still ``wanted`` (keep its trajectory if below ``keep``);
+    -> its control steps (0 for an episode not wanted: one played after a worker's schedule ran out)."""
+    index = int(trajectory.get("episode_index")[0])
+    if index not in wanted:
+        return 0
+    record = _episode_record(trajectory, seed, query_every, (task_kwargs or {}).get("reset_seed_base"))
+    records[index] = record
+    if index < keep:
+        kept[index] = trajectory.exclude("memory").clone()
+    wanted.discard(index)
+    bar.update(1)
+    bar.set_postfix(success=f"{sum(r['success'] for r in records.values()) / len(records):.2f}")
+    return record["length"]
+
+
+# -- the same episodes on Ray actors ----------------------------------------------------------------------
+_ON_ACTOR: dict[str, tuple] = {}  # in a Ray actor's process: run token -> (policy, memory) built there
+
+
+def _actor_built(build, token: str) -> tuple:
+    """This actor's (policy, memory transform), built once by ``build()``: its env factory and its policy factory
+    both need them, and they are unpickled separately on the actor, so they meet here."""
+    if token not in _ON_ACTOR:
+        policy, memory = build()
+        policy.record_latency_in(LATENCY_KEY)
+        _ON_ACTOR[token] = policy, memory
+    return _ON_ACTOR[token]
+
+
+def _actor_policy(build, token: str):
+    return _actor_built(build, token)[0]
+
+
+def _actor_env(build, token: str, env):
+    return _evaluated_env(env, *_actor_built(build, token))
+
+
+def whole_episodes(batch: TensorDictBase) -> list[TensorDictBase]:
+    """The episodes of a batch one worker yielded, its frames in time order (env dims of one allowed): cut after
+    every ``("next", "done")``; each piece must be one episode index and end done, or the batch is refused."""
+    frames = batch.reshape(-1)
+    done = frames.get(("next", "done")).reshape(len(frames), -1).any(-1)
+    ends = (torch.nonzero(done).flatten() + 1).tolist()
+    if not ends or ends[-1] != len(frames):
+        raise RuntimeError(f"a collected batch of {len(frames)} frames ends inside an episode (not done)")
+    episodes = [frames[start:end] for start, end in zip([0, *ends[:-1]], ends)]
+    for episode in episodes:
+        indices = episode.get("episode_index").unique().tolist()
+        if len(indices) != 1:
+            raise RuntimeError(f"a collected episode of {len(episode)} frames holds episode indices {indices}")
+    return episodes
+
+
+def run_ray_episodes(task: str, build, *, episodes: int, workers: int, address: str | None = None,
+                     seed: int = HELDOUT_SEED, image_size: int = 64, obs_mode: str = "rgb", query_every: int = 1,
+                     progress: bool = True, keep: int = 0, task_kwargs=None, sampling: str = "deterministic"):
+    """``run_episodes`` on ``workers`` Ray actors: TorchRL's ``RayCollector`` (``make_distributed_collector``,
+    ``kind="ray"``) on the cluster at ``address``, by default a new local one on loopback, shut down after.
+
+    Actor ``w`` has one env that plays episode indices ``w, w + workers, ...`` (``todo[w::workers]``, as the
+    local path splits them) with the same reset seeds, wrapped there in the same memory queue, step counter
+    and ``MultiAction``; its collector gives back one whole episode at a time (``trajs_per_batch=1``), which is
+    recorded by the same ``_episode_record``, so the records equal a local run's. ``build`` is a picklable
+    callable run once on each actor -> (``StepPolicy`` or ``ChunkPolicy``, ``MemoryTokens`` or None): a
+    checkpoint is loaded there (collectors load none), a scripted policy built there. ``query_every``: the
+    policy's, for the records. The query latencies are timed on the actors, one env per query, over the
+    recorded episodes.
+
+    A lost actor is not replaced (no restarts, unlike ``run_episodes``): the run ends with a one-line
+    ``RestartsExhausted`` and no record is kept.
+
+    -> (records sorted by episode index, the first ``keep`` trajectories, env steps/s,
+    ``{"latencies": [...], "address": the cluster's GCS address}``)."""
+    import ray
+
+    from ..collectors.distributed import make_distributed_collector
+
+    todo = list(range(episodes))
+    workers = max(1, min(workers, episodes))
+    token = uuid.uuid4().hex  # names this run's policy and memory in each actor's process
+    records, kept, latencies, steps, wanted = {}, {}, [], 0, set(todo)
+    bar = tqdm(total=episodes, desc=f"eval {task} (ray)", unit="ep", disable=not progress)
+    began, collector = time.perf_counter(), None
+    try:
+        with warnings.catch_warnings():
+            # TorchRL's notes for a central policy whose weights it would send out: here each actor builds its own
+            for note in ("The policy is not an nn.Module", "RayCollector iteration started before weight sync"):
+                warnings.filterwarnings("ignore", message=note, category=UserWarning)
+            collector = make_distributed_collector(
+                task, workers=workers, kind="ray", sync=False, policy=functools.partial(_actor_policy, build, token),
+                env_transform=functools.partial(_actor_env, build, token), seed=seed,
+                schedules=[todo[w::workers] for w in range(workers)], obs_mode=obs_mode, image_size=image_size,
+                task_kwargs=task_kwargs, ray_address=address, frames_per_batch=16, total_frames=sys.maxsize,
+                trajs_per_batch=1, exploration_type=SAMPLING[sampling],
+                collector_kwargs={"traj_format": "cat", "auto_register_policy_transforms": False})
+            cluster = ray.get_runtime_context().gcs_address
+            for batch in collector:
+                for trajectory in whole_episodes(batch):
+                    if int(trajectory.get("episode_index")[0]) in wanted:
+                        latencies += trajectory.get(LATENCY_KEY).reshape(-1).tolist()
+                    steps += _take_episode(trajectory.exclude(LATENCY_KEY), wanted, records, kept, bar, seed=seed,
+                                           query_every=query_every, keep=keep, task_kwargs=task_kwargs)
+                if not wanted:
+                    break
+    except ray.exceptions.RayActorError as err:
+        first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+        raise RestartsExhausted(f"eval {task}: a Ray actor was lost after {len(records)} of {episodes} episodes "
+                                f"({first}); Ray evaluations are not restarted and no episode record is kept: "
+                                "run the evaluation again", []) from None
+    finally:
+        if collector is not None:
+            collector.shutdown()
+        bar.close()
+    seconds = time.perf_counter() - began
+    return ([records[i] for i in sorted(records)], [kept[i] for i in sorted(kept)], steps / max(seconds, 1e-9),
+            {"latencies": latencies, "address": cluster})
+
+
+__all__ = ["HELDOUT_SEED", "num_stages", "StepPolicy", "ChunkPolicy", "UniformRandom", "run_episodes",
+           "run_ray_episodes", "whole_episodes", "stuck_runs", "stuck_since"]

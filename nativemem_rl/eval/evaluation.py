@@ -25,11 +25,19 @@ not run them through ``torchrl.collectors.Evaluator``: its episode sampling
 ("first_done" / "per_env") cannot guarantee one fixed set of episode indices
 when workers reset from a schedule; its statistics (``bootstrap_estimate``,
 ``paired_comparison``) are used as they are.
+
+With ``ray_workers`` the same episodes are played by that many Ray actors instead (TorchRL's
+``RayCollector``, one env per actor, ``episodes.run_ray_episodes``), on a new local Ray cluster bound to
+loopback or the one at ``ray_address``; the policy (a checkpoint with its memory schedule, or a scripted
+one) is built on each actor from this config. The report is a local run's plus ``backend``. The actors
+simulate on the CPU, so this is refused where a local run would simulate on a GPU.
 """
 
 from __future__ import annotations
 
 import copy
+import functools
+import importlib.util
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -39,11 +47,12 @@ from ..collectors.policies import SAMPLING, SCRIPTED, is_checkpoint, make_policy
 from ..collectors.supervise import DEFAULT_MAX_RESTARTS
 from ..collectors.supervise import summary as restart_summary
 from ..collectors.video import write_episode_videos
+from ..envs.rendering import resolve_sim_backend
 from ..envs.seeding import reset_seed
 from ..envs.suites import evaluation_kwargs, suite_module
 from ..memory.schedule import MemorySchedule
 from ..memory.tokens import MemoryTokens
-from .episodes import HELDOUT_SEED, ChunkPolicy, StepPolicy, UniformRandom, num_stages, run_episodes
+from .episodes import HELDOUT_SEED, ChunkPolicy, StepPolicy, UniformRandom, num_stages, run_episodes, run_ray_episodes
 from .report import summarize, write_report
 
 
@@ -68,13 +77,16 @@ class EvalConfig:
     progress: bool = True
     task_kwargs: dict = field(default_factory=dict)
     max_restarts: int = DEFAULT_MAX_RESTARTS  # dead env workers survived (envs rebuilt, episodes replayed)
+    ray_workers: int = 0                # > 0: play the episodes on that many Ray actors (num_envs becomes it)
+    ray_address: str | None = None      # with ray_workers: the cluster to join; None: a new local one on loopback
 
     def __post_init__(self):
         checks = [("episodes", self.episodes >= 1, ">= 1"), ("num_envs", self.num_envs >= 1, ">= 1"),
                   ("query_every", self.query_every >= 0, ">= 0"), ("seed", self.seed >= 0, ">= 0"),
                   ("capacity", self.capacity == 0 or self.capacity >= 2, "0 or >= 2"),
                   ("update_every", self.update_every >= 0, ">= 0"), ("video", self.video >= 0, ">= 0"),
-                  ("max_restarts", self.max_restarts >= 0, ">= 0"),
+                  ("max_restarts", self.max_restarts >= 0, ">= 0"), ("ray_workers", self.ray_workers >= 0, ">= 0"),
+                  ("ray_address", self.ray_address is None or self.ray_workers > 0, "None without ray_workers"),
                   ("sampling", self.sampling in SAMPLING, f"one of {list(SAMPLING)}"),
                   ("policy", self.policy in SCRIPTED or is_checkpoint(self.policy),
                    f"one of {list(SCRIPTED)} or a checkpoint folder")]
@@ -84,6 +96,21 @@ class EvalConfig:
         self.task_kwargs = evaluation_kwargs(self.task_kwargs)  # a suite's own reset seeds (registers its tasks)
         self.reset_seed(self.episodes - 1)  # every reset seed must fit ManiSkill's seeding
         num_stages(self.task)
+        if self.ray_workers:
+            self._check_ray()
+            self.num_envs = self.ray_workers
+
+    def _check_ray(self) -> None:
+        """Ray evaluations need ray here, and CPU simulation: Ray gives the actors no GPU (one CPU each), so
+        where a local run would simulate on the GPU the actors would play other physics."""
+        if importlib.util.find_spec("ray") is None:
+            raise ValueError(f"eval config: ray_workers={self.ray_workers} needs ray, which is not installed: "
+                             "pip install 'ray>=2.40' (or pip install -e '.[dev]')")
+        backend = resolve_sim_backend(self.task_kwargs.get("sim_backend", "auto"))
+        if backend != "physx_cpu":
+            raise ValueError(f"eval config: ray_workers={self.ray_workers} plays CPU envs (one physx_cpu env per "
+                             f"Ray actor, which gets no GPU), but here the envs would simulate on {backend}: "
+                             "evaluate without Ray (--num-envs) on this machine")
 
     def reset_seed(self, index: int) -> int:
         """The seed episode ``index`` is reset with (the env computes the same)."""
@@ -163,11 +190,22 @@ def evaluate(cfg: EvalConfig) -> dict:
         heldout = {"checked": True, "training_episodes": len(seeds), "manifests": manifests, "overlap": 0}
     policy, memory, image_size, how = build_policy(cfg)
     restarts: list[dict] = []
-    records, kept, steps_per_s = run_episodes(
-        cfg.task, policy, episodes=cfg.episodes, num_envs=cfg.num_envs, seed=cfg.seed, image_size=image_size,
-        memory=memory, progress=cfg.progress, keep=max(cfg.sheet_episodes, cfg.video),
-        task_kwargs=cfg.task_kwargs, sampling=cfg.sampling, max_restarts=cfg.max_restarts, restarts=restarts)
-    report = {"task": cfg.task, "policy": cfg.policy, "seed": cfg.seed, "num_envs": cfg.num_envs, **how,
+    backend = {}
+    if cfg.ray_workers:  # the same episodes, the policy built again on each actor from this config
+        records, kept, steps_per_s, run = run_ray_episodes(
+            cfg.task, functools.partial(_build_on_actor, cfg), episodes=cfg.episodes, workers=cfg.ray_workers,
+            address=cfg.ray_address, seed=cfg.seed, image_size=image_size, query_every=policy.query_every,
+            progress=cfg.progress, keep=max(cfg.sheet_episodes, cfg.video), task_kwargs=cfg.task_kwargs,
+            sampling=cfg.sampling)
+        policy.latencies.extend(run["latencies"])
+        backend = {"backend": {"kind": "ray", "workers": cfg.ray_workers,
+                               "address": cfg.ray_address or "local", "cluster": run["address"]}}
+    else:
+        records, kept, steps_per_s = run_episodes(
+            cfg.task, policy, episodes=cfg.episodes, num_envs=cfg.num_envs, seed=cfg.seed, image_size=image_size,
+            memory=memory, progress=cfg.progress, keep=max(cfg.sheet_episodes, cfg.video),
+            task_kwargs=cfg.task_kwargs, sampling=cfg.sampling, max_restarts=cfg.max_restarts, restarts=restarts)
+    report = {"task": cfg.task, "policy": cfg.policy, "seed": cfg.seed, "num_envs": cfg.num_envs, **how, **backend,
               "sampling": cfg.sampling, "task_kwargs": cfg.task_kwargs,
               "heldout": heldout, "env_steps_per_s": round(steps_per_s, 2),
               **restart_summary(restarts),
@@ -181,6 +219,12 @@ def evaluate(cfg: EvalConfig) -> dict:
         report["videos"] = write_episode_videos(kept[:cfg.video], cfg.out, fps=20 / policy.query_every)
         write_report(report, kept[:cfg.sheet_episodes], Path(cfg.out))
     return report
+
+
+def _build_on_actor(cfg: EvalConfig):
+    """On a Ray actor: the evaluator policy and its memory transform, as ``build_policy`` makes them here."""
+    policy, memory, _, _ = build_policy(cfg)
+    return policy, memory
 
 
 def periodic_evaluator(task: str, schedule: MemorySchedule, *, episodes: int = 10, num_envs: int = 2,

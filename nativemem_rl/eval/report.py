@@ -61,7 +61,8 @@ def markdown(report: dict) -> str:
              f"- failures: {r['failures'] or 'none'}",
              f"- arm stuck (still >= {STUCK_STEPS} steps while commanded to move): "
              f"{r['stuck_share_of_steps']:.0%} of all steps",
-             f"- policy query latency (all {r['num_envs']} envs in one forward): median "
+             *([_backend_line(r["backend"])] if r.get("backend") else []),
+             f"- policy query latency ({_latency_scope(r)}): median "
              f"{r['latency_ms_median']:.1f} ms, p95 {r['latency_ms_p95']:.1f} ms over {r['queries']} queries; "
              f"query every {r['query_every']} control steps ({r.get('sampling', 'random')} chunks); "
              f"env steps/s {r['env_steps_per_s']}",
@@ -75,6 +76,17 @@ def markdown(report: dict) -> str:
               f"{e['failure'] or ''}{': ' + e['failure_detail'] if e.get('failure_detail') else ''} |"
               for e in r["episode_records"]]
     return "\n".join(lines) + "\n"
+
+
+def _backend_line(backend: dict) -> str:
+    where = "a new local cluster" if backend["address"] == "local" else f"the cluster at {backend['address']}"
+    return f"- played by {backend['workers']} Ray actors (one env each) on {where} (GCS {backend['cluster']})"
+
+
+def _latency_scope(report: dict) -> str:
+    if report.get("backend", {}).get("kind") == "ray":
+        return "one env per forward, timed on each Ray actor"
+    return f"all {report['num_envs']} envs in one forward"
 
 
 def _memory_line(report: dict) -> str:
