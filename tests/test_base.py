@@ -72,6 +72,10 @@ def test_a_shipped_model_keeps_its_held_out_check_without_the_run_folders(base_r
     card = json.loads((shipped / "card.json").read_text())
     assert card["chain"][0]["tasks"] == TASKS and card["chain"][0]["episodes"] == 4 and card["cpu_hours"] == 0.01
     assert "tiny test base" in (shipped / "MODEL_CARD.md").read_text()
+    # the commit that trained it, recorded in the checkpoint, not whatever the shipping checkout is at
+    from nativemem_rl.model.checkpoint import read_meta, source_commit
+    assert card["commit"] == read_meta(report["base"])["extra"]["commit"] == source_commit()
+    assert len(card["commit"].removesuffix("-dirty")) == 40 or card["commit"] == "unknown"
     load_checkpoint(shipped)  # checksums recomputed for the shipped config
     shutil.move(out / "cache", tmp_path / "cache_gone")  # the training cache is not there, as on a fresh clone
     try:

@@ -90,7 +90,7 @@ def ship_cmd(args) -> int:
     from nativemem_rl.tools.ship import ship
 
     card = ship(args.checkpoint, args.dest, name=args.name or "", evals=args.eval or [], cpu_hours=args.cpu_hours,
-                notes=args.notes or "")
+                commit=args.commit, notes=args.notes or "")
     print(f"shipped {args.checkpoint} -> {args.dest} ({len(card['evaluations'])} evaluation(s) on its card)")
     print(json.dumps(card))
     return 0
@@ -104,4 +104,6 @@ def add_ship_verb(sub) -> None:
     p.add_argument("--eval", nargs="+", metavar="EVAL_JSON", help="eval.json reports of this model to put on its card")
     p.add_argument("--cpu-hours", type=float, help="CPU-hours of the whole chain (default: the runs' last records)")
     p.add_argument("--notes", help="a paragraph for the card: what the model is for, how it was made")
+    p.add_argument("--commit", help="the commit that trained it (default: the one the checkpoint records; a "
+                   "checkpoint from before commits were recorded: the shipping checkout's, said so on the card)")
     p.set_defaults(func=ship_cmd)

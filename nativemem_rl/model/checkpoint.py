@@ -22,8 +22,10 @@ the previous file. (A training run writes the whole folder under a temporary nam
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
+import subprocess
 import warnings
 from pathlib import Path
 
@@ -45,6 +47,21 @@ CHECKED = (WEIGHTS, VOCABULARY)  # the files whose SHA-256 config.json records
 
 class CheckpointError(ValueError):
     pass
+
+
+@functools.cache
+def source_commit() -> str:
+    """The git commit of the code this process runs (``unknown`` outside a checkout), with ``-dirty`` when the
+    checkout has uncommitted changes: a checkpoint records it, so a model card names the code that trained it."""
+    where = Path(__file__).resolve().parent
+    try:
+        head = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True,
+                              cwd=where).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], capture_output=True,
+                               text=True, check=True, cwd=where).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+    return head + ("-dirty" if dirty else "")
 
 
 def _tensors(prefix: str, module: nn.Module) -> dict[str, torch.Tensor]:

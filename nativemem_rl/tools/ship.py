@@ -18,11 +18,10 @@ from __future__ import annotations
 
 import json
 import shutil
-import subprocess
 from pathlib import Path
 
 from ..collectors.dataset import MANIFEST
-from ..model.checkpoint import CHECKED, CONFIG, file_sha256, lineage, read_meta
+from ..model.checkpoint import CHECKED, CONFIG, file_sha256, lineage, read_meta, source_commit
 from ..collectors.disk import write_text
 
 SEEDS_FILE, CARD_JSON, CARD_MD = "training_seeds.json", "card.json", "MODEL_CARD.md"
@@ -61,14 +60,6 @@ def chain_data(checkpoint: str | Path) -> tuple[dict[str, list[int]], list[dict]
     return {t: sorted(v) for t, v in sorted(seeds.items())}, stages
 
 
-def training_commit() -> str:
-    try:
-        return subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True,
-                              cwd=Path(__file__).resolve().parent).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
-
-
 def ship(checkpoint: str | Path, dest: str | Path, *, name: str = "", evals=(), cpu_hours: float | None = None,
          commit: str | None = None, notes: str = "") -> dict:
     """Copy ``checkpoint`` to ``dest`` with its training seeds and model card; -> the card."""
@@ -89,7 +80,7 @@ def ship(checkpoint: str | Path, dest: str | Path, *, name: str = "", evals=(), 
     write_text(dest / CONFIG, json.dumps(meta, indent=2))
     write_text(dest / SEEDS_FILE, json.dumps({"seeds": seeds}, indent=1))
     card = {"name": name or dest.name, "stage": meta["extra"].get("stage"), "model": meta.get("model"),
-            "memory": meta["extra"]["train_config"].get("memory"), "commit": commit or training_commit(),
+            "memory": meta["extra"]["train_config"].get("memory"), "commit": commit or meta["extra"].get("commit") or f"{source_commit()} (the shipping checkout: the checkpoint records no commit)",
             "cpu_hours": cpu_hours if cpu_hours is not None else round(sum(s["cpu_hours_last_run"] for s in chain), 2),
             "chain": chain, "evaluations": reports, "notes": notes}
     write_text(dest / CARD_JSON, json.dumps(card, indent=2))

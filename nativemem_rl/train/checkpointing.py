@@ -13,7 +13,8 @@ from torchrl.trainers import Trainer
 
 from ..collectors.dataset import HistorySampler
 from ..collectors.disk import atomic_folder
-from ..model.checkpoint import CheckpointError, checkpoint_bytes, read_meta, save_checkpoint, weights_hash
+from ..model.checkpoint import (CheckpointError, checkpoint_bytes, read_meta, save_checkpoint, source_commit,
+                                weights_hash)
 from .config import TrainConfig
 from .ddp import Ranks, gather
 from .hooks import TrainLog
@@ -67,6 +68,7 @@ class Checkpointer:
     def extra(self, step: int) -> dict:
         recent = [loss for _, loss in self.log.losses[-self.cfg.run.log_every:]]
         return {"train_config": self.cfg.to_dict(), "stage": self.cfg.stage.stage, "step": step,
+                "commit": source_commit(),
                 "total_steps": self.cfg.optim.steps, "complete": step >= self.cfg.optim.steps,
                 "loss_recent": sum(recent) / len(recent) if recent else None,
                 "tokenizer_hash": weights_hash(self.stage.tokenizer) if self.stage.tokenizer is not None else None,
