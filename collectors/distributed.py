@@ -23,6 +23,7 @@ from __future__ import annotations
 import contextlib
 import functools
 import os
+import sys
 import warnings
 
 import torch
@@ -184,6 +185,8 @@ def _ray_collector(make_envs, policy_factory, *, workers: int, frames_per_batch:
         raise ImportError(f"kind='ray' needs ray ({err}): pip install ray") from err
     from torchrl.collectors.distributed import RayCollector
 
+    if total_frames < 0:  # "no end", as for the other kinds: TorchRL 0.15's RayCollector yields nothing for -1
+        total_frames = sys.maxsize
     local = ray_address is None and not ray.is_initialized()
     init = dict(RAY_LOCAL_INIT, num_cpus=workers) if ray_address is None else {"address": ray_address}
     init.update(ray_init or {})

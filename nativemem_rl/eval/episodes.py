@@ -7,7 +7,6 @@ with a fixed set of episode indices (see ``evaluation`` for why not ``torchrl.co
 from __future__ import annotations
 
 import functools
-import sys
 import time
 import uuid
 import warnings
@@ -355,7 +354,7 @@ def run_ray_episodes(task: str, build, *, episodes: int, workers: int, address: 
                 task, workers=workers, kind="ray", sync=False, policy=functools.partial(_actor_policy, build, token),
                 env_transform=functools.partial(_actor_env, build, token), seed=seed,
                 schedules=[todo[w::workers] for w in range(workers)], obs_mode=obs_mode, image_size=image_size,
-                task_kwargs=task_kwargs, ray_address=address, frames_per_batch=16, total_frames=sys.maxsize,
+                task_kwargs=task_kwargs, ray_address=address, frames_per_batch=16, total_frames=-1,
                 trajs_per_batch=1, exploration_type=SAMPLING[sampling],
                 collector_kwargs={"traj_format": "cat", "auto_register_policy_transforms": False})
             cluster = ray.get_runtime_context().gcs_address
