@@ -33,7 +33,10 @@ def test_a_shipped_model_loads_and_its_card_names_commit_data_and_eval_commands(
     for evaluation in card["evaluations"]:
         assert evaluation["command"].startswith(f"nativemem eval --policy models/{model.name} --task ")
     per_task = json.loads((model / "training_seeds.json").read_text())["seeds"]
-    assert sum(len(s) for s in per_task.values()) == sum(stage["episodes"] for stage in card["chain"])
+    # every training episode of the chain, counted once (a chain's runs may share their data)
+    assert sorted(per_task) == sorted({task for stage in card["chain"] for task in stage["tasks"]})
+    episodes = [stage["episodes"] for stage in card["chain"]]
+    assert max(episodes) <= sum(len(s) for s in per_task.values()) <= sum(episodes)
     seeds, sources = training_seeds(model)  # what the evaluator refuses to evaluate on
     assert seeds == {s for task_seeds in per_task.values() for s in task_seeds}
     assert sources == [str(model / "training_seeds.json")]
