@@ -17,7 +17,7 @@ from tensordict import TensorDict
 from nativemem_rl.collectors.dataset import EpisodeDataset, build_cache
 from nativemem_rl.collectors.mcap_episodes import write_episode
 from nativemem_rl.model.checkpoint import load_checkpoint, weights_hash
-from tiny_models import TINY_MODEL
+from tiny_models import TINY_MODEL, folder_bytes, mount_tmpfs
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs" / "train"
 TORCHRUN = Path(sys.executable).with_name("torchrun")
@@ -122,18 +122,6 @@ def test_without_torchrun_the_error_says_how_to_start_it(monkeypatch):
         monkeypatch.delenv(key, raising=False)
     with pytest.raises(RuntimeError, match="torchrun"):
         init_from_env()
-
-
-def folder_bytes(folder: Path) -> int:
-    return sum(p.stat().st_size for p in folder.rglob("*") if p.is_file())
-
-
-def mount_tmpfs(where: Path, size: int, remount: bool = False) -> None:
-    options = ["-o", f"{'remount,' if remount else ''}size={size},mode=0755"]
-    done = subprocess.run(["mount", "-t", "tmpfs", *options, "tmpfs", str(where)], capture_output=True, text=True)
-    if done.returncode:
-        pytest.skip(f"no small filesystem can be mounted here ({done.stderr.strip()}); this test needs a tmpfs "
-                    "mount (root or CAP_SYS_ADMIN)")
 
 
 def train_error(proc: subprocess.CompletedProcess) -> str:

@@ -28,7 +28,7 @@ from nativemem_rl.collectors.dataset import EpisodeDataset, build_cache
 from nativemem_rl.collectors.folder_lock import LOCK_FILE
 from nativemem_rl.collectors.disk import DiskFullError, atomic_file, atomic_folder, free_space, write_bytes
 from nativemem_rl.collectors.mcap_episodes import read_episode, write_episode
-from tiny_models import TINY_MODEL, one_thread, synthetic_steps, tiny_policy  # noqa: F401  (module fixture)
+from tiny_models import TINY_MODEL, mount_tmpfs, one_thread, synthetic_steps, tiny_policy  # noqa: F401  (fixture)
 
 TASK = "PutBackBlock-v1"
 CONFIGS = Path(__file__).resolve().parents[1] / "configs" / "train"
@@ -42,11 +42,7 @@ def small_disk(tmp_path):
     def mount(size: int) -> Path:
         where = tmp_path / f"disk{len(mounts)}"
         where.mkdir()
-        done = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size},mode=0755", "tmpfs", str(where)],
-                              capture_output=True, text=True)
-        if done.returncode:
-            pytest.skip(f"no small filesystem can be mounted here ({done.stderr.strip()}); these tests need a "
-                        "tmpfs mount (root or CAP_SYS_ADMIN)")
+        mount_tmpfs(where, size)
         mounts.append(where)
         return where
 

@@ -9,13 +9,10 @@ import pytest
 
 from nativemem_rl.eval.evaluation import training_seeds
 from nativemem_rl.model.checkpoint import load_checkpoint
+from tiny_models import folder_bytes
 
 MODELS = Path(__file__).resolve().parents[1] / "models"
 SHIPPED = sorted(p for p in MODELS.iterdir() if p.is_dir()) if MODELS.is_dir() else []
-
-
-def folder_bytes(folder: Path) -> int:
-    return sum(p.stat().st_size for p in folder.rglob("*") if p.is_file())
 
 
 def test_the_shipped_models_keep_to_the_size_budget():

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import subprocess
+from pathlib import Path
+
 import pytest
 import torch
 from tensordict import TensorDict
@@ -96,3 +99,18 @@ def synthetic_steps(n: int, gen: torch.Generator) -> TensorDict:
                                                 "state": state[1:]},
                                 "reward": torch.zeros(n, 1), "stage": stage, "success": last, "fail": flags,
                                 "done": last, "terminated": last, "truncated": flags}}, [n])
+
+
+def mount_tmpfs(where: Path, size: int, *, remount: bool = False) -> None:
+    """A real filesystem of ``size`` bytes at ``where`` (a tmpfs; ``remount``: resize the one there), for the
+    full-disk tests; the test is skipped where none can be mounted (root or CAP_SYS_ADMIN is needed)."""
+    options = f"{'remount,' if remount else ''}size={size},mode=0755"
+    done = subprocess.run(["mount", "-t", "tmpfs", "-o", options, "tmpfs", str(where)], capture_output=True, text=True)
+    if done.returncode:
+        pytest.skip(f"no small filesystem can be mounted here ({done.stderr.strip()}); these tests need a tmpfs "
+                    "mount (root or CAP_SYS_ADMIN)")
+
+
+def folder_bytes(folder: Path) -> int:
+    """The bytes of every file under ``folder``."""
+    return sum(p.stat().st_size for p in folder.rglob("*") if p.is_file())
