@@ -389,6 +389,26 @@ def test_table4_experiment_trains_each_ablation_and_writes_the_table(tiny_run, t
     assert (out / "results_table4.png").stat().st_size > 0
 
 
+def test_table1_from_shipped_models_trains_nothing_and_names_each_model(tiny_run, tmp_path, capfd):
+    models = tmp_path / "models"
+    models.mkdir()
+    (models / "base").symlink_to(tiny_run / "stage0" / "model")
+    (models / "nativemem-putbackblock").symlink_to(tiny_run / "stage2" / "model")
+    out = tmp_path / "experiment"
+    assert main(["experiment", "--suite", "table1", "--tasks", TASK, "PushCube-v1", "--models", str(models),
+                 "--out", str(out), "--episodes", "1", "--num-envs", "1", "--no-progress", *SHORT]) == 0
+    table = json.loads((out / "results_table1.json").read_text())
+    assert table["models"] == str(models) and table["preset"] is None
+    cells = {r["key"]: r["cells"] for r in table["rows"]}
+    assert cells["memory-free-vla"][TASK]["command"].startswith(f"nativemem eval --policy {models / 'base'} ")
+    assert cells["nativemem"][TASK]["command"].startswith(
+        f"nativemem eval --policy {models / 'nativemem-putbackblock'} ")
+    assert "PushCube-v1" not in cells["nativemem"]  # no shipped model for it: said, not trained
+    assert f"no model at {models / 'nativemem-pushcube'} (not shipped)" in capfd.readouterr().out
+    assert not any((out / task / "stage0").exists() for task in (TASK, "PushCube-v1"))
+    assert f"table1: the models of {models}, 1 held-out" in (out / "results_table1.md").read_text()
+
+
 def test_trainer_periodic_evaluation_uses_the_evaluator(tiny_run, tmp_path, capfd):
     from nativemem_rl.config_files import load_preset
 

@@ -141,6 +141,9 @@ def add_eval_verbs(sub) -> None:
     p.add_argument("--scripted", action="store_true", help="add the expert and memory-free expert reference rows")
     add_max_episode_steps(p)
     p.add_argument("--no-train", action="store_true", help="only evaluate the models already there")
+    p.add_argument("--models", metavar="DIR", help="evaluate the shipped models of DIR instead of training: "
+                   "DIR/base for the memory-free row, DIR/<row>-<task> for the others (e.g. "
+                   "models/nativemem-putbackblock); --preset is then unused")
     p.add_argument("--results", help="also put the Markdown table in this file, between "
                    "<!-- nativemem experiment SUITE --> markers: the rest of the file is kept")
     p.add_argument("--no-progress", action="store_true")
@@ -170,7 +173,7 @@ def experiment_cmd(args) -> int:
     table = run_experiment(args.suite, args.tasks, args.preset, args.out, episodes=args.episodes,
                            num_envs=args.num_envs, scripted=args.scripted, train=not args.no_train,
                            results=args.results, progress=not args.no_progress,
-                           max_episode_steps=args.max_episode_steps)
+                           max_episode_steps=args.max_episode_steps, models=args.models)
     print(Path(args.out, f"results_{args.suite}.md").read_text())
     print(json.dumps({k: v for k, v in table.items() if k != "rows"}))
     return 0

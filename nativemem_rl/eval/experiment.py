@@ -48,6 +48,17 @@ def row_policy(out: Path, key: str) -> str:
     return str((out if stage == 0 else stage_root(out, variant)) / f"stage{stage}" / "model")
 
 
+def shipped_policy(models: Path, task: str, key: str) -> str:
+    """The shipped model of a row in ``models``: ``base`` for the memory-free VLA (one base for every task),
+    ``<row>-<task>`` for the others, the task lowercased without its version (``nativemem-putbackblock``)."""
+    _, variant, stage = ROWS[key]
+    if stage is None:
+        return variant
+    if key == "memory-free-vla":
+        return str(models / "base")
+    return str(models / f"{key}-{task.lower().rsplit('-v', 1)[0]}")
+
+
 def _cached_eval(path: Path, episodes: int, seed: int, policy: str, task_kwargs: dict) -> dict | None:
     """The report in ``path`` if it is of the same episodes, seed, policy and task options (the time limit),
     sampled the way ``evaluate`` samples by default (a report from before the ``sampling`` key sampled chunks
@@ -64,7 +75,10 @@ def _cached_eval(path: Path, episodes: int, seed: int, policy: str, task_kwargs:
 
 def run_experiment(suite: str, tasks: list[str], preset: str, out: str | Path, *, episodes: int = 50,
                    num_envs: int = 2, seed: int = HELDOUT_SEED, scripted: bool = False, train: bool = True,
-                   results: str | Path | None = None, progress: bool = True, max_episode_steps: int = 0) -> dict:
+                   results: str | Path | None = None, progress: bool = True, max_episode_steps: int = 0,
+                   models: str | Path | None = None) -> dict:
+    """Every row of ``suite`` on every task: trained by the pipeline (unless ``train=False``) or, with
+    ``models``, the shipped models of that folder (``shipped_policy``), nothing trained; -> the table dict."""
     if suite not in SUITES:
         raise ValueError(f"--suite must be one of {sorted(SUITES)}, got {suite!r}")
     keys = SUITES[suite] + (["expert", "memory-free-expert"] if scripted else [])
@@ -76,11 +90,12 @@ def run_experiment(suite: str, tasks: list[str], preset: str, out: str | Path, *
         task_out = out / task
         for key in keys:
             _, variant, stage = ROWS[key]
-            policy = row_policy(task_out, key)
-            if stage is not None and train:
+            policy = shipped_policy(Path(models), task, key) if models else row_policy(task_out, key)
+            if stage is not None and train and not models:
                 run_pipeline(task, preset, task_out, progress=progress, variant=variant)
             if stage is not None and not Path(policy).is_dir():
-                print(f"[experiment] {task} {key}: no model at {policy} (run without --no-train)")
+                hint = "not shipped" if models else "run without --no-train"
+                print(f"[experiment] {task} {key}: no model at {policy} ({hint})")
                 continue
             eval_dir = task_out / "evals" / key
             report = _cached_eval(eval_dir / "eval.json", episodes, seed, policy, task_kwargs) or evaluate(
@@ -91,7 +106,7 @@ def run_experiment(suite: str, tasks: list[str], preset: str, out: str | Path, *
             cells[key][task] = report
             print(f"[experiment] {task} {key}: success {report['success_rate']:.2f} "
                   f"[{report['ci_low']:.2f}, {report['ci_high']:.2f}]")
-    table = {"suite": suite, "preset": preset, "tasks": tasks, "episodes": episodes, "seed": seed,
+    table = {"suite": suite, "preset": None if models else preset, "models": str(models) if models else None, "tasks": tasks, "episodes": episodes, "seed": seed,
              "max_episode_steps": max_episode_steps,
              "machine": f"{platform.machine()}, {os.cpu_count()} CPU cores, {platform.platform()}",
              "command": "nativemem " + " ".join(sys.argv[1:]) if sys.argv and "experiment" in sys.argv else None,
@@ -141,7 +156,8 @@ def write_marked_section(path: Path, name: str, text: str) -> None:
 
 def markdown(table: dict) -> str:
     tasks = table["tasks"]
-    lines = [f"## {table['suite']}: {table['preset']} preset, {table['episodes']} held-out episodes per cell "
+    source = f"the models of {table['models']}" if table.get("models") else f"{table['preset']} preset"
+    lines = [f"## {table['suite']}: {source}, {table['episodes']} held-out episodes per cell "
              f"(seed {table['seed']}"
              + (f", time limit {table['max_episode_steps']} control steps" if table.get("max_episode_steps") else "")
              + ")", "", f"Machine: {table['machine']}.", ""]
@@ -191,7 +207,8 @@ def plot_table(table: dict, path: Path) -> Path:
     ax.set_xticks(range(len(tasks)), tasks, fontsize=8)
     ax.set_ylim(0, 1.05)
     ax.set_ylabel("held-out success (95% CI)")
-    ax.set_title(f"{table['suite']} ({table['preset']}, {table['episodes']} episodes per cell)", fontsize=9)
+    source = table.get("models") or table["preset"]
+    ax.set_title(f"{table['suite']} ({source}, {table['episodes']} episodes per cell)", fontsize=9)
     ax.legend(fontsize=6, loc="upper left", bbox_to_anchor=(1.0, 1.0))
     fig.tight_layout()
     fig.savefig(path, dpi=110)
@@ -199,4 +216,4 @@ def plot_table(table: dict, path: Path) -> Path:
     return path
 
 
-__all__ = ["ROWS", "SUITES", "run_experiment"]
+__all__ = ["ROWS", "SUITES", "run_experiment", "shipped_policy"]
