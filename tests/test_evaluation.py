@@ -406,7 +406,11 @@ def test_table1_from_shipped_models_trains_nothing_and_names_each_model(tiny_run
     assert "PushCube-v1" not in cells["nativemem"]  # no shipped model for it: said, not trained
     assert f"no model at {models / 'nativemem-pushcube'} (not shipped)" in capfd.readouterr().out
     assert not any((out / task / "stage0").exists() for task in (TASK, "PushCube-v1"))
-    assert f"table1: the models of {models}, 1 held-out" in (out / "results_table1.md").read_text()
+    text = (out / "results_table1.md").read_text()
+    assert f"table1: the models of {models}, 1 held-out" in text
+    sheet = out / TASK / "evals" / "nativemem" / "episodes.png"
+    assert cells["nativemem"][TASK]["contact_sheet"] == str(sheet) and sheet.stat().st_size > 0
+    assert f"contact sheet {sheet}" in text
 
 
 def test_trainer_periodic_evaluation_uses_the_evaluator(tiny_run, tmp_path, capfd):

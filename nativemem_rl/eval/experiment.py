@@ -103,6 +103,7 @@ def run_experiment(suite: str, tasks: list[str], preset: str, out: str | Path, *
                            out=str(eval_dir), progress=progress, task_kwargs=task_kwargs))
             report["command"] = (f"nativemem eval --policy {policy} --task {task} --episodes {episodes} "
                                  f"--num-envs {num_envs} --seed {seed}{limit}")
+            report["contact_sheet"] = str(eval_dir / "episodes.png")
             cells[key][task] = report
             print(f"[experiment] {task} {key}: success {report['success_rate']:.2f} "
                   f"[{report['ci_low']:.2f}, {report['ci_high']:.2f}]")
@@ -115,7 +116,7 @@ def run_experiment(suite: str, tasks: list[str], preset: str, out: str | Path, *
         row = {"key": key, "label": ROWS[key][0], "cells": {}}
         for task, r in cells[key].items():
             row["cells"][task] = {k: r[k] for k in ("success_rate", "ci_low", "ci_high", "stage_success", "failures",
-                                                    "mean_length", "latency_ms_median", "command")}
+                                                    "mean_length", "latency_ms_median", "command", "contact_sheet")}
         rates = [c["success_rate"] for c in row["cells"].values()]
         row["average"] = sum(rates) / len(rates) if rates and len(rates) == len(tasks) else None
         table["rows"].append(row)
@@ -181,7 +182,8 @@ def markdown(table: dict) -> str:
         for task, c in row["cells"].items():
             stages = " ".join(f"{k} {v:.0%}" for k, v in c["stage_success"].items())
             lines.append(f"- {row['label']}, {task}: {stages}; failures {c['failures'] or 'none'}; "
-                         f"mean length {c['mean_length']:.0f}; `{c['command']}`")
+                         f"mean length {c['mean_length']:.0f}; `{c['command']}`; contact sheet "
+                         f"{c['contact_sheet']}")
     return "\n".join(lines) + "\n"
 
 
