@@ -60,6 +60,30 @@ def test_vocabulary_splits_words_keeps_order_and_round_trips(tmp_path):
         Vocabulary.load(tmp_path / "bad.json")
 
 
+def test_a_policy_given_new_instructions_starts_their_words_at_unk_and_saves_them(tmp_path):
+    policy = tiny_policy()
+    images, state, _, _ = policy.read_observation(random_batch(policy, 2))
+    texts = ["swap the red block", INSTRUCTIONS[0]]
+    as_unk = policy.tokenize(texts)
+    assert as_unk[0, 0] == 1 and as_unk[0, 2] == policy.vocabulary.index["red"]
+    with torch.no_grad():
+        before = policy.encode(images, state, as_unk)[0]
+    assert policy.extend_vocabulary(texts + ["put the block back"]) == ["swap"]
+    assert policy.extend_vocabulary(texts) == []  # already known
+    ids = policy.tokenize(texts)
+    assert ids[0, 0] == policy.vocabulary.index["swap"] == len(policy.vocabulary) - 1
+    with torch.no_grad():
+        after = policy.encode(images, state, ids)[0]
+    assert torch.equal(before, after)  # the new word acts as <unk> did until it is trained
+    policy.word_embed.weight.data[-1] += 1.0
+    with torch.no_grad():
+        assert not torch.allclose(policy.encode(images, state, ids)[0][0], after[0])
+    save_checkpoint(tmp_path / "m", policy)
+    loaded, _, _ = load_checkpoint(tmp_path / "m")
+    assert loaded.vocabulary == policy.vocabulary
+    assert torch.equal(loaded.word_embed.weight, policy.word_embed.weight)
+
+
 def test_word_order_changes_the_prompt_tokens():
     policy = tiny_policy()
     words = policy.tokenize(["press red then blue", "press blue then red"])

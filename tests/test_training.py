@@ -68,6 +68,21 @@ def stages(cache, tmp_path_factory):
     return results
 
 
+def test_a_checkpoint_continued_on_instructions_it_never_read_learns_their_words(stages, cache, tmp_path, capfd):
+    from nativemem_rl.model.language import PAD, UNK, Vocabulary, words
+    from nativemem_rl.model.policy import NativeMemPolicy
+
+    trained, _, _ = load_checkpoint(stages[0]["model"])
+    wordless = tmp_path / "wordless"  # the same model knowing no word: as a base meets a task it was not trained on
+    save_checkpoint(wordless, NativeMemPolicy(trained.config, Vocabulary([PAD, UNK])))
+    assert main(["train", "--config", str(CONFIGS / "stage0.yaml"), f"data.cache={cache}", *FAST,
+                 *TINY_MODEL, "optim.steps=2", f"stage.init={wordless}", f"run.out={tmp_path / 'continued'}"]) == 0
+    known = sorted({w for text in EpisodeDataset(cache).instructions for w in words(text)})
+    assert f"[train] stage.init {wordless}: {len(known)} instruction words new to it" in capfd.readouterr().out
+    continued, _, _ = load_checkpoint(tmp_path / "continued" / "model")
+    assert continued.vocabulary.tokens == [PAD, UNK, *known] == trained.vocabulary.tokens
+
+
 def test_stages_write_checkpoints_and_logs_and_losses_fall(stages, cache):
     for stage in (0, 1, 2):
         r = stages[stage]

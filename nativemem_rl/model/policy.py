@@ -44,7 +44,7 @@ from torchrl.modules.vla import VLAWrapperBase
 
 from .action_heads import make_action_head
 from .config import NativeMemConfig
-from .language import Vocabulary
+from .language import UNK, Vocabulary, words as instruction_words
 from .transformer import Block, key_padding, reuse_context_kv, sinusoidal
 from .vision import VisionEncoder
 
@@ -124,6 +124,24 @@ class NativeMemPolicy(VLAWrapperBase):
         with torch.no_grad():
             self.w_mem.weight.copy_(self.obs_proj.weight)
             self.w_mem.bias.copy_(self.obs_proj.bias)
+
+    def extend_vocabulary(self, instructions) -> list[str]:
+        """Add the words of ``instructions`` this policy does not know; -> the words added, in order.
+
+        A checkpoint continued on new instructions (a base converted to a task it was not trained on) would
+        otherwise read every new word as ``<unk>``. Each new word's embedding starts as the ``<unk>`` row, so
+        the policy acts exactly as before until training separates them."""
+        new = sorted({w for text in instructions for w in instruction_words(text)} - set(self.vocabulary.tokens))
+        if not new:
+            return []
+        old = self.word_embed
+        self.vocabulary = Vocabulary([*self.vocabulary.tokens, *new])
+        self.word_embed = nn.Embedding(len(self.vocabulary), old.embedding_dim, padding_idx=0)
+        with torch.no_grad():
+            self.word_embed.weight[:len(old.weight)] = old.weight
+            self.word_embed.weight[len(old.weight):] = old.weight[self.vocabulary.index[UNK]]
+        self.word_embed.requires_grad_(old.weight.requires_grad)
+        return new
 
     # -- keys ------------------------------------------------------------------------
     @property

@@ -77,6 +77,10 @@ def build_stage(cfg: TrainConfig, dataset, *, resume_from: Path | None = None,
             raise CheckpointError(f"stage.init {cfg.stage.init} holds a memory tokenizer; stage 0 continues a "
                                   "memory-free (stage 0) checkpoint")
         _model_matches(given_model, policy.config, cfg.stage.init)
+        added = policy.extend_vocabulary(dataset.instructions)
+        if added:  # e.g. a base converted to a task whose instructions it has not read
+            print(f"[train] stage.init {cfg.stage.init}: {len(added)} instruction words new to it, embedded as "
+                  f"<unk> to start: {' '.join(added)}")
         if stage == 1:
             # the VLA of stage 0 is frozen; E_mem starts as its encoder, W_mem as its own projection
             tokenizer = MemoryTokenizer.from_policy(policy)
