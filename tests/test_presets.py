@@ -87,6 +87,19 @@ def test_stage_configs_apply_the_preset_and_variant(tmp_path):
         load_preset("huge")
 
 
+def test_a_stage_override_applies_to_its_stage_only(tmp_path):
+    from nativemem_rl.eval.pipeline import stage_config
+
+    given = ["0:optim.steps=18000", "0:stage.init=models/base", "run.threads=1"]
+    s0, _ = stage_config(0, "base-cpu", tmp_path, given)
+    s1, _ = stage_config(1, "base-cpu", tmp_path, given)
+    assert (s0.optim.steps, s0.stage.init, s0.run.threads) == (18000, "models/base", 1)
+    assert (s1.optim.steps, s1.stage.init, s1.run.threads) == (3000, str(tmp_path / "stage0" / "model"), 1)
+    for bad in ("3:optim.steps=1", "0:optim.steps"):
+        with pytest.raises(ValueError, match=f"override {bad!r}: a stage override is N:key=value"):
+            stage_config(0, "base-cpu", tmp_path, [bad])
+
+
 def test_a_missing_config_file_is_an_error_naming_it(tmp_path, monkeypatch):
     from nativemem_rl.eval.pipeline import stage_config
 

@@ -47,6 +47,22 @@ def stage_root(out: Path, variant: str) -> Path:
     return out if variant == "nativemem" else out / "variants" / variant
 
 
+def stage_overrides(overrides, stage: int) -> list[str]:
+    """The caller's ``key=value`` overrides that apply to ``stage``: every plain one, and ``N:key=value`` only
+    where N is the stage (``0:optim.steps=18000`` trains stage 0 longer and leaves stage 1 at the preset's)."""
+    chosen = []
+    for item in overrides:
+        head, sep, rest = item.partition(":")
+        if sep and head.isdigit() and "=" not in head:
+            if int(head) not in (0, 1, 2) or "=" not in rest:
+                raise ValueError(f"override {item!r}: a stage override is N:key=value with N one of 0, 1, 2")
+            if int(head) == stage:
+                chosen.append(rest)
+        else:
+            chosen.append(item)
+    return chosen
+
+
 def stage_config(stage: int, preset: str, out: Path, overrides=(), variant: str = "nativemem"):
     p, variants = load_preset(preset), load_variants()
     if variant not in variants:
@@ -57,7 +73,7 @@ def stage_config(stage: int, preset: str, out: Path, overrides=(), variant: str 
     if stage:
         base.append(f"stage.init={(out if stage == 1 else root) / f'stage{stage - 1}' / 'model'}")
     cfg, raw = load_train_config(path, base + p["common"] + p["stages"][stage] + variants[variant].get(stage, [])
-                                 + list(overrides), base={"stage": {"stage": stage}})
+                                 + stage_overrides(overrides, stage), base={"stage": {"stage": stage}})
     horizon = variants[variant].get("horizon_s")
     if horizon and stage:
         frames = max(2, math.ceil(horizon * CONTROL_HZ / cfg.memory.update_every))
@@ -258,4 +274,4 @@ def _stage_extra(task: str, stage: int) -> list[str]:
     return []
 
 
-__all__ = ["collect_settings", "run_pipeline", "stage_config", "stage_root"]
+__all__ = ["collect_settings", "run_pipeline", "stage_config", "stage_overrides", "stage_root"]
