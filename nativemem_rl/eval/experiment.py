@@ -107,8 +107,8 @@ def run_experiment(suite: str, tasks: list[str], preset: str, out: str | Path, *
             cells[key][task] = report
             print(f"[experiment] {task} {key}: success {report['success_rate']:.2f} "
                   f"[{report['ci_low']:.2f}, {report['ci_high']:.2f}]")
-    table = {"suite": suite, "preset": None if models else preset, "models": str(models) if models else None, "tasks": tasks, "episodes": episodes, "seed": seed,
-             "max_episode_steps": max_episode_steps,
+    table = {"suite": suite, "preset": None if models else preset, "models": str(models) if models else None,
+             "tasks": tasks, "episodes": episodes, "seed": seed, "max_episode_steps": max_episode_steps,
              "machine": f"{platform.machine()}, {os.cpu_count()} CPU cores, {platform.platform()}",
              "command": "nativemem " + " ".join(sys.argv[1:]) if sys.argv and "experiment" in sys.argv else None,
              "rows": [], "paired": {}}
