@@ -169,7 +169,8 @@ def markdown(table: dict) -> str:
         cells = []
         for task in tasks:
             c = row["cells"].get(task)
-            cells.append(f"{c['success_rate']:.0%} [{c['ci_low']:.0%}, {c['ci_high']:.0%}]" if c else "not run")
+            missing = "not shipped" if table.get("models") else "not run"
+            cells.append(f"{c['success_rate']:.0%} [{c['ci_low']:.0%}, {c['ci_high']:.0%}]" if c else missing)
         average = f"{row['average']:.0%}" if row["average"] is not None else "-"
         lines.append(f"| {row['label']} | " + " | ".join(cells) + f" | {average} |")
     lines += ["", "Cells: success rate [95% Wilson interval]."]
