@@ -407,7 +407,8 @@ def test_table1_from_shipped_models_trains_nothing_and_names_each_model(tiny_run
     assert f"no model at {models / 'nativemem-pushcube'} (not shipped)" in capfd.readouterr().out
     assert not any((out / task / "stage0").exists() for task in (TASK, "PushCube-v1"))
     text = (out / "results_table1.md").read_text()
-    assert f"table1: the models of {models}, 1 held-out" in text and "| NativeMEM | 0% [0%, 79%] | not shipped |" in text
+    assert f"table1: the models of {models}, 1 held-out" in text
+    assert "| NativeMEM | 0% [0%, 79%] | not shipped |" in text
     sheet = out / TASK / "evals" / "nativemem" / "episodes.png"
     assert cells["nativemem"][TASK]["contact_sheet"] == str(sheet) and sheet.stat().st_size > 0
     assert f"contact sheet {sheet}" in text

@@ -102,7 +102,9 @@ def add_training_verbs(sub) -> None:
                    help="ablation of stages 1-2 (configs/variants.yaml): nativemem | no-stage1 | unfrozen-vla | "
                         "sparse-0.5hz | short-Ns (shares the demos, cache and stage 0 of --out; stages in "
                         "<out>/variants/<name>)")
-    p.add_argument("overrides", nargs="*", metavar="key=value", help="applied to every stage, e.g. run.threads=2; N:key=value to stage N only, e.g. 2:optim.steps=3000")
+    p.add_argument("overrides", nargs="*", metavar="key=value",
+                   help="applied to every stage, e.g. run.threads=2; N:key=value to stage N only, e.g. "
+                   "2:optim.steps=3000")
     p.add_argument("--from", dest="base", metavar="BASE",
                    help="a memory-free stage 0 checkpoint to convert (e.g. the base VLA): stage 0 is not trained")
     p.add_argument("--tokenizer", metavar="STAGE1",
@@ -119,7 +121,8 @@ def add_training_verbs(sub) -> None:
     p.add_argument("--episodes", type=int, help="demonstrations per task (default: the preset's)")
     p.add_argument("--stages", type=int, nargs="+", default=[0], choices=[0, 1],
                    help="0: the base; 0 1: also the memory tokenizer on the same mix (GroceryCheckout held out)")
-    p.add_argument("overrides", nargs="*", metavar="key=value", help="applied to every stage, e.g. run.threads=1; N:key=value to stage N only, e.g. "
+    p.add_argument("overrides", nargs="*", metavar="key=value",
+                   help="applied to every stage, e.g. run.threads=1; N:key=value to stage N only, e.g. "
                    "0:optim.steps=18000 0:stage.init=models/base (continue the shipped base)")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=base_cmd)

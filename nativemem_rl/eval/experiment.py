@@ -41,22 +41,17 @@ SUITES = {
 }
 
 
-def row_policy(out: Path, key: str) -> str:
+def row_policy(out: Path, key: str, task: str = "", models: Path | None = None) -> str:
+    """The policy of a row: a scripted one's name, the run's stage model under ``out``, or with ``models`` the
+    shipped one: ``base`` for the memory-free VLA (one base for every task), ``<row>-<task>`` for the others,
+    the task lowercased without its version (``nativemem-putbackblock``)."""
     _, variant, stage = ROWS[key]
     if stage is None:
         return variant
+    if models is not None:
+        name = "base" if key == "memory-free-vla" else f"{key}-{task.lower().rsplit('-v', 1)[0]}"
+        return str(models / name)
     return str((out if stage == 0 else stage_root(out, variant)) / f"stage{stage}" / "model")
-
-
-def shipped_policy(models: Path, task: str, key: str) -> str:
-    """The shipped model of a row in ``models``: ``base`` for the memory-free VLA (one base for every task),
-    ``<row>-<task>`` for the others, the task lowercased without its version (``nativemem-putbackblock``)."""
-    _, variant, stage = ROWS[key]
-    if stage is None:
-        return variant
-    if key == "memory-free-vla":
-        return str(models / "base")
-    return str(models / f"{key}-{task.lower().rsplit('-v', 1)[0]}")
 
 
 def _cached_eval(path: Path, episodes: int, seed: int, policy: str, task_kwargs: dict) -> dict | None:
@@ -78,7 +73,7 @@ def run_experiment(suite: str, tasks: list[str], preset: str, out: str | Path, *
                    results: str | Path | None = None, progress: bool = True, max_episode_steps: int = 0,
                    models: str | Path | None = None) -> dict:
     """Every row of ``suite`` on every task: trained by the pipeline (unless ``train=False``) or, with
-    ``models``, the shipped models of that folder (``shipped_policy``), nothing trained; -> the table dict."""
+    ``models``, the shipped models of that folder (``row_policy``), nothing trained; -> the table dict."""
     if suite not in SUITES:
         raise ValueError(f"--suite must be one of {sorted(SUITES)}, got {suite!r}")
     keys = SUITES[suite] + (["expert", "memory-free-expert"] if scripted else [])
@@ -90,7 +85,7 @@ def run_experiment(suite: str, tasks: list[str], preset: str, out: str | Path, *
         task_out = out / task
         for key in keys:
             _, variant, stage = ROWS[key]
-            policy = shipped_policy(Path(models), task, key) if models else row_policy(task_out, key)
+            policy = row_policy(task_out, key, task, Path(models) if models else None)
             if stage is not None and train and not models:
                 run_pipeline(task, preset, task_out, progress=progress, variant=variant)
             if stage is not None and not Path(policy).is_dir():
@@ -166,10 +161,9 @@ def markdown(table: dict) -> str:
         lines += [f"Command: `{table['command']}`", ""]
     lines += ["| method | " + " | ".join(tasks) + " | average |", "|---|" + "---|" * (len(tasks) + 1)]
     for row in table["rows"]:
-        cells = []
+        cells, missing = [], "not shipped" if table.get("models") else "not run"
         for task in tasks:
             c = row["cells"].get(task)
-            missing = "not shipped" if table.get("models") else "not run"
             cells.append(f"{c['success_rate']:.0%} [{c['ci_low']:.0%}, {c['ci_high']:.0%}]" if c else missing)
         average = f"{row['average']:.0%}" if row["average"] is not None else "-"
         lines.append(f"| {row['label']} | " + " | ".join(cells) + f" | {average} |")
@@ -219,4 +213,4 @@ def plot_table(table: dict, path: Path) -> Path:
     return path
 
 
-__all__ = ["ROWS", "SUITES", "run_experiment", "shipped_policy"]
+__all__ = ["ROWS", "SUITES", "row_policy", "run_experiment"]

@@ -53,7 +53,7 @@ def stage_overrides(overrides, stage: int) -> list[str]:
     chosen = []
     for item in overrides:
         head, sep, rest = item.partition(":")
-        if sep and head.isdigit() and "=" not in head:
+        if sep and head.isdigit():
             if int(head) not in (0, 1, 2) or "=" not in rest:
                 raise ValueError(f"override {item!r}: a stage override is N:key=value with N one of 0, 1, 2")
             if int(head) == stage:

@@ -44,7 +44,7 @@ from torchrl.modules.vla import VLAWrapperBase
 
 from .action_heads import make_action_head
 from .config import NativeMemConfig
-from .language import UNK, Vocabulary, words as instruction_words
+from .language import UNK, Vocabulary
 from .transformer import Block, key_padding, reuse_context_kv, sinusoidal
 from .vision import VisionEncoder
 
@@ -131,7 +131,8 @@ class NativeMemPolicy(VLAWrapperBase):
         A checkpoint continued on new instructions (a base converted to a task it was not trained on) would
         otherwise read every new word as ``<unk>``. Each new word's embedding starts as the ``<unk>`` row, so
         the policy acts exactly as before until training separates them."""
-        new = sorted({w for text in instructions for w in instruction_words(text)} - set(self.vocabulary.tokens))
+        known = set(self.vocabulary.tokens)
+        new = [w for w in Vocabulary.from_instructions(instructions).tokens if w not in known]
         if not new:
             return []
         old = self.word_embed
@@ -140,7 +141,6 @@ class NativeMemPolicy(VLAWrapperBase):
         with torch.no_grad():
             self.word_embed.weight[:len(old.weight)] = old.weight
             self.word_embed.weight[len(old.weight):] = old.weight[self.vocabulary.index[UNK]]
-        self.word_embed.requires_grad_(old.weight.requires_grad)
         return new
 
     # -- keys ------------------------------------------------------------------------
