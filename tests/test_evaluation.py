@@ -4,6 +4,7 @@ tiny pipeline's checkpoints, with real ManiSkill envs in ParallelEnv workers and
 import json
 import math
 import os
+import shutil
 from types import SimpleNamespace
 
 import pytest
@@ -13,6 +14,7 @@ from safetensors.torch import load_file
 from nativemem_rl.cli import main
 from nativemem_rl.collectors.mcap_episodes import read_metadata
 from nativemem_rl.envs.maniskill_env import episode_seed
+from nativemem_rl.eval.curve import read_point
 from nativemem_rl.eval.episodes import ChunkPolicy, StepPolicy, run_episodes, stuck_runs, stuck_since
 from nativemem_rl.eval.evaluation import EvalConfig, evaluate
 from nativemem_rl.eval.report import compare, wilson_interval
@@ -53,6 +55,36 @@ def test_eval_cli_reports_heldout_episodes_stages_latency_and_files(tiny_run, tm
         assert (out / name).stat().st_size > 0
     md = (out / "eval.md").read_text()
     assert "held out: checked against 3 training episodes" in md and "(task options {'max_episode_steps': 60})" in md
+
+
+def test_curve_puts_each_evaluation_at_the_cpu_hours_of_its_chain(tiny_run, tmp_path, capfd):
+    """``nativemem curve``: x is the training seconds x threads of the checkpoint and of every stage it started
+    from; a checkpoint without them is estimated from its run's result.json, or refused naming it."""
+    out = tmp_path / "eval"
+    assert main(["eval", "--policy", str(tiny_run / "stage2" / "model"), "--task", TASK, "--episodes", "1",
+                 "--num-envs", "1", "--out", str(out), "--no-progress", *SHORT]) == 0
+    chain = [read_meta(tiny_run / f"stage{s}" / "model")["extra"] for s in (0, 1, 2)]
+    assert all(e["train_seconds"] > 0 and e["cpu_threads"] == e["train_config"]["run"]["threads"] for e in chain)
+    expected = sum(e["train_seconds"] * e["cpu_threads"] for e in chain) / 3600
+    assert main(["curve", str(out), "--out", str(tmp_path / "curve")]) == 0
+    point = json.loads((tmp_path / "curve" / "curve.json").read_text())[TASK][0]
+    assert point["cpu_hours"] == pytest.approx(expected, abs=1e-3) and point["estimated"] is False
+    assert (tmp_path / "curve" / "curve.png").stat().st_size > 0 and TASK in capfd.readouterr().out
+    # a checkpoint from before checkpoints recorded their time: refused alone, estimated beside its result.json
+    old = tmp_path / "run" / "model"
+    shutil.copytree(tiny_run / "stage0" / "model", old)
+    meta = json.loads((old / "config.json").read_text())
+    meta["extra"]["train_seconds"] = None
+    (old / "config.json").write_text(json.dumps(meta))
+    report = json.loads((out / "eval.json").read_text())
+    (out / "eval.json").write_text(json.dumps({**report, "policy": str(old)}))
+    with pytest.raises(SystemExit, match=f"{old}: the checkpoint records no training time"):
+        main(["curve", str(out), "--out", str(tmp_path / "curve2")])
+    result = json.loads((tiny_run / "stage0" / "result.json").read_text())
+    (old.parent / "result.json").write_text(json.dumps(result))
+    point = read_point(out)
+    rate = result["seconds"] / result["steps_this_run"] * chain[0]["cpu_threads"] / 3600
+    assert point["estimated"] and point["cpu_hours"] == pytest.approx(meta["extra"]["step"] * rate, abs=1e-3)
 
 
 def test_eval_refuses_episodes_that_were_trained_on(tiny_run):

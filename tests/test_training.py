@@ -119,7 +119,9 @@ def test_resume_continues_with_identical_losses(cache, tmp_path):
     assert latest_checkpoint(tmp_path / "killed").name == "step_0000004"
     state = load_trainer_state(latest_checkpoint(tmp_path / "killed"))
     assert state["step"] == 4
+    before = read_meta(latest_checkpoint(tmp_path / "killed"))["extra"]["train_seconds"]
     resumed = train(config(tmp_path / "killed"))
+    assert 0 < before < read_meta(tmp_path / "killed" / "model")["extra"]["train_seconds"]  # both runs' time
     assert resumed["resumed_from"].endswith("step_0000004") and resumed["steps_this_run"] == 6
     assert resumed["losses"] == whole  # bit-identical, not approximately
     csv = (tmp_path / "killed" / "logs" / "stage0" / "scalars" / "loss_action.csv").read_text().splitlines()

@@ -148,6 +148,11 @@ def add_eval_verbs(sub) -> None:
                    "<!-- nativemem experiment SUITE --> markers: the rest of the file is kept")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=experiment_cmd)
+    p = sub.add_parser("curve", help=curve_cmd.__doc__, description=curve_cmd.__doc__)
+    p.add_argument("evals", nargs="+", metavar="EVAL", help="eval.json files of nativemem eval (or their folders), "
+                   "one per checkpoint and task")
+    p.add_argument("--out", default="runs/curve", help="folder for curve.json, curve.md and curve.png")
+    p.set_defaults(func=curve_cmd)
 
 
 def dagger_cmd(args) -> int:
@@ -176,4 +181,17 @@ def experiment_cmd(args) -> int:
                            max_episode_steps=args.max_episode_steps, models=args.models)
     print(Path(args.out, f"results_{args.suite}.md").read_text())
     print(json.dumps({k: v for k, v in table.items() if k != "rows"}))
+    return 0
+
+
+def curve_cmd(args) -> int:
+    """Time to success: held-out success of each evaluated checkpoint against the CPU-hours of training behind it, one curve per task."""
+    from nativemem_rl.eval.curve import write_curves
+
+    try:
+        write_curves(args.evals, args.out)
+    except ValueError as err:
+        raise SystemExit(f"nativemem curve: {err}")
+    print(Path(args.out, "curve.md").read_text())
+    print(f"written: {args.out}/curve.json, curve.md, curve.png")
     return 0

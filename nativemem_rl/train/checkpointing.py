@@ -5,6 +5,7 @@
 from __future__ import annotations
 
 import shutil
+import time
 from pathlib import Path
 
 import torch
@@ -54,11 +55,15 @@ class Checkpointer:
     Every rank calls it (each rank's RNG and sampler state are gathered); rank 0 alone writes."""
 
     def __init__(self, trainer: Trainer, cfg: TrainConfig, stage: StageModel, sampler: HistorySampler,
-                 log: TrainLog, average: AveragedModel | None = None, ranks: Ranks = Ranks()):
+                 log: TrainLog, average: AveragedModel | None = None, ranks: Ranks = Ranks(),
+                 seconds_before: float | None = 0.0):
         self.trainer, self.cfg, self.stage, self.average, self.ranks = trainer, cfg, stage, average, ranks
         self.sampler, self.log = sampler, log
         self.out = Path(cfg.run.out)
         self.saved: list[str] = []
+        # training time of this stage behind each checkpoint, over every resume (None: resumed from a
+        # checkpoint that did not record it); with the threads it gives the CPU-hours of time-to-success curves
+        self.seconds_before, self.began = seconds_before, time.perf_counter()
 
     def __call__(self):
         step = self.trainer.collected_frames
@@ -70,6 +75,9 @@ class Checkpointer:
         return {"train_config": self.cfg.to_dict(), "stage": self.cfg.stage.stage, "step": step,
                 "commit": source_commit(),
                 "total_steps": self.cfg.optim.steps, "complete": step >= self.cfg.optim.steps,
+                "train_seconds": None if self.seconds_before is None
+                else round(self.seconds_before + time.perf_counter() - self.began, 1),
+                "cpu_threads": self.cfg.run.threads * self.ranks.world,
                 "loss_recent": sum(recent) / len(recent) if recent else None,
                 "tokenizer_hash": weights_hash(self.stage.tokenizer) if self.stage.tokenizer is not None else None,
                 **({"token_cache": self.stage.info.get("token_cache")} if self.stage.memory == "cached" else {})}

@@ -51,7 +51,7 @@ import torch.distributed as dist
 from tensordict import TensorDictBase
 from torchrl.trainers import Trainer
 
-from ..model.checkpoint import weights_hash
+from ..model.checkpoint import read_meta, weights_hash
 from .batches import augment, loss_batch
 from .checkpointing import MODEL_DIR, Checkpointer, completed_model, latest_checkpoint
 from .config import TrainConfig
@@ -171,7 +171,8 @@ def _train(cfg: TrainConfig, ranks: Ranks, rank_device: torch.device | None, *, 
             if average is not None:
                 average.update_parameters(modules)
 
-        checkpointer = Checkpointer(trainer, cfg, stage, sampler, log, average, ranks)
+        seconds_before = read_meta(resume_from).get("extra", {}).get("train_seconds") if resume_from else 0.0
+        checkpointer = Checkpointer(trainer, cfg, stage, sampler, log, average, ranks, seconds_before)
         trainer.register_op("process_optim_batch", sample_loss_batch)
         trainer.register_op("post_optim", after_step)
         trainer.register_op("post_optim_complete_log", log)

@@ -1,0 +1,119 @@
+"""``nativemem curve``: time-to-success, held-out success against the CPU-hours of training behind each policy.
+
+Each point is one ``eval.json`` (``nativemem eval`` of a checkpoint); its x is the CPU-hours of the whole chain
+that trained the checkpoint: its own stage's training seconds times the CPU threads it trained with, plus every
+stage its ``stage.init`` started from (a shipped model adds the CPU-hours on its card). Checkpoints record their
+training seconds; for one from before they did, the time is estimated from its run's ``result.json`` at the
+run's average rate (and the point is marked estimated). One curve per task, written as PNG, JSON and Markdown.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from ..collectors.disk import write_text
+from ..model.checkpoint import lineage
+
+CARD = "card.json"  # what ``nativemem ship`` writes beside a shipped model: its chain's CPU-hours
+
+
+def run_result(folder: Path) -> dict | None:
+    """The ``result.json`` of the run a checkpoint folder belongs to (``run/model``, ``run/checkpoints/step_N``
+    or a copy of a step folder beside the run's result)."""
+    for parent in (folder.parent, folder.parent.parent):
+        if (parent / "result.json").is_file():
+            return json.loads((parent / "result.json").read_text())
+    return None
+
+
+def cpu_hours(checkpoint: str | Path) -> tuple[float, bool]:
+    """(CPU-hours of training behind ``checkpoint``, whether any part of it was estimated)."""
+    hours, estimated = 0.0, False
+    for folder, meta in lineage(checkpoint):
+        if (folder / CARD).is_file():  # a shipped model: its card counts its whole chain
+            return hours + float(json.loads((folder / CARD).read_text())["cpu_hours"]), estimated
+        extra = meta.get("extra", {})
+        threads = extra.get("cpu_threads") or extra.get("train_config", {}).get("run", {}).get("threads", 1)
+        if extra.get("train_seconds") is not None:
+            hours += extra["train_seconds"] * threads / 3600
+            continue
+        run = run_result(folder)
+        if not run or not run.get("steps_this_run") or extra.get("step") is None:
+            raise ValueError(f"{folder}: the checkpoint records no training time and no result.json of its run "
+                             f"is beside it ({folder.parent} or {folder.parent.parent}): its CPU-hours are unknown")
+        hours += extra["step"] * run["seconds"] / run["steps_this_run"] * threads / 3600
+        estimated = True
+    return hours, estimated
+
+
+def read_point(path: str | Path) -> dict:
+    """One point from an ``eval.json`` (or the folder holding it)."""
+    path = Path(path)
+    path = path / "eval.json" if path.is_dir() else path
+    try:
+        report = json.loads(path.read_text())
+        task, policy = report["task"], report["policy"]
+    except (OSError, ValueError, KeyError) as err:
+        raise ValueError(f"{path}: not an eval.json of nativemem eval ({err})") from err
+    hours, estimated = cpu_hours(policy)
+    return {"task": task, "policy": policy, "cpu_hours": round(hours, 3), "estimated": estimated,
+            "episodes": report["episodes"], "success_rate": report["success_rate"], "ci_low": report["ci_low"],
+            "ci_high": report["ci_high"], "eval": str(path)}
+
+
+def curves(paths) -> dict[str, list[dict]]:
+    """Points per task, by CPU-hours."""
+    by_task: dict[str, list[dict]] = {}
+    for p in paths:
+        point = read_point(p)
+        by_task.setdefault(point["task"], []).append(point)
+    return {t: sorted(v, key=lambda p: p["cpu_hours"]) for t, v in sorted(by_task.items())}
+
+
+def plot_curves(by_task: dict[str, list[dict]], path: Path) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 3.4))
+    for task, points in by_task.items():
+        xs = [p["cpu_hours"] for p in points]
+        ys = [p["success_rate"] for p in points]
+        err = [[p["success_rate"] - p["ci_low"] for p in points], [p["ci_high"] - p["success_rate"] for p in points]]
+        ax.errorbar(xs, ys, yerr=err, marker="o", capsize=3, label=task)
+    ax.set_ylim(0, 1.05)
+    ax.set_xlim(left=0)
+    ax.set_xlabel("CPU-hours of training (the whole chain)")
+    ax.set_ylabel("held-out success (95% CI)")
+    ax.set_title("time to success", fontsize=9)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def markdown(by_task: dict[str, list[dict]]) -> str:
+    lines = ["| task | CPU-hours | success [95% CI] | episodes | policy |", "|---|---|---|---|---|"]
+    for task, points in by_task.items():
+        for p in points:
+            lines.append(f"| {task} | {p['cpu_hours']:.2f}{' (est.)' if p['estimated'] else ''} | "
+                         f"{p['success_rate']:.0%} [{p['ci_low']:.0%}, {p['ci_high']:.0%}] | {p['episodes']} | "
+                         f"`{p['policy']}` |")
+    return "\n".join(lines) + "\n"
+
+
+def write_curves(paths, out: str | Path) -> dict[str, list[dict]]:
+    """``out/curve.json``, ``curve.md`` and ``curve.png`` from the given evaluations."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    by_task = curves(paths)
+    write_text(out / "curve.json", json.dumps(by_task, indent=2))
+    write_text(out / "curve.md", markdown(by_task))
+    plot_curves(by_task, out / "curve.png")
+    return by_task
+
+
+__all__ = ["cpu_hours", "read_point", "curves", "write_curves"]
