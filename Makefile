@@ -14,6 +14,7 @@ run: setup
 		--num-envs 2 --out runs/quickstart/shipped --no-progress
 
 # two xdist workers, one per core; a module's tests stay on one worker (loadscope), so its module fixtures are
-# built once; tests/conftest.py shares the session's tiny pipeline run between the workers
+# built once; tests/conftest.py shares the session's tiny pipeline run between the workers; the 25 slowest
+# tests are listed at the end
 test: setup
-	$(PY) -m pytest -q -n 2 --dist loadscope tests
+	$(PY) -m pytest -q -n 2 --dist loadscope --durations=25 tests
