@@ -72,7 +72,8 @@ def base_cmd(args) -> int:
     from nativemem_rl.eval.base import run_base
 
     report = run_base(args.preset, args.out, tasks=args.tasks, episodes=args.episodes, overrides=args.overrides,
-                      stages=tuple(args.stages), progress=not args.no_progress)
+                      stages=tuple(args.stages), dagger_episodes=args.dagger_episodes, beta=args.beta,
+                      dagger_seed=args.dagger_seed, progress=not args.no_progress)
     print(json.dumps(report))
     return 0
 
@@ -124,5 +125,11 @@ def add_training_verbs(sub) -> None:
     p.add_argument("overrides", nargs="*", metavar="key=value",
                    help="applied to every stage, e.g. run.threads=1; N:key=value to stage N only, e.g. "
                    "0:optim.steps=18000 0:stage.init=models/base (continue the shipped base)")
+    p.add_argument("--dagger-episodes", type=int, default=0, metavar="N",
+                   help="a DAgger round first: N rollouts per task of the model given by 0:stage.init, mixed with "
+                   "the expert, every state labelled by the expert, added to the mix (default 0: none)")
+    p.add_argument("--beta", type=float, default=0.5, help="probability that the expert acts in the rollouts")
+    p.add_argument("--dagger-seed", type=int, help="collection seed of the round (out/rollouts/dagger_SEED; "
+                   "default 3000); give each round its own")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=base_cmd)

@@ -8,6 +8,13 @@ with other settings). With ``stages=(0, 1)`` it also trains the memory tokenizer
 which holds GroceryCheckout out (``configs/train/stage1.yaml``), once for all tasks. A task is then
 converted with ``nativemem pipeline --task T --from out/stage0/model`` (or ``--tokenizer out/stage1/model``).
 
+A long base is trained in pieces, each continuing the last (``0:stage.init=MODEL``). A piece may add a DAgger
+round (``dagger_episodes``): before training, the model it continues is rolled out on every task, mixed with
+the expert (the expert acts with probability ``beta``), and the expert labels every visited state
+(``out/rollouts/dagger_<seed>/<task>``, resumable); those episodes join the mix beside the demonstrations, so
+the piece also learns to recover from the states its own policy reaches. Each round takes its own
+``dagger_seed``; a later piece keeps the earlier rounds by linking their folders into its ``out/rollouts``.
+
 The preset (``configs/presets/<name>.yaml``) gives the tasks (``tasks``), the collection (``collect``,
 ``task_episodes``) and the stage overrides, as for the pipeline.
 """
@@ -23,16 +30,22 @@ from ..config_files import load_preset, preset_names
 from .pipeline import collect_settings, stage_config, stage_difference
 from ..collectors.disk import write_text
 
+DAGGER_SEED = 3000  # the first DAgger round's collection seed (demonstrations: 0, evaluation: 1000, dagger: 2000)
 
-def link_mix(demos: Path, tasks: list[str], mix: Path) -> int:
-    """Hard-link every task's episode files into ``mix`` under names that keep the task; -> files linked."""
+
+def link_mix(demos: Path, tasks: list[str], mix: Path, rollouts: Path | None = None) -> int:
+    """Hard-link every task's episode files into ``mix`` under names that keep the task (and the DAgger round
+    of ``rollouts/<round>/<task>``); -> files linked."""
     from ..collectors.dataset import episode_files
 
     mix.mkdir(parents=True, exist_ok=True)
+    folders = [(demos / task, task.split('-v')[0]) for task in tasks]
+    rounds = sorted(p for p in rollouts.iterdir() if p.is_dir()) if rollouts is not None and rollouts.is_dir() else []
+    folders += [(r / task, f"{task.split('-v')[0]}_{r.name}") for r in rounds for task in tasks if (r / task).is_dir()]
     linked = 0
-    for task in tasks:
-        for path in episode_files(demos / task):
-            target = mix / f"episode_{task.split('-v')[0]}_{path.name.removeprefix('episode_')}"
+    for folder, name in folders:
+        for path in episode_files(folder):
+            target = mix / f"episode_{name}_{path.name.removeprefix('episode_')}"
             if target.exists() and os.path.samefile(target, path):
                 continue
             if target.exists():
@@ -43,10 +56,13 @@ def link_mix(demos: Path, tasks: list[str], mix: Path) -> int:
 
 
 def run_base(preset: str, out: str | Path, *, tasks: list[str] | None = None, episodes: int | None = None,
-             overrides=(), stages=(0,), progress: bool = True) -> dict:
-    """Collect, mix, build and train the base (and with ``stages=(0, 1)`` the tokenizer); -> a report dict,
-    also written to ``out/base.json``."""
+             overrides=(), stages=(0,), dagger_episodes: int = 0, beta: float = 0.5,
+             dagger_seed: int | None = None, progress: bool = True) -> dict:
+    """Collect, (roll out a DAgger round,) mix, build and train the base (and with ``stages=(0, 1)`` the
+    tokenizer); -> a report dict, also written to ``out/base.json``."""
     from ..collectors.collect import CollectConfig, collect
+    from ..model.checkpoint import read_meta
+    from .rollouts import collect as collect_with_policy
     from ..collectors.dataset import build_cache
     from ..train.checkpointing import completed_model
     from ..train.trainer import train
@@ -65,6 +81,16 @@ def run_base(preset: str, out: str | Path, *, tasks: list[str] | None = None, ep
         diff = stage_difference(cfg, done) if done is not None else None
         if diff:
             raise ValueError(f"{cfg.run.out} was trained with other settings: {diff}; use another --out")
+    policy, dagger_seed = configs[0][0].stage.init, DAGGER_SEED if dagger_seed is None else dagger_seed
+    if dagger_episodes < 0 or not 0.0 <= beta <= 1.0:
+        raise ValueError(f"dagger episodes must be >= 0 and beta in [0, 1], got {dagger_episodes} and {beta}")
+    if dagger_episodes:
+        if not policy:
+            raise ValueError("a DAgger round rolls out the model this piece continues: give 0:stage.init=MODEL")
+        meta = read_meta(policy)  # a clear error for a folder that is no checkpoint, before any collection
+        if meta.get("extra", {}).get("stage") != 0 or meta.get("has_tokenizer"):
+            raise ValueError(f"0:stage.init={policy}: a DAgger round of the base rolls out a memory-free stage 0 "
+                             f"model, got stage {meta.get('extra', {}).get('stage')}")
     steps, began = [], time.perf_counter()
 
     def record(name, t0, **info):
@@ -78,8 +104,17 @@ def run_base(preset: str, out: str | Path, *, tasks: list[str] | None = None, ep
                                        progress=progress, **c))
         record(f"collect {task}", t0, episodes=c["episodes"], written=len(result.written),
                successes=result.successes, restarts=len(result.restarts))
+    for task in tasks if dagger_episodes else []:
+        t0 = time.perf_counter()
+        c = collect_settings(preset, out, overrides, episodes, task)
+        result = collect_with_policy(CollectConfig(
+            task=task, episodes=dagger_episodes, out=str(out / "rollouts" / f"dagger_{dagger_seed}" / task),
+            workers=c["workers"], policy=policy, beta=beta, expert_labels=True, seed=dagger_seed,
+            image_size=c["image_size"], resume=True, progress=progress))
+        record(f"dagger {task}", t0, episodes=dagger_episodes, written=len(result.written),
+               successes=result.successes, restarts=len(result.restarts), policy=policy, beta=beta)
     t0 = time.perf_counter()
-    linked = link_mix(out / "demos", tasks, out / "mix")
+    linked = link_mix(out / "demos", tasks, out / "mix", out / "rollouts")
     built = build_cache(out / "mix", out / "cache")
     record("dataset", t0, linked=linked, rows=built.steps, episodes=built.episodes, read=built.read)
     for stage, (cfg, raw) in configs.items():
