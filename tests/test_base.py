@@ -39,7 +39,8 @@ def test_the_base_trains_one_stage0_and_tokenizer_on_the_mix_of_every_task(base_
 
 def test_a_piece_with_a_dagger_round_adds_the_expert_labelled_rollouts_of_the_model_it_continues(base_run, tmp_path):
     """The next piece of a long base: the demonstrations reused (linked), one rollout per task of the model it
-    continues, beta-mixed with the expert and labelled by it, in the mix beside them; stage 0 continues it."""
+    continues, beta-mixed with the expert and labelled by it, in the mix beside them; stage 0 continues it
+    (on PickCube alone: its episodes are the short ones)."""
     from nativemem_rl.collectors.mcap_episodes import read_metadata
     from nativemem_rl.envs.seeding import SEED_STRIDE
 
@@ -47,15 +48,15 @@ def test_a_piece_with_a_dagger_round_adds_the_expert_labelled_rollouts_of_the_mo
     piece = tmp_path / "piece"
     piece.mkdir()
     (piece / "demos").symlink_to(out / "demos")
-    init = [f"0:stage.init={report['base']}", "0:optim.steps=10"]
+    init, tasks = [f"0:stage.init={report['base']}", "0:optim.steps=10"], TASKS[:1]
     with pytest.raises(ValueError, match="give 0:stage.init=MODEL"):
-        run_base("tiny", piece, tasks=TASKS, episodes=2, dagger_episodes=1, progress=False)
+        run_base("tiny", piece, tasks=tasks, episodes=2, dagger_episodes=1, progress=False)
     with pytest.raises(ValueError, match="memory-free stage 0 model, got stage 1"):
-        run_base("tiny", piece, tasks=TASKS, episodes=2, dagger_episodes=1, progress=False,
+        run_base("tiny", piece, tasks=tasks, episodes=2, dagger_episodes=1, progress=False,
                  overrides=[f"0:stage.init={report['tokenizer']}"])
-    result = run_base("tiny", piece, tasks=TASKS, episodes=2, dagger_episodes=1, beta=0.5, dagger_seed=3001,
+    result = run_base("tiny", piece, tasks=tasks, episodes=2, dagger_episodes=1, beta=0.5, dagger_seed=3001,
                       overrides=init, progress=False)
-    for task in TASKS:
+    for task in tasks:
         rollouts = sorted((piece / "rollouts" / "dagger_3001" / task).glob("episode_*.mcap"))
         assert len(rollouts) == 1
         meta = read_metadata(rollouts[0])
@@ -63,9 +64,9 @@ def test_a_piece_with_a_dagger_round_adds_the_expert_labelled_rollouts_of_the_mo
         assert meta["expert_labels"]
         assert os.path.samefile(rollouts[0], piece / "mix" / f"episode_{task.split('-v')[0]}_dagger_3001_000000.mcap")
     files = EpisodeDataset(piece / "cache").manifest["files"]
-    assert len(files) == 6 and sum(f["seed"] // SEED_STRIDE == 3001 for f in files) == 2
+    assert len(files) == 3 and sum(f["seed"] // SEED_STRIDE == 3001 for f in files) == 1
     assert [str(f) for f, _ in lineage(result["base"])] == [result["base"], report["base"]]
-    assert [s["step"] for s in result["steps"]][len(TASKS):2 * len(TASKS)] == [f"dagger {t}" for t in TASKS]
+    assert [s["step"] for s in result["steps"]][:2] == ["collect PickCube-v1", "dagger PickCube-v1"]
 
 
 def test_a_task_is_converted_from_the_base_without_training_stage0(base_run, tmp_path, capsys):
