@@ -8,7 +8,8 @@ import pytest
 
 from nativemem_rl.cli import main
 from nativemem_rl.collectors.dataset import EpisodeDataset
-from nativemem_rl.eval.base import run_base
+from nativemem_rl.eval.base import dagger_round_seed, run_base
+from nativemem_rl.eval.dagger import DaggerConfig, run_dagger
 from nativemem_rl.eval.pipeline import run_pipeline
 from nativemem_rl.model.checkpoint import lineage, read_meta
 
@@ -54,17 +55,30 @@ def test_a_piece_with_a_dagger_round_adds_the_expert_labelled_rollouts_of_the_mo
     with pytest.raises(ValueError, match="memory-free stage 0 model, got stage 1"):
         run_base("tiny", piece, tasks=tasks, episodes=2, dagger_episodes=1, progress=False,
                  overrides=[f"0:stage.init={report['tokenizer']}"])
-    result = run_base("tiny", piece, tasks=tasks, episodes=2, dagger_episodes=1, beta=0.5, dagger_seed=3001,
-                      overrides=init, progress=False)
-    for task in tasks:
-        rollouts = sorted((piece / "rollouts" / "dagger_3001" / task).glob("episode_*.mcap"))
+    with pytest.raises(ValueError, match="--dagger-seed 1000 is the seed of the held-out evaluation"):
+        run_base("tiny", piece, tasks=tasks, episodes=2, dagger_episodes=1, dagger_seed=1000, overrides=init,
+                 progress=False)
+    result = run_base("tiny", piece, tasks=tasks, episodes=2, dagger_episodes=1, beta=0.5, overrides=init,
+                      progress=False)
+    for task in tasks:  # the first round takes seed 3000
+        rollouts = sorted((piece / "rollouts" / "dagger_3000" / task).glob("episode_*.mcap"))
         assert len(rollouts) == 1
         meta = read_metadata(rollouts[0])
-        assert (meta["collection_seed"], meta["beta"], meta["policy"]) == (3001, 0.5, report["base"])
-        assert meta["expert_labels"]
-        assert os.path.samefile(rollouts[0], piece / "mix" / f"episode_{task.split('-v')[0]}_dagger_3001_000000.mcap")
+        assert (meta["collection_seed"], meta["beta"], meta["policy"]) == (3000, 0.5, report["base"])
+        assert meta["expert_labels"] and meta["policy_weights"] == read_meta(report["base"])["sha256"]["model.safetensors"]
+        assert os.path.samefile(rollouts[0], piece / "mix" / f"episode_{task.split('-v')[0]}_dagger_3000_000000.mcap")
     files = EpisodeDataset(piece / "cache").manifest["files"]
-    assert len(files) == 3 and sum(f["seed"] // SEED_STRIDE == 3001 for f in files) == 1
+    assert len(files) == 3 and sum(f["seed"] // SEED_STRIDE == 3000 for f in files) == 1
+    # run again, the same weights resume their round (nothing new); other weights would take seed 3001
+    again = run_base("tiny", piece, tasks=tasks, episodes=2, dagger_episodes=1, overrides=init, progress=False)
+    assert [s["written"] for s in again["steps"] if s["step"].startswith("dagger")] == [0]
+    assert sorted(p.name for p in (piece / "rollouts").iterdir()) == ["dagger_3000"]
+    assert dagger_round_seed(piece / "rollouts", "other weights") == 3001
+    with pytest.raises(ValueError, match="dagger_3000 holds rollouts of other weights"):
+        dagger_round_seed(piece / "rollouts", "other weights", 3000)
+    # nativemem dagger continues one task's dataset; on the base's mix it says where the base's rounds are
+    with pytest.raises(ValueError, match="holds episode_PickCube_000000.mcap .* nativemem base --dagger-episodes"):
+        run_dagger(DaggerConfig(policy=report["base"], task="PickCube-v1", out=str(tmp_path / "dagger"), iters=1))
     assert [str(f) for f, _ in lineage(result["base"])] == [result["base"], report["base"]]
     assert [s["step"] for s in result["steps"]][:2] == ["collect PickCube-v1", "dagger PickCube-v1"]
 

@@ -58,32 +58,40 @@ def test_eval_cli_reports_heldout_episodes_stages_latency_and_files(tiny_run, tm
 
 
 def test_curve_puts_each_evaluation_at_the_cpu_hours_of_its_chain(tiny_run, tmp_path, capfd):
-    """``nativemem curve``: x is the training seconds x threads of the checkpoint and of every stage it started
-    from; a checkpoint without them is estimated from its run's result.json, or refused naming it."""
+    """``nativemem curve``: x is the training CPU seconds of the checkpoint and of every stage it started from
+    (a shipped model: its card's CPU-hours); a checkpoint without them is estimated from its run's
+    result.json, or refused naming it."""
     out = tmp_path / "eval"
     assert main(["eval", "--policy", str(tiny_run / "stage2" / "model"), "--task", TASK, "--episodes", "1",
                  "--num-envs", "1", "--out", str(out), "--no-progress", *SHORT]) == 0
     chain = [read_meta(tiny_run / f"stage{s}" / "model")["extra"] for s in (0, 1, 2)]
-    assert all(e["train_seconds"] > 0 and e["cpu_threads"] == e["train_config"]["run"]["threads"] for e in chain)
-    expected = sum(e["train_seconds"] * e["cpu_threads"] for e in chain) / 3600
+    assert all(e["train_cpu_seconds"] == pytest.approx(e["train_seconds"] * e["train_config"]["run"]["threads"],
+                                                       rel=0.05, abs=0.2) for e in chain)
+    expected = sum(e["train_cpu_seconds"] for e in chain) / 3600
     assert main(["curve", str(out), "--out", str(tmp_path / "curve")]) == 0
     point = json.loads((tmp_path / "curve" / "curve.json").read_text())[TASK][0]
     assert point["cpu_hours"] == pytest.approx(expected, abs=1e-3) and point["estimated"] is False
     assert (tmp_path / "curve" / "curve.png").stat().st_size > 0 and TASK in capfd.readouterr().out
+    # a shipped model counts by its card, whose CPU-hours nativemem ship takes from the chain's records
+    report = json.loads((out / "eval.json").read_text())
+    assert main(["ship", str(tiny_run / "stage0" / "model"), str(tmp_path / "models" / "base")]) == 0
+    (out / "eval.json").write_text(json.dumps({**report, "policy": str(tmp_path / "models" / "base")}))
+    card = json.loads((tmp_path / "models" / "base" / "card.json").read_text())
+    assert card["cpu_hours"] == round(chain[0]["train_cpu_seconds"] / 3600, 2) == read_point(out)["cpu_hours"]
     # a checkpoint from before checkpoints recorded their time: refused alone, estimated beside its result.json
     old = tmp_path / "run" / "model"
     shutil.copytree(tiny_run / "stage0" / "model", old)
     meta = json.loads((old / "config.json").read_text())
-    meta["extra"]["train_seconds"] = None
+    meta["extra"]["train_seconds"] = meta["extra"]["train_cpu_seconds"] = None
     (old / "config.json").write_text(json.dumps(meta))
-    report = json.loads((out / "eval.json").read_text())
     (out / "eval.json").write_text(json.dumps({**report, "policy": str(old)}))
-    with pytest.raises(SystemExit, match=f"{old}: the checkpoint records no training time"):
-        main(["curve", str(out), "--out", str(tmp_path / "curve2")])
+    capfd.readouterr()
+    assert main(["curve", str(out), "--out", str(tmp_path / "curve2")]) == 2
+    assert f"policy {old}: {old}: the checkpoint records no training time" in capfd.readouterr().err
     result = json.loads((tiny_run / "stage0" / "result.json").read_text())
     (old.parent / "result.json").write_text(json.dumps(result))
     point = read_point(out)
-    rate = result["seconds"] / result["steps_this_run"] * chain[0]["cpu_threads"] / 3600
+    rate = result["seconds"] / result["steps_this_run"] * chain[0]["train_config"]["run"]["threads"] / 3600
     assert point["estimated"] and point["cpu_hours"] == pytest.approx(meta["extra"]["step"] * rate, abs=1e-3)
 
 

@@ -119,9 +119,16 @@ def test_resume_continues_with_identical_losses(cache, tmp_path):
     assert latest_checkpoint(tmp_path / "killed").name == "step_0000004"
     state = load_trainer_state(latest_checkpoint(tmp_path / "killed"))
     assert state["step"] == 4
-    before = read_meta(latest_checkpoint(tmp_path / "killed"))["extra"]["train_seconds"]
+    # the training time goes on from the checkpoint's: a known one written into it is carried over
+    killed_config = latest_checkpoint(tmp_path / "killed") / "config.json"
+    meta = json.loads(killed_config.read_text())
+    assert meta["extra"]["train_seconds"] > 0 and meta["extra"]["train_cpu_seconds"] > 0
+    meta["extra"].update(train_seconds=1e4, train_cpu_seconds=2e4)
+    killed_config.write_text(json.dumps(meta))
     resumed = train(config(tmp_path / "killed"))
-    assert 0 < before < read_meta(tmp_path / "killed" / "model")["extra"]["train_seconds"]  # both runs' time
+    extra = read_meta(tmp_path / "killed" / "model")["extra"]
+    assert 1e4 < extra["train_seconds"] < 1e4 + resumed["seconds"] + 1
+    assert 2e4 < extra["train_cpu_seconds"] < 2e4 + resumed["seconds"] + 1  # one thread
     assert resumed["resumed_from"].endswith("step_0000004") and resumed["steps_this_run"] == 6
     assert resumed["losses"] == whole  # bit-identical, not approximately
     csv = (tmp_path / "killed" / "logs" / "stage0" / "scalars" / "loss_action.csv").read_text().splitlines()

@@ -185,13 +185,11 @@ def experiment_cmd(args) -> int:
 
 
 def curve_cmd(args) -> int:
-    """Time to success: held-out success of each evaluated checkpoint against the CPU-hours of training behind it, one curve per task."""
+    """Time to success: held-out success of each evaluated checkpoint against the CPU-hours of training behind
+    it, one curve per task."""
     from nativemem_rl.eval.curve import write_curves
 
-    try:
-        write_curves(args.evals, args.out)
-    except ValueError as err:
-        raise SystemExit(f"nativemem curve: {err}")
+    write_curves(args.evals, args.out)
     print(Path(args.out, "curve.md").read_text())
     print(f"written: {args.out}/curve.json, curve.md, curve.png")
     return 0

@@ -129,7 +129,7 @@ def add_training_verbs(sub) -> None:
                    help="a DAgger round first: N rollouts per task of the model given by 0:stage.init, mixed with "
                    "the expert, every state labelled by the expert, added to the mix (default 0: none)")
     p.add_argument("--beta", type=float, default=0.5, help="probability that the expert acts in the rollouts")
-    p.add_argument("--dagger-seed", type=int, help="collection seed of the round (out/rollouts/dagger_SEED; "
-                   "default 3000); give each round its own")
+    p.add_argument("--dagger-seed", type=int, help="collection seed of the round (out/rollouts/dagger_SEED); "
+                   "default: the round these weights began, else the next free seed from 3000")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=base_cmd)

@@ -12,8 +12,9 @@ A long base is trained in pieces, each continuing the last (``0:stage.init=MODEL
 round (``dagger_episodes``): before training, the model it continues is rolled out on every task, mixed with
 the expert (the expert acts with probability ``beta``), and the expert labels every visited state
 (``out/rollouts/dagger_<seed>/<task>``, resumable); those episodes join the mix beside the demonstrations, so
-the piece also learns to recover from the states its own policy reaches. Each round takes its own
-``dagger_seed``; a later piece keeps the earlier rounds by linking their folders into its ``out/rollouts``.
+the piece also learns to recover from the states its own policy reaches. Each round has its own collection
+seed (``dagger_round_seed``: a rerun resumes the round its model's weights began, a new model takes the next
+seed); a later piece keeps the earlier rounds by linking their folders into its ``out/rollouts``.
 
 The preset (``configs/presets/<name>.yaml``) gives the tasks (``tasks``), the collection (``collect``,
 ``task_episodes``) and the stage overrides, as for the pipeline.
@@ -27,10 +28,11 @@ import time
 from pathlib import Path
 
 from ..config_files import load_preset, preset_names
+from .episodes import HELDOUT_SEED
 from .pipeline import collect_settings, stage_config, stage_difference
 from ..collectors.disk import write_text
 
-DAGGER_SEED = 3000  # the first DAgger round's collection seed (demonstrations: 0, evaluation: 1000, dagger: 2000)
+BASE_DAGGER_SEED = 3000  # the first round's collection seed (demonstrations: 0, evaluation: 1000, dagger: 2000)
 
 
 def link_mix(demos: Path, tasks: list[str], mix: Path, rollouts: Path | None = None) -> int:
@@ -40,7 +42,7 @@ def link_mix(demos: Path, tasks: list[str], mix: Path, rollouts: Path | None = N
 
     mix.mkdir(parents=True, exist_ok=True)
     folders = [(demos / task, task.split('-v')[0]) for task in tasks]
-    rounds = sorted(p for p in rollouts.iterdir() if p.is_dir()) if rollouts is not None and rollouts.is_dir() else []
+    rounds = sorted(p for p in rollouts.glob("dagger_*") if p.is_dir()) if rollouts is not None else []
     folders += [(r / task, f"{task.split('-v')[0]}_{r.name}") for r in rounds for task in tasks if (r / task).is_dir()]
     linked = 0
     for folder, name in folders:
@@ -53,6 +55,26 @@ def link_mix(demos: Path, tasks: list[str], mix: Path, rollouts: Path | None = N
             os.link(path, target)
             linked += 1
     return linked
+
+
+def dagger_round_seed(rollouts: Path, weights: str, seed: int | None = None) -> int:
+    """The collection seed of a piece's DAgger round (``rollouts/dagger_<seed>``): ``seed`` if given, else the
+    round already begun by the same weights (a rerun resumes it), else the one after the last round."""
+    from ..collectors.mcap_episodes import read_metadata
+
+    rounds = {}
+    for folder in rollouts.glob("dagger_*"):
+        if folder.name.removeprefix("dagger_").isdigit():
+            first = next(iter(sorted(folder.glob("*/episode_*.mcap"))), None)
+            weights_of = read_metadata(first).get("policy_weights") if first else None
+            rounds[int(folder.name.removeprefix("dagger_"))] = weights_of
+    if seed is None:
+        same = [s for s, w in sorted(rounds.items()) if w == weights]
+        seed = same[0] if same else max([*rounds, BASE_DAGGER_SEED - 1]) + 1
+    elif rounds.get(seed) not in (None, weights):
+        raise ValueError(f"{rollouts / f'dagger_{seed}'} holds rollouts of other weights ({rounds[seed][:12]}...): "
+                         "give another --dagger-seed, or none (the next free one)")
+    return seed
 
 
 def run_base(preset: str, out: str | Path, *, tasks: list[str] | None = None, episodes: int | None = None,
@@ -81,16 +103,25 @@ def run_base(preset: str, out: str | Path, *, tasks: list[str] | None = None, ep
         diff = stage_difference(cfg, done) if done is not None else None
         if diff:
             raise ValueError(f"{cfg.run.out} was trained with other settings: {diff}; use another --out")
-    policy, dagger_seed = configs[0][0].stage.init, DAGGER_SEED if dagger_seed is None else dagger_seed
+    policy = configs[0][0].stage.init
     if dagger_episodes < 0 or not 0.0 <= beta <= 1.0:
         raise ValueError(f"dagger episodes must be >= 0 and beta in [0, 1], got {dagger_episodes} and {beta}")
     if dagger_episodes:
         if not policy:
             raise ValueError("a DAgger round rolls out the model this piece continues: give 0:stage.init=MODEL")
         meta = read_meta(policy)  # a clear error for a folder that is no checkpoint, before any collection
-        if meta.get("extra", {}).get("stage") != 0 or meta.get("has_tokenizer"):
+        stage, memory = meta.get("extra", {}).get("stage"), bool(meta.get("has_tokenizer"))
+        if (stage, memory) != (0, False):
             raise ValueError(f"0:stage.init={policy}: a DAgger round of the base rolls out a memory-free stage 0 "
-                             f"model, got stage {meta.get('extra', {}).get('stage')}")
+                             f"model, got stage {stage} (memory tokenizer: {memory})")
+        if configs[0][0].data.target != "expert":
+            raise ValueError(f"a DAgger round trains on the expert's labels: data.target must be expert, got "
+                             f"{configs[0][0].data.target!r}")
+        dagger_seed = dagger_round_seed(out / "rollouts", meta.get("sha256", {}).get("model.safetensors"), dagger_seed)
+        demo_seed = load_preset(preset)["collect"].get("seed", 0)
+        if dagger_seed in (demo_seed, HELDOUT_SEED):
+            raise ValueError(f"--dagger-seed {dagger_seed} is the seed of the "
+                             f"{'demonstrations' if dagger_seed == demo_seed else 'held-out evaluation'}: give another")
     steps, began = [], time.perf_counter()
 
     def record(name, t0, **info):
@@ -110,7 +141,7 @@ def run_base(preset: str, out: str | Path, *, tasks: list[str] | None = None, ep
         result = collect_with_policy(CollectConfig(
             task=task, episodes=dagger_episodes, out=str(out / "rollouts" / f"dagger_{dagger_seed}" / task),
             workers=c["workers"], policy=policy, beta=beta, expert_labels=True, seed=dagger_seed,
-            image_size=c["image_size"], resume=True, progress=progress))
+            image_size=meta["model"]["image_size"], resume=True, progress=progress))
         record(f"dagger {task}", t0, episodes=dagger_episodes, written=len(result.written),
                successes=result.successes, restarts=len(result.restarts), policy=policy, beta=beta)
     t0 = time.perf_counter()

@@ -1,10 +1,12 @@
 """``nativemem curve``: time-to-success, held-out success against the CPU-hours of training behind each policy.
 
 Each point is one ``eval.json`` (``nativemem eval`` of a checkpoint); its x is the CPU-hours of the whole chain
-that trained the checkpoint: its own stage's training seconds times the CPU threads it trained with, plus every
-stage its ``stage.init`` started from (a shipped model adds the CPU-hours on its card). Checkpoints record their
-training seconds; for one from before they did, the time is estimated from its run's ``result.json`` at the
-run's average rate (and the point is marked estimated). One curve per task, written as PNG, JSON and Markdown.
+that trained the checkpoint: its own stage's CPU seconds (every run's training seconds times its threads and
+ranks, summed over resumes), plus every stage its ``stage.init`` started from (a shipped model adds the
+CPU-hours on its card). Only training counts: collections, DAgger rollouts and token caches are not in it.
+Checkpoints record their CPU seconds; for one from before they did, the time is estimated from its run's
+``result.json`` at the run's average rate (and the point is marked estimated). One curve per task, written as
+PNG, JSON and Markdown.
 """
 
 from __future__ import annotations
@@ -13,9 +15,7 @@ import json
 from pathlib import Path
 
 from ..collectors.disk import write_text
-from ..model.checkpoint import lineage
-
-CARD = "card.json"  # what ``nativemem ship`` writes beside a shipped model: its chain's CPU-hours
+from ..model.checkpoint import CARD_JSON, lineage
 
 
 def run_result(folder: Path) -> dict | None:
@@ -31,17 +31,22 @@ def cpu_hours(checkpoint: str | Path) -> tuple[float, bool]:
     """(CPU-hours of training behind ``checkpoint``, whether any part of it was estimated)."""
     hours, estimated = 0.0, False
     for folder, meta in lineage(checkpoint):
-        if (folder / CARD).is_file():  # a shipped model: its card counts its whole chain
-            return hours + float(json.loads((folder / CARD).read_text())["cpu_hours"]), estimated
+        if (folder / CARD_JSON).is_file():  # a shipped model: its card counts its whole chain
+            card = json.loads((folder / CARD_JSON).read_text())
+            return hours + float(card["cpu_hours"]), estimated or any(s.get("resumed") for s in card.get("chain", []))
         extra = meta.get("extra", {})
-        threads = extra.get("cpu_threads") or extra.get("train_config", {}).get("run", {}).get("threads", 1)
-        if extra.get("train_seconds") is not None:
-            hours += extra["train_seconds"] * threads / 3600
+        if extra.get("train_cpu_seconds") is not None:
+            hours += extra["train_cpu_seconds"] / 3600
             continue
         run = run_result(folder)
-        if not run or not run.get("steps_this_run") or extra.get("step") is None:
-            raise ValueError(f"{folder}: the checkpoint records no training time and no result.json of its run "
-                             f"is beside it ({folder.parent} or {folder.parent.parent}): its CPU-hours are unknown")
+        if extra.get("step") is None:
+            raise ValueError(f"{folder}: the checkpoint records neither its training time nor its step")
+        if not run or not run.get("steps_this_run"):
+            where = "its run's result.json records no steps_this_run" if run else (
+                f"no result.json of its run is beside it ({folder.parent} or {folder.parent.parent})")
+            raise ValueError(f"{folder}: the checkpoint records no training time and {where}: its CPU-hours are "
+                             "unknown")
+        threads = extra.get("train_config", {}).get("run", {}).get("threads", 1) * (run.get("world_size") or 1)
         hours += extra["step"] * run["seconds"] / run["steps_this_run"] * threads / 3600
         estimated = True
     return hours, estimated
@@ -53,13 +58,14 @@ def read_point(path: str | Path) -> dict:
     path = path / "eval.json" if path.is_dir() else path
     try:
         report = json.loads(path.read_text())
-        task, policy = report["task"], report["policy"]
+        point = {k: report[k] for k in ("task", "policy", "episodes", "success_rate", "ci_low", "ci_high")}
     except (OSError, ValueError, KeyError) as err:
-        raise ValueError(f"{path}: not an eval.json of nativemem eval ({err})") from err
-    hours, estimated = cpu_hours(policy)
-    return {"task": task, "policy": policy, "cpu_hours": round(hours, 3), "estimated": estimated,
-            "episodes": report["episodes"], "success_rate": report["success_rate"], "ci_low": report["ci_low"],
-            "ci_high": report["ci_high"], "eval": str(path)}
+        raise ValueError(f"{path}: not an eval.json of nativemem eval ({err!r})") from err
+    try:
+        hours, estimated = cpu_hours(point["policy"])
+    except (OSError, ValueError) as err:  # a relative policy path is read from where nativemem eval ran
+        raise ValueError(f"{path}: policy {point['policy']}: {err}") from err
+    return {**point, "cpu_hours": round(hours, 3), "estimated": estimated, "eval": str(path)}
 
 
 def curves(paths) -> dict[str, list[dict]]:

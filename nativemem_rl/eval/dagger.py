@@ -246,6 +246,11 @@ def run_dagger(cfg: DaggerConfig) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     saved = read_meta(cfg.policy)["extra"]["train_config"]
     demos = Path(json.loads((Path(saved["data"]["cache"]) / "manifest.json").read_text())["source"])
+    named = [p.name for p in episode_files(demos) if not p.stem.removeprefix("episode_").isdigit()]
+    if named:  # e.g. the mix of the base (episode_<task>_<index>.mcap): many tasks, not one task's chain
+        raise ValueError(f"{cfg.policy} was trained on {demos}, which holds {named[0]} (not episode_<index>.mcap): "
+                         "nativemem dagger continues a one-task dataset; the base takes its DAgger rounds from "
+                         "nativemem base --dagger-episodes")
     start, start_reused = _evaluate_once(cfg, cfg.policy, out / "eval_start")
     start_labels = json.loads((Path(saved["data"]["cache"]) / "manifest.json").read_text())["total_steps"]
     first = {"iteration": -1, "beta": None, "model": cfg.policy, "expert_labels": start_labels, **_scores(start)}

@@ -122,11 +122,11 @@ def training_seeds(checkpoint: str | Path) -> tuple[set[int], list[str]]:
     """Episode seeds of every dataset the checkpoint chain was trained on -> (seeds, manifests read).
 
     Follows ``stage.init`` back to the first checkpoint; raises if a training cache cannot be found."""
-    from ..model.checkpoint import lineage
+    from ..model.checkpoint import SEEDS_FILE, lineage
 
     seeds, manifests = set(), []
     for folder, meta in lineage(checkpoint):
-        shipped = folder / "training_seeds.json"  # a shipped model (nativemem ship): the seeds of its whole chain
+        shipped = folder / SEEDS_FILE  # a shipped model (nativemem ship): the seeds of its whole chain
         if shipped.is_file():
             manifests.append(str(shipped))
             seeds.update(s for values in json.loads(shipped.read_text())["seeds"].values() for s in values)

@@ -145,7 +145,8 @@ def write_untrained_stage1(cfg) -> Path:
     policy.init_memory_projection()
     folder = Path(cfg.run.out) / MODEL_DIR
     save_checkpoint(folder, policy, tokenizer, extra={"train_config": cfg.to_dict(), "stage": 1, "step": 0,
-                                                      "total_steps": 0, "complete": True, "untrained": True})
+                                                      "total_steps": 0, "complete": True, "untrained": True,
+                                                      "train_seconds": 0.0, "train_cpu_seconds": 0.0})
     write_text(Path(cfg.run.out) / "result.json", json.dumps({"stage": 1, "steps": 0, "model": str(folder)}))
     return folder
 

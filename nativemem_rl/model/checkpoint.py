@@ -43,6 +43,8 @@ from .policy import NativeMemPolicy
 FORMAT, VERSION = "nativemem-checkpoint", 1
 WEIGHTS, CONFIG, VOCABULARY = "model.safetensors", "config.json", "vocabulary.json"
 CHECKED = (WEIGHTS, VOCABULARY)  # the files whose SHA-256 config.json records
+# beside a shipped model (``nativemem ship``): the training seeds of its whole chain, and its card (CPU-hours)
+SEEDS_FILE, CARD_JSON = "training_seeds.json", "card.json"
 
 
 class CheckpointError(ValueError):

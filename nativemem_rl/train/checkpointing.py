@@ -56,14 +56,16 @@ class Checkpointer:
 
     def __init__(self, trainer: Trainer, cfg: TrainConfig, stage: StageModel, sampler: HistorySampler,
                  log: TrainLog, average: AveragedModel | None = None, ranks: Ranks = Ranks(),
-                 seconds_before: float | None = 0.0):
+                 before: dict | None = None):
         self.trainer, self.cfg, self.stage, self.average, self.ranks = trainer, cfg, stage, average, ranks
         self.sampler, self.log = sampler, log
         self.out = Path(cfg.run.out)
         self.saved: list[str] = []
-        # training time of this stage behind each checkpoint, over every resume (None: resumed from a
-        # checkpoint that did not record it); with the threads it gives the CPU-hours of time-to-success curves
-        self.seconds_before, self.began = seconds_before, time.perf_counter()
+        # the training time of this stage behind each checkpoint, summed over every resume (wall seconds, and
+        # CPU seconds: each run's seconds times its threads and ranks; None after a resume from a checkpoint that
+        # did not record them): the x of time-to-success curves
+        before = {"train_seconds": 0.0, "train_cpu_seconds": 0.0} if before is None else before
+        self.before, self.began = before, time.perf_counter()
 
     def __call__(self):
         step = self.trainer.collected_frames
@@ -75,12 +77,16 @@ class Checkpointer:
         return {"train_config": self.cfg.to_dict(), "stage": self.cfg.stage.stage, "step": step,
                 "commit": source_commit(),
                 "total_steps": self.cfg.optim.steps, "complete": step >= self.cfg.optim.steps,
-                "train_seconds": None if self.seconds_before is None
-                else round(self.seconds_before + time.perf_counter() - self.began, 1),
-                "cpu_threads": self.cfg.run.threads * self.ranks.world,
+                **self.train_time(),
                 "loss_recent": sum(recent) / len(recent) if recent else None,
                 "tokenizer_hash": weights_hash(self.stage.tokenizer) if self.stage.tokenizer is not None else None,
                 **({"token_cache": self.stage.info.get("token_cache")} if self.stage.memory == "cached" else {})}
+
+    def train_time(self) -> dict:
+        elapsed, cpus = time.perf_counter() - self.began, self.cfg.run.threads * self.ranks.world
+        wall, cpu = self.before.get("train_seconds"), self.before.get("train_cpu_seconds")
+        return {"train_seconds": None if wall is None else round(wall + elapsed, 1),
+                "train_cpu_seconds": None if cpu is None else round(cpu + elapsed * cpus, 1)}
 
     def save(self, step: int) -> Path:
         """Write ``checkpoints/step_N`` whole or not at all: it is filled under a temporary name and renamed,

@@ -171,8 +171,9 @@ def _train(cfg: TrainConfig, ranks: Ranks, rank_device: torch.device | None, *, 
             if average is not None:
                 average.update_parameters(modules)
 
-        seconds_before = read_meta(resume_from).get("extra", {}).get("train_seconds") if resume_from else 0.0
-        checkpointer = Checkpointer(trainer, cfg, stage, sampler, log, average, ranks, seconds_before)
+        extra = read_meta(resume_from).get("extra", {}) if resume_from else None
+        before = {k: extra.get(k) for k in ("train_seconds", "train_cpu_seconds")} if extra is not None else None
+        checkpointer = Checkpointer(trainer, cfg, stage, sampler, log, average, ranks, before)
         trainer.register_op("process_optim_batch", sample_loss_batch)
         trainer.register_op("post_optim", after_step)
         trainer.register_op("post_optim_complete_log", log)
