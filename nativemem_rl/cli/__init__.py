@@ -1,7 +1,8 @@
 """The ``nativemem`` command line: ``python -m nativemem_rl.cli VERB ...`` or the ``nativemem`` script.
 
 One module per group of verbs: ``data`` (quickstart, collect, dataset, tasks), ``train`` (train,
-cache-tokens, pipeline), ``eval`` (eval, dagger, experiment), ``tools`` (bench, diag); ``sb3-baseline``
+cache-tokens, pipeline, base), ``eval`` (eval, dagger, experiment, curve), ``tools`` (bench, diag, ship);
+``sb3-baseline``
 comes from ``nativemem_rl.baselines.sb3_baseline``. Each verb imports its implementation when it runs.
 """
 

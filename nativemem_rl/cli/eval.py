@@ -1,4 +1,4 @@
-"""``nativemem eval``, ``dagger`` and ``experiment``: held-out evaluation and what is built on it."""
+"""``nativemem eval``, ``dagger``, ``experiment`` and ``curve``: held-out evaluation and what is built on it."""
 
 from __future__ import annotations
 
