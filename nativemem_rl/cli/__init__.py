@@ -2,8 +2,7 @@
 
 One module per group of verbs: ``data`` (quickstart, collect, dataset, tasks), ``train`` (train,
 cache-tokens, pipeline, base), ``eval`` (eval, dagger, experiment, curve), ``tools`` (bench, diag, ship);
-``sb3-baseline``
-comes from ``nativemem_rl.baselines.sb3_baseline``. Each verb imports its implementation when it runs.
+``sb3-baseline`` comes from ``nativemem_rl.baselines.sb3_baseline``. Each verb imports its implementation when it runs.
 """
 
 from __future__ import annotations
