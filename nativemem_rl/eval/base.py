@@ -118,7 +118,8 @@ def run_base(preset: str, out: str | Path, *, tasks: list[str] | None = None, ep
             raise ValueError(f"a DAgger round trains on the expert's labels: data.target must be expert, got "
                              f"{configs[0][0].data.target!r}")
         dagger_seed = dagger_round_seed(out / "rollouts", meta.get("sha256", {}).get("model.safetensors"), dagger_seed)
-        demo_seed = load_preset(preset)["collect"].get("seed", 0)
+        rollout = collect_settings(preset, out, overrides, episodes)  # the demonstrations' workers and seed
+        demo_seed = rollout.get("seed", 0)
         if dagger_seed in (demo_seed, HELDOUT_SEED):
             raise ValueError(f"--dagger-seed {dagger_seed} is the seed of the "
                              f"{'demonstrations' if dagger_seed == demo_seed else 'held-out evaluation'}: give another")
@@ -137,10 +138,9 @@ def run_base(preset: str, out: str | Path, *, tasks: list[str] | None = None, ep
                successes=result.successes, restarts=len(result.restarts))
     for task in tasks if dagger_episodes else []:
         t0 = time.perf_counter()
-        c = collect_settings(preset, out, overrides, episodes, task)
         result = collect_with_policy(CollectConfig(
             task=task, episodes=dagger_episodes, out=str(out / "rollouts" / f"dagger_{dagger_seed}" / task),
-            workers=c["workers"], policy=policy, beta=beta, expert_labels=True, seed=dagger_seed,
+            workers=rollout["workers"], policy=policy, beta=beta, expert_labels=True, seed=dagger_seed,
             image_size=meta["model"]["image_size"], resume=True, progress=progress))
         record(f"dagger {task}", t0, episodes=dagger_episodes, written=len(result.written),
                successes=result.successes, restarts=len(result.restarts), policy=policy, beta=beta)

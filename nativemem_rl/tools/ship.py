@@ -23,6 +23,7 @@ from pathlib import Path
 from ..collectors.dataset import MANIFEST
 from ..model.checkpoint import CARD_JSON, CHECKED, CONFIG, SEEDS_FILE, file_sha256, lineage, read_meta, source_commit
 from ..collectors.disk import write_text
+from ..eval.curve import cpu_hours as chain_cpu_hours
 
 CARD_MD = "MODEL_CARD.md"
 MAX_BYTES = 25 * 2**20
@@ -60,12 +61,6 @@ def chain_data(checkpoint: str | Path) -> tuple[dict[str, list[int]], list[dict]
     return {t: sorted(v) for t, v in sorted(seeds.items())}, stages
 
 
-def training_cpu_hours(checkpoint: Path) -> tuple[float, bool]:
-    from ..eval.curve import cpu_hours
-
-    return cpu_hours(checkpoint)
-
-
 def ship(checkpoint: str | Path, dest: str | Path, *, name: str = "", evals=(), cpu_hours: float | None = None,
          commit: str | None = None, notes: str = "") -> dict:
     """Copy ``checkpoint`` to ``dest`` with its training seeds and model card; -> the card."""
@@ -87,7 +82,7 @@ def ship(checkpoint: str | Path, dest: str | Path, *, name: str = "", evals=(), 
     write_text(dest / SEEDS_FILE, json.dumps({"seeds": seeds}, indent=1))
     card = {"name": name or dest.name, "stage": meta["extra"].get("stage"), "model": meta.get("model"),
             "memory": meta["extra"]["train_config"].get("memory"), "commit": commit or meta["extra"].get("commit") or f"{source_commit()} (the shipping checkout: the checkpoint records no commit)",
-            "cpu_hours": round(cpu_hours if cpu_hours is not None else training_cpu_hours(checkpoint)[0], 2),
+            "cpu_hours": round(cpu_hours if cpu_hours is not None else chain_cpu_hours(checkpoint)[0], 2),
             "chain": chain, "evaluations": reports, "notes": notes}
     write_text(dest / CARD_JSON, json.dumps(card, indent=2))
     write_text(dest / CARD_MD, model_card(card))
