@@ -36,6 +36,9 @@ def test_the_base_trains_one_stage0_and_tokenizer_on_the_mix_of_every_task(base_
     assert read_meta(report["base"]) == read_meta(again["base"])
     with pytest.raises(ValueError, match=r"stage0 was trained with other settings: optim\.lr"):
         run_base("tiny", out, tasks=TASKS, episodes=2, overrides=["optim.lr=1e-2"], progress=False)
+    with pytest.raises(ValueError, match=r"finished base trained on other data \(episodes: .*'PickCube-v1': 2.* then"):
+        run_base("tiny", out, tasks=TASKS, episodes=3, stages=(0, 1), progress=False)  # before any collection
+    assert len(list((out / "demos" / "PickCube-v1").glob("episode_*.mcap"))) == 2
 
 
 def test_a_piece_with_a_dagger_round_adds_the_expert_labelled_rollouts_of_the_model_it_continues(base_run, tmp_path):
@@ -74,6 +77,8 @@ def test_a_piece_with_a_dagger_round_adds_the_expert_labelled_rollouts_of_the_mo
     assert [s["written"] for s in again["steps"] if s["step"].startswith("dagger")] == [0]
     assert sorted(p.name for p in (piece / "rollouts").iterdir()) == ["dagger_3000"]
     assert dagger_round_seed(piece / "rollouts", "other weights") == 3001
+    with pytest.raises(ValueError, match=r"other data \(dagger: \{'episodes': 1, 'beta': 0\.5, 'seed': 3000\} then"):
+        run_base("tiny", piece, tasks=tasks, episodes=2, dagger_episodes=2, overrides=init, progress=False)
     with pytest.raises(ValueError, match="dagger_3000 holds rollouts of other weights"):
         dagger_round_seed(piece / "rollouts", "other weights", 3000)
     # nativemem dagger continues one task's dataset; on the base's mix it says where the base's rounds are

@@ -15,6 +15,8 @@ the expert (the expert acts with probability ``beta``), and the expert labels ev
 the piece also learns to recover from the states its own policy reaches. Each round has its own collection
 seed (``dagger_round_seed``: a rerun resumes the round its model's weights began, a new model takes the next
 seed); a later piece keeps the earlier rounds by linking their folders into its ``out/rollouts``.
+``out/base.json`` records the data a finished piece trained on (episodes per task, the round's settings): a
+rerun that would add episodes to its cache is refused, as a rerun with other training settings is.
 
 The preset (``configs/presets/<name>.yaml``) gives the tasks (``tasks``), the collection (``collect``,
 ``task_episodes``) and the stage overrides, as for the pipeline.
@@ -123,6 +125,15 @@ def run_base(preset: str, out: str | Path, *, tasks: list[str] | None = None, ep
         if dagger_seed in (demo_seed, HELDOUT_SEED):
             raise ValueError(f"--dagger-seed {dagger_seed} is the seed of the "
                              f"{'demonstrations' if dagger_seed == demo_seed else 'held-out evaluation'}: give another")
+    data = {"episodes": {task: collect_settings(preset, out, overrides, episodes, task)["episodes"] for task in tasks},
+            **({"dagger": {"episodes": dagger_episodes, "beta": beta, "seed": dagger_seed}} if dagger_episodes else {})}
+    finished = out / "base.json"
+    if completed_model(configs[0][0].run.out) and finished.exists():  # adding episodes would change its cache
+        before = json.loads(finished.read_text()).get("data")
+        if before is not None and before != data:
+            changed = "; ".join(f"{k}: {before.get(k)} then, {data.get(k)} now" for k in sorted({*before, *data})
+                                if before.get(k) != data.get(k))
+            raise ValueError(f"{out} holds a finished base trained on other data ({changed}); use another --out")
     steps, began = [], time.perf_counter()
 
     def record(name, t0, **info):
@@ -156,7 +167,7 @@ def run_base(preset: str, out: str | Path, *, tasks: list[str] | None = None, ep
             (Path(cfg.run.out) / "result.json").read_text())
         record(f"stage{stage}", t0, steps=r.get("steps"), steps_per_s=r.get("steps_per_s"),
                loss_first=r.get("loss_first"), loss_last=r.get("loss_last"), model=r.get("model"))
-    report = {"preset": preset, "tasks": tasks, "out": str(out), "seconds": round(time.perf_counter() - began, 1),
+    report = {"preset": preset, "tasks": tasks, "out": str(out), "data": data, "seconds": round(time.perf_counter() - began, 1),
               "steps": steps, "base": str(out / "stage0" / "model"),
               **({"tokenizer": str(out / "stage1" / "model")} if 1 in stages else {})}
     write_text(out / "base.json", json.dumps(report, indent=2))
