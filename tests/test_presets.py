@@ -66,6 +66,15 @@ def test_the_base_preset_mixes_all_nine_tasks():
     assert base["collect"]["expert_labels"] and "data.target=expert" in base["common"]
 
 
+def test_the_base_tokenizer_trains_on_the_five_memory_tasks_without_grocery_checkout(tmp_path):
+    from nativemem_rl.envs import MEMORY_TASKS
+    from nativemem_rl.eval.pipeline import stage_config
+
+    s1, _ = stage_config(1, "base-cpu", tmp_path)
+    seen = [t for t in load_preset("base-cpu")["tasks"] if t not in s1.data.exclude_tasks]
+    assert sorted(seen) == sorted(t for t in MEMORY_TASKS if t != "GroceryCheckout-v1") and len(seen) == 5
+
+
 def test_the_files_are_the_checkout_copy():
     """One copy of each file: the checkout's configs/, which the package data maps (no nativemem_rl/configs/)."""
     assert config_file("presets/tiny.yaml") == ROOT / "configs" / "presets" / "tiny.yaml"

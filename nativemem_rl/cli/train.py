@@ -121,7 +121,8 @@ def add_training_verbs(sub) -> None:
     p.add_argument("--tasks", nargs="+", help="tasks of the mix (default: the preset's)")
     p.add_argument("--episodes", type=int, help="demonstrations per task (default: the preset's)")
     p.add_argument("--stages", type=int, nargs="+", default=[0], choices=[0, 1],
-                   help="0: the base; 0 1: also the memory tokenizer on the same mix (GroceryCheckout held out)")
+                   help="0: the base; 0 1: also the memory tokenizer on the memory tasks of the mix (the preset's "
+                        "stage 1 keys; base-cpu: five, GroceryCheckout held out)")
     p.add_argument("overrides", nargs="*", metavar="key=value",
                    help="applied to every stage, e.g. run.threads=1; N:key=value to stage N only, e.g. "
                    "0:optim.steps=18000 0:stage.init=models/base (continue the shipped base)")

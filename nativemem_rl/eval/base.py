@@ -5,7 +5,8 @@ it collects every task's expert demonstrations (``out/demos/<task>``, resumable)
 folder (``out/mix/episode_<task>_NNNNNN.mcap``, hard links: no copy), builds the dataset cache of the mix
 (``out/cache``) and trains stage 0 on it (``out/stage0``, resumable, refused if a finished one was trained
 with other settings). With ``stages=(0, 1)`` it also trains the memory tokenizer (stage 1) on the same mix,
-which holds GroceryCheckout out (``configs/train/stage1.yaml``), once for all tasks. A task is then
+once for all tasks, without the tasks its stage 1 keys exclude (``base-cpu``: the five memory tasks other than
+GroceryCheckout). A task is then
 converted with ``nativemem pipeline --task T --from out/stage0/model`` (or ``--tokenizer out/stage1/model``).
 
 A long base is trained in pieces, each continuing the last (``0:stage.init=MODEL``). A piece may add a DAgger
