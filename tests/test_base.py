@@ -138,4 +138,25 @@ def test_a_shipped_model_keeps_its_held_out_check_without_the_run_folders(base_r
                  "--num-envs", "1", "--max-episode-steps", "5", "--out", str(tmp_path / "e")]) == 2
     err = capsys.readouterr().err
     assert "reuses" in err and "training_seeds.json" in err, err  # seed 0: the training episodes, refused
+
     assert main(["ship", report["base"], str(shipped)]) == 2 and "not empty" in capsys.readouterr().err
+
+
+def test_a_shipped_tokenizer_lists_the_tasks_its_stage_trained_on_not_the_whole_cache(base_run, tmp_path):
+    """Stage 1 may leave tasks of the base's mix out (base-cpu: GroceryCheckout and the ManiSkill tasks); the
+    card's row of that stage names the tasks it trained on. Made here by editing the recorded setting of a
+    copy of the tiny tokenizer (its mix has no task the tiny preset leaves out)."""
+    import shutil
+
+    from nativemem_rl.tools.ship import chain_data
+
+    out, report = base_run
+    tokenizer = tmp_path / "tokenizer"
+    shutil.copytree(report["tokenizer"], tokenizer)
+    config = json.loads((tokenizer / "config.json").read_text())
+    config["extra"]["train_config"]["data"]["exclude_tasks"] = ["PickCube-v1"]
+    (tokenizer / "config.json").write_text(json.dumps(config))
+    seeds, chain = chain_data(tokenizer)
+    assert [(row["stage"], row["tasks"], row["episodes"]) for row in chain] == [
+        (1, ["PutBackBlock-v1"], 2), (0, TASKS, 4)]
+    assert sorted(seeds) == TASKS  # the held-out check still covers every episode of the shared cache

@@ -47,8 +47,10 @@ def chain_data(checkpoint: str | Path) -> tuple[dict[str, list[int]], list[dict]
             raise FileNotFoundError(f"{folder} was trained on {manifest.parent}, which is not there: its training "
                                     "seeds cannot be recorded")
         files = json.loads(manifest.read_text())["files"]
-        for f in files:
+        for f in files:  # every episode of the cache: a stage that left a task out still shares its dataset
             seeds.setdefault(f["task"], set()).add(int(f["seed"]))
+        excluded = set(cfg.get("data", {}).get("exclude_tasks") or ())
+        files = [f for f in files if f["task"] not in excluded]  # the chain row: what this stage trained on
         result = folder.parent / "result.json"
         run = json.loads(result.read_text()) if result.is_file() else {}
         threads = int(cfg.get("run", {}).get("threads", 1))
