@@ -126,7 +126,8 @@ def run_base(preset: str, out: str | Path, *, tasks: list[str] | None = None, ep
         if dagger_seed in (demo_seed, HELDOUT_SEED):
             raise ValueError(f"--dagger-seed {dagger_seed} is the seed of the "
                              f"{'demonstrations' if dagger_seed == demo_seed else 'held-out evaluation'}: give another")
-    data = {"episodes": {task: collect_settings(preset, out, overrides, episodes, task)["episodes"] for task in tasks},
+    collection = {task: collect_settings(preset, out, overrides, episodes, task) for task in tasks}
+    data = {"episodes": {task: c["episodes"] for task, c in collection.items()},
             **({"dagger": {"episodes": dagger_episodes, "beta": beta, "seed": dagger_seed}} if dagger_episodes else {})}
     finished = out / "base.json"
     if completed_model(configs[0][0].run.out) and finished.exists():  # adding episodes would change its cache
@@ -143,7 +144,7 @@ def run_base(preset: str, out: str | Path, *, tasks: list[str] | None = None, ep
 
     for task in tasks:
         t0 = time.perf_counter()
-        c = collect_settings(preset, out, overrides, episodes, task)
+        c = collection[task]
         result = collect(CollectConfig(task=task, out=str(out / "demos" / task), obs_mode="rgb", resume=True,
                                        progress=progress, **c))
         record(f"collect {task}", t0, episodes=c["episodes"], written=len(result.written),
