@@ -416,6 +416,7 @@ class EpisodeDataset:
         return self.data[start:start + length]
 
 
+
 def history_indices(rows: TensorDictBase, starts: torch.Tensor, *, update_every: int, capacity: int,
                     pin_first: bool = True):
     """Storage indices of the memory frames of each sampled row, as stage 2 reads them.
@@ -439,6 +440,19 @@ def history_indices(rows: TensorDictBase, starts: torch.Tensor, *, update_every:
     mask = torch.cat([torch.ones_like(step, dtype=torch.bool)[:, None], recent < count[:, None]], 1)
     index = torch.where(mask, start[:, None] + frames, torch.full_like(frames, -1))
     return index, mask
+
+
+def drawn_episodes(manifest: dict, exclude_tasks=()) -> list[int]:
+    """Indices of a cache's episodes a run draws from: every one but those of ``exclude_tasks``."""
+    return [i for i, f in enumerate(manifest["files"]) if not task_matches(f["task"], exclude_tasks)]
+
+
+def trained_on(manifest: dict, exclude_tasks=()) -> dict:
+    """What a run with ``exclude_tasks`` trains on (tasks, episodes, rows), recorded in its checkpoints: a cache
+    that grows later (DAgger adds each iteration's rollouts to one) does not change what they saw."""
+    files = [manifest["files"][i] for i in drawn_episodes(manifest, exclude_tasks)]
+    return {"tasks": sorted({f["task"] for f in files}), "episodes": len(files),
+            "rows": sum(int(f["length"]) for f in files)}
 
 
 def task_matches(task: str, names) -> bool:
@@ -576,7 +590,7 @@ def step_buffer(dataset: EpisodeDataset, *, batch_size: int, schedule=None, upda
     capacity = window + 1 if window is not None else pick(capacity, "capacity", None)
     if update_every is None or capacity is None:
         raise TypeError("step_buffer needs the memory rate and size: schedule=, or update_every= and capacity=")
-    keep = [i for i, f in enumerate(dataset.manifest["files"]) if not task_matches(f["task"], exclude_tasks)]
+    keep = drawn_episodes(dataset.manifest, exclude_tasks)
     if not keep:
         raise ValueError(f"data.exclude_tasks {list(exclude_tasks)} leaves no episode in {dataset.path}")
     rows = torch.cat([torch.arange(int(dataset.starts[i]), int(dataset.starts[i] + dataset.lengths[i]))

@@ -145,18 +145,56 @@ def test_a_shipped_model_keeps_its_held_out_check_without_the_run_folders(base_r
 def test_a_shipped_tokenizer_lists_the_tasks_its_stage_trained_on_not_the_whole_cache(base_run, tmp_path):
     """Stage 1 may leave tasks of the base's mix out (base-cpu: GroceryCheckout and the ManiSkill tasks); the
     card's row of that stage names the tasks it trained on. Made here by editing the recorded setting of a
-    copy of the tiny tokenizer (its mix has no task the tiny preset leaves out)."""
+    copy of the tiny tokenizer (its mix has no task the tiny preset leaves out) and taking out its record of
+    the data, as a checkpoint from before that record has none."""
     import shutil
 
     from nativemem_rl.tools.ship import chain_data
 
     out, report = base_run
+    assert read_meta(report["tokenizer"])["extra"]["dataset"] == {"tasks": TASKS, "episodes": 4, "rows": len(
+        EpisodeDataset(out / "cache"))}  # what the stage trained on, recorded when it trained
     tokenizer = tmp_path / "tokenizer"
     shutil.copytree(report["tokenizer"], tokenizer)
     config = json.loads((tokenizer / "config.json").read_text())
     config["extra"]["train_config"]["data"]["exclude_tasks"] = ["PickCube-v1"]
+    del config["extra"]["dataset"]
     (tokenizer / "config.json").write_text(json.dumps(config))
     seeds, chain = chain_data(tokenizer)
     assert [(row["stage"], row["tasks"], row["episodes"]) for row in chain] == [
         (1, ["PutBackBlock-v1"], 2), (0, TASKS, 4)]
     assert sorted(seeds) == TASKS  # the held-out check still covers every episode of the shared cache
+
+
+def test_a_card_row_keeps_the_data_its_stage_saw_when_the_cache_grows_after_it(base_run, tmp_path):
+    """DAgger adds each iteration's rollouts to one cache, so a cache read at shipping time can hold episodes
+    an earlier iteration never saw. The row comes from the checkpoint's own record; one without the record
+    says that its counts are an upper bound. The grown cache is a copy of the real manifest with one more
+    episode listed."""
+    import shutil
+
+    from nativemem_rl.tools.ship import chain_data, model_card
+
+    out, report = base_run
+    cache = tmp_path / "cache"
+    cache.mkdir()
+    listing = json.loads((out / "cache" / "manifest.json").read_text())
+    listing["files"].append({**listing["files"][-1], "seed": 10**6})
+    base = tmp_path / "stage0"
+    shutil.copytree(report["base"], base)
+    config = json.loads((base / "config.json").read_text())
+    config["extra"]["train_config"]["data"]["cache"] = str(cache)
+    (base / "config.json").write_text(json.dumps(config))
+    (cache / "manifest.json").write_text(json.dumps(listing))
+    os.utime(base / "config.json", (1, 1))  # trained before the cache grew
+    seeds, [row] = chain_data(base)
+    assert (row["episodes"], "cache_grown_since" in row) == (4, False)
+    assert 10**6 in seeds[listing["files"][-1]["task"]]  # the held-out check refuses the added episode too
+    del config["extra"]["dataset"]
+    (base / "config.json").write_text(json.dumps(config))
+    os.utime(base / "config.json", (1, 1))
+    seeds, [row] = chain_data(base)
+    assert (row["episodes"], row["cache_grown_since"]) == (5, True)
+    card = {"name": "b", "notes": "", "stage": 0, "commit": "c", "cpu_hours": 0, "model": {}, "memory": {},
+            "chain": [{**row, "resumed": False}], "evaluations": []}
+    assert "| at most 5 | at most " in model_card(card)

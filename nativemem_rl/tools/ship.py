@@ -20,7 +20,7 @@ import json
 import shutil
 from pathlib import Path
 
-from ..collectors.dataset import MANIFEST
+from ..collectors.dataset import MANIFEST, trained_on
 from ..model.checkpoint import CARD_JSON, CHECKED, CONFIG, SEEDS_FILE, file_sha256, lineage, read_meta, source_commit
 from ..collectors.disk import write_text
 from ..eval.curve import cpu_hours as chain_cpu_hours
@@ -46,18 +46,23 @@ def chain_data(checkpoint: str | Path) -> tuple[dict[str, list[int]], list[dict]
         if not manifest.is_file():
             raise FileNotFoundError(f"{folder} was trained on {manifest.parent}, which is not there: its training "
                                     "seeds cannot be recorded")
-        files = json.loads(manifest.read_text())["files"]
-        for f in files:  # every episode of the cache: a stage that left a task out still shares its dataset
+        listing = json.loads(manifest.read_text())
+        for f in listing["files"]:  # every episode of the cache: a stage that left a task out still shares its dataset
             seeds.setdefault(f["task"], set()).add(int(f["seed"]))
-        excluded = set(cfg.get("data", {}).get("exclude_tasks") or ())
-        files = [f for f in files if f["task"] not in excluded]  # the chain row: what this stage trained on
+        # the chain row: what this stage trained on, as its checkpoint recorded it; a checkpoint from before
+        # that record is read from the cache as it is now (so "grown" where the cache changed after it)
+        trained = meta.get("extra", {}).get("dataset")
+        grown = False
+        if trained is None:
+            excluded = cfg.get("data", {}).get("exclude_tasks") or ()
+            trained = trained_on(listing, excluded)
+            grown = manifest.stat().st_mtime > (folder / CONFIG).stat().st_mtime
         result = folder.parent / "result.json"
         run = json.loads(result.read_text()) if result.is_file() else {}
         threads = int(cfg.get("run", {}).get("threads", 1))
         stages.append({"checkpoint": str(folder), "stage": meta.get("extra", {}).get("stage"),
                        "steps": meta.get("extra", {}).get("step"), "dataset": str(manifest.parent),
-                       "tasks": sorted({f["task"] for f in files}), "episodes": len(files),
-                       "rows": sum(int(f["length"]) for f in files),
+                       **trained, **({"cache_grown_since": True} if grown else {}),
                        "cpu_hours_last_run": round(run.get("seconds", 0) * threads / 3600, 2),
                        "resumed": bool(run.get("resumed_from"))})
     return {t: sorted(v) for t, v in sorted(seeds.items())}, stages
@@ -101,14 +106,22 @@ def _evaluation(report: dict, dest: Path) -> dict:
                                        "seed", "query_every", "sampling", "task_kwargs")} | {"command": command}
 
 
+def _count(stage: dict, key: str) -> str:
+    return f"at most {stage[key]}" if stage.get("cache_grown_since") else str(stage[key])
+
+
 def model_card(card: dict) -> str:
     lines = [f"# {card['name']}", "", card["notes"] or "", "",
              f"- stage {card['stage']}; trained at commit `{card['commit']}`; {card['cpu_hours']} CPU-hours in all",
              f"- model: {json.dumps(card['model'])}", f"- memory schedule: {json.dumps(card['memory'])}", "",
              "## Training chain", "", "| stage | steps | tasks | episodes | rows | CPU-hours (last run) |",
              "|---|---|---|---|---|---|"]
-    lines += [f"| {s['stage']} | {s['steps']} | {', '.join(s['tasks'])} | {s['episodes']} | {s['rows']} | "
-              f"{s['cpu_hours_last_run']}{' (resumed)' if s['resumed'] else ''} |" for s in card["chain"]]
+    lines += [f"| {s['stage']} | {s['steps']} | {', '.join(s['tasks'])} | {_count(s, 'episodes')} | "
+              f"{_count(s, 'rows')} | {s['cpu_hours_last_run']}{' (resumed)' if s['resumed'] else ''} |"
+              for s in card["chain"]]
+    if any(s.get("cache_grown_since") for s in card["chain"]):
+        lines += ["", "\"At most\": the checkpoint predates the record of its data, and its cache grew after it "
+                  "was trained (a DAgger run adds each iteration's rollouts to one cache)."]
     lines += ["", "## Evaluations", ""]
     lines += [f"- {e['task']}: success {e['success_rate']:.1%} over {e['episodes']} held-out episodes (95% Wilson "
               f"interval {e['ci_low']:.1%} - {e['ci_high']:.1%}); `{e['command']}`" for e in card["evaluations"]] \

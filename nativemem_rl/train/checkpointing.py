@@ -56,8 +56,9 @@ class Checkpointer:
 
     def __init__(self, trainer: Trainer, cfg: TrainConfig, stage: StageModel, sampler: HistorySampler,
                  log: TrainLog, average: AveragedModel | None = None, ranks: Ranks = Ranks(),
-                 before: dict | None = None):
+                 before: dict | None = None, dataset: dict | None = None):
         self.trainer, self.cfg, self.stage, self.average, self.ranks = trainer, cfg, stage, average, ranks
+        self.dataset = dataset  # collectors.dataset.trained_on: the tasks, episodes and rows this stage trains on
         self.sampler, self.log = sampler, log
         self.out = Path(cfg.run.out)
         self.saved: list[str] = []
@@ -80,7 +81,8 @@ class Checkpointer:
                 **self.train_time(),
                 "loss_recent": sum(recent) / len(recent) if recent else None,
                 "tokenizer_hash": weights_hash(self.stage.tokenizer) if self.stage.tokenizer is not None else None,
-                **({"token_cache": self.stage.info.get("token_cache")} if self.stage.memory == "cached" else {})}
+                **({"token_cache": self.stage.info.get("token_cache")} if self.stage.memory == "cached" else {}),
+                **({"dataset": self.dataset} if self.dataset else {})}
 
     def train_time(self) -> dict:
         elapsed, cpus = time.perf_counter() - self.began, self.cfg.run.threads * self.ranks.world

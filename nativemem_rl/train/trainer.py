@@ -79,7 +79,7 @@ def train(cfg: TrainConfig, *, evaluate: Evaluate | None = None, given_model: di
 
 def _train(cfg: TrainConfig, ranks: Ranks, rank_device: torch.device | None, *, evaluate: Evaluate | None,
            given_model: dict | None, stop_after: int | None) -> dict:
-    from ..collectors.dataset import EpisodeDataset
+    from ..collectors.dataset import EpisodeDataset, trained_on
     from ..collectors.folder_lock import lock_folder
 
     out = Path(cfg.run.out)
@@ -173,7 +173,8 @@ def _train(cfg: TrainConfig, ranks: Ranks, rank_device: torch.device | None, *, 
 
         extra = read_meta(resume_from).get("extra", {}) if resume_from else None
         before = {k: extra.get(k) for k in ("train_seconds", "train_cpu_seconds")} if extra is not None else None
-        checkpointer = Checkpointer(trainer, cfg, stage, sampler, log, average, ranks, before)
+        checkpointer = Checkpointer(trainer, cfg, stage, sampler, log, average, ranks, before,
+                                    dataset=trained_on(dataset.manifest, cfg.data.exclude_tasks))
         trainer.register_op("process_optim_batch", sample_loss_batch)
         trainer.register_op("post_optim", after_step)
         trainer.register_op("post_optim_complete_log", log)
