@@ -416,7 +416,6 @@ class EpisodeDataset:
         return self.data[start:start + length]
 
 
-
 def history_indices(rows: TensorDictBase, starts: torch.Tensor, *, update_every: int, capacity: int,
                     pin_first: bool = True):
     """Storage indices of the memory frames of each sampled row, as stage 2 reads them.
