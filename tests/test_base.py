@@ -138,7 +138,6 @@ def test_a_shipped_model_keeps_its_held_out_check_without_the_run_folders(base_r
                  "--num-envs", "1", "--max-episode-steps", "5", "--out", str(tmp_path / "e")]) == 2
     err = capsys.readouterr().err
     assert "reuses" in err and "training_seeds.json" in err, err  # seed 0: the training episodes, refused
-
     assert main(["ship", report["base"], str(shipped)]) == 2 and "not empty" in capsys.readouterr().err
 
 
