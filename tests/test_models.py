@@ -37,3 +37,13 @@ def test_a_shipped_model_loads_and_its_card_names_commit_data_and_eval_commands(
     seeds, sources = training_seeds(model)  # what the evaluator refuses to evaluate on
     assert seeds == {s for task_seeds in per_task.values() for s in task_seeds}
     assert sources == [str(model / "training_seeds.json")]
+
+
+@pytest.mark.skipif(not (MODELS / "tokenizer").is_dir(), reason="no shipped tokenizer")
+def test_a_conversion_from_the_shipped_tokenizer_names_the_base_it_holds():
+    """A shipped checkpoint's chain paths are cleared (they named the training machine's folders), so the
+    conversion's given stage 0 is the base inside the tokenizer, and says so."""
+    from nativemem_rl.eval.pipeline import _given_stages
+
+    tokenizer = str(MODELS / "tokenizer")
+    assert _given_stages(None, tokenizer) == {0: f"(the base inside {tokenizer})", 1: tokenizer}

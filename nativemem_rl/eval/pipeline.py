@@ -247,9 +247,9 @@ def _given_stages(base: str | None, tokenizer: str | None) -> dict[int, str]:
     if base and tokenizer:
         raise ValueError("give --from (a stage 0 base) or --tokenizer (a stage 1 model), not both: a tokenizer "
                          "already holds the base it was trained on")
-    if tokenizer:  # its own base, as recorded
+    if tokenizer:  # its own base, as recorded; a shipped tokenizer's record is cleared, its base is inside it
         init = read_meta(tokenizer).get("extra", {}).get("train_config", {}).get("stage", {}).get("init", "")
-        given = {0: init or "(not recorded)", 1: tokenizer}
+        given = {0: init or f"(the base inside {tokenizer})", 1: tokenizer}
     else:
         given = {0: base} if base else {}
     for stage, path in given.items():
