@@ -3,6 +3,7 @@ from it (``nativemem pipeline --from`` / ``--tokenizer``), at the tiny preset on
 
 import json
 import os
+from pathlib import Path
 
 import pytest
 
@@ -197,3 +198,17 @@ def test_a_card_row_keeps_the_data_its_stage_saw_when_the_cache_grows_after_it(b
     card = {"name": "b", "notes": "", "stage": 0, "commit": "c", "cpu_hours": 0, "model": {}, "memory": {},
             "chain": [{**row, "resumed": False}], "evaluations": []}
     assert "| at most 5 | at most " in model_card(card)
+
+
+def test_a_no_memory_evaluation_on_a_card_keeps_its_flag_in_the_command():
+    """A card may list the shipped model's ablation beside its own score; its command must reproduce that
+    ablation, not the memory-on number. The report is the fields an eval.json holds."""
+    from nativemem_rl.tools.ship import _evaluation, model_card
+
+    report = {"task": "PutBackBlock-v1", "episodes": 50, "success_rate": 0.0, "ci_low": 0.0, "ci_high": 0.07,
+              "stage_success": {}, "seed": 1000, "query_every": 4, "sampling": "deterministic", "task_kwargs": {}}
+    with_memory, without = (_evaluation(report | {"memory": m}, Path("models/m")) for m in (True, False))
+    assert not with_memory["command"].endswith("--no-memory") and without["command"].endswith(" --no-memory")
+    card = {"name": "m", "notes": "", "stage": 2, "commit": "c", "cpu_hours": 0, "model": {}, "memory": {},
+            "chain": [], "evaluations": [with_memory, without]}
+    assert "- PutBackBlock-v1 without its memory: success 0.0%" in model_card(card)

@@ -101,9 +101,10 @@ def _evaluation(report: dict, dest: Path) -> dict:
     limit = (report.get("task_kwargs") or {}).get("max_episode_steps")
     command = (f"nativemem eval --policy {dest} --task {report['task']} --episodes {report['episodes']} "
                f"--seed {report['seed']} --query-every {report['query_every']} --sampling {report['sampling']}"
-               + (f" --max-episode-steps {limit}" if limit else ""))
+               + (f" --max-episode-steps {limit}" if limit else "")
+               + (" --no-memory" if report.get("memory") is False else ""))  # an ablation of the shipped model
     return {k: report.get(k) for k in ("task", "episodes", "success_rate", "ci_low", "ci_high", "stage_success",
-                                       "seed", "query_every", "sampling", "task_kwargs")} | {"command": command}
+                                       "seed", "query_every", "sampling", "task_kwargs", "memory")} | {"command": command}
 
 
 def _count(stage: dict, key: str) -> str:
@@ -123,7 +124,7 @@ def model_card(card: dict) -> str:
         lines += ["", "\"At most\": the checkpoint predates the record of its data, and its cache grew after it "
                   "was trained (a DAgger run adds each iteration's rollouts to one cache)."]
     lines += ["", "## Evaluations", ""]
-    lines += [f"- {e['task']}: success {e['success_rate']:.1%} over {e['episodes']} held-out episodes (95% Wilson "
+    lines += [f"- {e['task']}{' without its memory' if e.get('memory') is False else ''}: success {e['success_rate']:.1%} over {e['episodes']} held-out episodes (95% Wilson "
               f"interval {e['ci_low']:.1%} - {e['ci_high']:.1%}); `{e['command']}`" for e in card["evaluations"]] \
         or ["- none recorded"]
     return "\n".join(lines) + "\n"
