@@ -104,7 +104,8 @@ def _evaluation(report: dict, dest: Path) -> dict:
                + (f" --max-episode-steps {limit}" if limit else "")
                + (" --no-memory" if report.get("memory") is False else ""))  # an ablation of the shipped model
     return {k: report.get(k) for k in ("task", "episodes", "success_rate", "ci_low", "ci_high", "stage_success",
-                                       "seed", "query_every", "sampling", "task_kwargs", "memory")} | {"command": command}
+                                       "seed", "query_every", "sampling", "task_kwargs", "memory")} \
+        | {"command": command}
 
 
 def _count(stage: dict, key: str) -> str:
@@ -124,8 +125,9 @@ def model_card(card: dict) -> str:
         lines += ["", "\"At most\": the checkpoint predates the record of its data, and its cache grew after it "
                   "was trained (a DAgger run adds each iteration's rollouts to one cache)."]
     lines += ["", "## Evaluations", ""]
-    lines += [f"- {e['task']}{' without its memory' if e.get('memory') is False else ''}: success {e['success_rate']:.1%} over {e['episodes']} held-out episodes (95% Wilson "
-              f"interval {e['ci_low']:.1%} - {e['ci_high']:.1%}); `{e['command']}`" for e in card["evaluations"]] \
+    lines += [f"- {e['task']}{' without its memory' if e.get('memory') is False else ''}: success "
+              f"{e['success_rate']:.1%} over {e['episodes']} held-out episodes (95% Wilson interval "
+              f"{e['ci_low']:.1%} - {e['ci_high']:.1%}); `{e['command']}`" for e in card["evaluations"]] \
         or ["- none recorded"]
     return "\n".join(lines) + "\n"
 
