@@ -13,6 +13,9 @@ BUTTON_NAMES = ("red", "green", "blue")
 GRID_X = (-0.04, 0.03, 0.10)
 GRID_Y = (-0.11, 0.0, 0.11)
 CELL_JITTER = 0.01
+# Each button named as the instructions name it -> the first of its x, y columns in the task's scene labels
+# (``button_xy``, the only scene-label field, by colour): the grounding read-out's phrases and targets.
+BUTTON_REFERENTS = {f"{name} button": 2 * i for i, name in enumerate(BUTTON_NAMES)}
 
 
 def place_buttons(env: MemoryTaskEnv, env_idx: torch.Tensor) -> None:
@@ -61,6 +64,7 @@ class ClickButtonsEnv(MemoryTaskEnv):
 
     BASE_STEPS = 240
     TASK_STATE = ("button_xy", "order")
+    SCENE_REFERENTS = BUTTON_REFERENTS
     DELAYS_PER_EPISODE = 3
 
     def _load_scene(self, options: dict):

@@ -6,7 +6,7 @@ import torch
 
 from mani_skill.utils.registration import register_env
 
-from .click_buttons import place_buttons
+from .click_buttons import BUTTON_REFERENTS, place_buttons
 from .common import BUTTON_HALF, BUTTON_HALF_HEIGHT, HIDDEN_Z, MemoryTaskEnv
 
 BUTTON_COLOR = (0.55, 0.45, 0.12, 1.0)  # dull amber, the same for all three
@@ -49,6 +49,7 @@ class ClickButtonsHardEnv(MemoryTaskEnv):
 
     BASE_STEPS = 240 + CUE_STEPS
     TASK_STATE = ("button_xy", "order")  # the light show follows from order and elapsed_steps
+    SCENE_REFERENTS = BUTTON_REFERENTS
     DELAYS_PER_EPISODE = 3
 
     def _load_scene(self, options: dict):

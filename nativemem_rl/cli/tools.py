@@ -8,7 +8,7 @@ from pathlib import Path
 
 from nativemem_rl.tools.bench import BENCHMARKS, load_benchmark, machine
 from nativemem_rl.tools.bench_report import lscpu, markdown, plot
-from nativemem_rl.tools.diag_args import state_bc_arguments
+from nativemem_rl.tools.diag_args import instruction_arguments, state_bc_arguments
 from nativemem_rl.collectors.disk import write_text
 
 
@@ -68,6 +68,11 @@ def add_bench_verb(sub) -> None:
 
 def diag_cmd(args) -> int:
     """Diagnostics that explain a result, each printing and writing its own report."""
+    if args.diagnostic == "instruction":
+        from nativemem_rl.tools import instruction_use
+
+        instruction_use.run(args)
+        return 0
     from nativemem_rl.tools import diag
 
     diag.state_bc(args)
@@ -82,6 +87,10 @@ def add_diag_verb(sub) -> None:
              "recorded progress) and evaluates them closed loop on held-out episodes")
     state_bc_arguments(names.add_parser("state-bc", help=about, description=about))
     names.choices["state-bc"].set_defaults(func=diag_cmd)
+    about = ("does a policy act on its instruction? On recorded rows, its action chunk with the episode's "
+             "instruction against another of the same task, and each one's distance to the expert's chunk")
+    instruction_arguments(names.add_parser("instruction", help=about, description=about))
+    names.choices["instruction"].set_defaults(func=diag_cmd)
 
 
 def ship_cmd(args) -> int:

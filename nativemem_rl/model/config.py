@@ -56,6 +56,8 @@ class NativeMemConfig:
     progress_classes: int = 0            # > 0: a linear read-out of the backbone's memory tokens predicts the
                                          # task stage reached so far (one of this many), trained with
                                          # stage.progress_weight from stage 1 on; 0 = none
+    grounding_head: bool = False         # a linear read-out of the backbone's word tokens predicts where the
+                                         # object a phrase names is (stage.grounding_weight); needs scene_dim
 
     def __post_init__(self):
         self.views = tuple(self.views)

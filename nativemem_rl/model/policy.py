@@ -105,17 +105,21 @@ class NativeMemPolicy(VLAWrapperBase):
             self.scene_in = nn.Linear(cfg.scene_dim, width)
         if cfg.progress_classes:
             self.add_progress_head(cfg.progress_classes)
+        if cfg.grounding_head:
+            self.add_grounding_head()
         self._update_keys()
 
     # -- parameters by role (the losses freeze by these groups) ----------------------
     def parameter_groups(self) -> dict[str, list[tuple[str, nn.Parameter]]]:
-        """``vision`` (VLA encoder), ``memory`` (W_mem, b_mem), ``head``, ``scene`` and ``progress`` (the
-        read-outs, if any), ``backbone`` (everything else)."""
-        groups = {"vision": [], "memory": [], "head": [], "scene": [], "progress": [], "backbone": []}
+        """``vision`` (VLA encoder), ``memory`` (W_mem, b_mem), ``head``, ``scene``, ``progress`` and
+        ``grounding`` (the read-outs, if any), ``backbone`` (everything else)."""
+        groups = {"vision": [], "memory": [], "head": [], "scene": [], "progress": [], "grounding": [],
+                  "backbone": []}
         for name, param in self.named_parameters():
             root = name.split(".")[0]
             group = {"vision": "vision", "w_mem": "memory", "b_mem": "memory", "head": "head",
-                     "scene_head": "scene", "progress_head": "progress"}.get(root, "backbone")
+                     "scene_head": "scene", "progress_head": "progress",
+                     "grounding_head": "grounding"}.get(root, "backbone")
             groups[group].append((name, param))
         return groups
 
@@ -290,6 +294,31 @@ class NativeMemPolicy(VLAWrapperBase):
         pooled = (context[:, start:] * mem_valid[..., None]).sum(1) / mem_valid.sum(1, keepdim=True).clamp_min(1)
         loss = nn.functional.cross_entropy(self.progress_head(pooled), stage.long(), reduction="none")
         return loss * memory.mask.any(1).float()
+
+    # -- grounding read-out (model.grounding_head) ----------------------------------------
+    def add_grounding_head(self) -> None:
+        """A linear read-out of an object's xy from the backbone's outputs at the words naming it."""
+        if not self.config.scene_dim:
+            raise ValueError("a grounding read-out needs the scene labels' statistics (model.scene_dim > 0: a "
+                             "stage 0 trained with stage.scene_weight > 0)")
+        self.config.grounding_head = True
+        self.grounding_head = nn.Linear(self.config.width, 2)
+
+    def grounding_objective(self, images: torch.Tensor, state: torch.Tensor, phrase: torch.Tensor,
+                            column: torch.Tensor, labels: torch.Tensor, patches: torch.Tensor) -> torch.Tensor:
+        """Squared error of the standardised xy of the object ``phrase`` [B, Nw] names (scene-label columns
+        ``column``, ``column + 1`` of ``labels`` [B, K]), read from the mean of the backbone's outputs at the
+        phrase's words; the policy sees its views and state, the phrase instead of its instruction, no memory.
+        Per sample [B]."""
+        context, valid = self.encode(images, state, phrase, None, patches)
+        words = phrase.shape[1]
+        start = context.shape[1] - (words + 1 + int(self.config.scene_token))  # x_prompt = [words, state, scene]
+        at_words = valid[:, start:start + words].float()
+        pooled = ((context[:, start:start + words] * at_words[..., None]).sum(1)
+                  / at_words.sum(1, keepdim=True).clamp_min(1))
+        columns = torch.stack([column, column + 1], 1)
+        target = (labels.gather(1, columns) - self.scene_mean[columns]) / self.scene_std[columns]
+        return ((self.grounding_head(pooled) - target) ** 2).mean(-1)
 
     def scene_objective(self, patches: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
         """Mean squared error of the standardised read-out, per sample [B]; NaN labels (padding) are skipped."""

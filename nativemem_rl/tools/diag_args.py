@@ -1,5 +1,5 @@
-"""The options of ``nativemem diag state-bc`` (``tools.diag``), in a module of their own so that building the
-command line imports no torch."""
+"""The options of ``nativemem diag state-bc`` (``tools.diag``) and ``nativemem diag instruction``
+(``tools.instruction_use``), in a module of their own so that building the command line imports no torch."""
 
 from __future__ import annotations
 
@@ -21,3 +21,15 @@ def state_bc_arguments(parser) -> None:
     parser.add_argument("--json", help="write the report here")
     parser.add_argument("--plot", help="write the learning curve (success against demonstrations) here, a PNG")
     parser.add_argument("--no-progress", action="store_true")
+
+
+def instruction_arguments(parser) -> None:
+    """Add the options of ``nativemem diag instruction`` to ``parser``."""
+    parser.add_argument("--policy", required=True,
+                        help="checkpoint or model folder (e.g. models/nativemem-clickbuttons)")
+    parser.add_argument("--data", required=True,
+                        help="dataset cache with episodes of the task (e.g. runs/cb_conv/cache)")
+    parser.add_argument("--task", help="only this task's episodes (default: every task with several instructions)")
+    parser.add_argument("--rows", type=int, default=256, help="rows drawn from those episodes")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the rows and of the swapped instructions")
+    parser.add_argument("--json", help="write the report here")

@@ -73,6 +73,9 @@ class StageConfig:
                                           # of the task stage reached so far, read from the backbone's memory
                                           # tokens: memory learns to carry the task's progress); stage 1 adds
                                           # the head (model.progress_classes from the data); 0 = off
+    grounding_weight: float = 0.0         # stages 0 and 2: weight of the grounding read-out loss (each row of a
+                                          # task naming its objects also reads one object's xy off the words
+                                          # of a phrase naming it: train.grounding); adds the head; 0 = off
 
 
 @dataclass
@@ -118,6 +121,11 @@ class TrainConfig:
             problems.append(f"data.prioritized must be in [0, 1], got {self.data.prioritized}")
         if not 0.0 <= self.data.state_dropout <= 1.0:
             problems.append(f"data.state_dropout must be in [0, 1], got {self.data.state_dropout}")
+        if self.stage.grounding_weight < 0:
+            problems.append(f"stage.grounding_weight must be >= 0, got {self.stage.grounding_weight}")
+        if self.stage.grounding_weight and self.stage.stage == 1:
+            problems.append("stage.grounding_weight: stage 1 trains the memory tokenizer only (stages 0 and 2 "
+                            "train the words)")
         if self.data.shift < 0:
             problems.append(f"data.shift must be >= 0 pixels, got {self.data.shift}")
         if self.data.target not in ("action", "expert"):

@@ -41,6 +41,7 @@ from torchrl.objectives.common import LossModule
 
 from ..model.memory_tokenizer import MemoryTokenizer
 from ..model.policy import Memory, NativeMemPolicy
+from .grounding import GROUNDING_COLUMN, GROUNDING_TOKENS
 
 
 PER_SAMPLE_KEY = ("loss", "per_sample")  # written into the input batch: each sample's detached loss
@@ -56,12 +57,14 @@ class _NativeActionLoss(LossModule):
         action_is_pad: NestedKey = ACTION_IS_PAD_KEY
         scene_labels: NestedKey = ("label", "scene")
         progress_labels: NestedKey = ("label", "stage")
+        grounding_tokens: NestedKey = GROUNDING_TOKENS
+        grounding_column: NestedKey = GROUNDING_COLUMN
 
     default_keys = _AcceptedKeys
     out_keys = ["loss_action"]
 
     def __init__(self, policy: NativeMemPolicy, *, reduction: str = "mean", scene_weight: float = 0.0,
-                 progress_weight: float = 0.0):
+                 progress_weight: float = 0.0, grounding_weight: float = 0.0):
         if reduction not in ("mean", "sum", "none"):
             raise ValueError(f"reduction must be 'mean', 'sum' or 'none', got {reduction!r}")
         if scene_weight < 0:
@@ -75,15 +78,22 @@ class _NativeActionLoss(LossModule):
             raise ValueError("progress_weight > 0 needs a policy with a progress read-out (model.progress_classes "
                              "> 0; stage 1 adds it, stage 2 gets it from a stage 1 trained with "
                              "stage.progress_weight > 0)")
+        if grounding_weight < 0:
+            raise ValueError(f"grounding_weight must be >= 0, got {grounding_weight}")
+        if grounding_weight and not policy.config.grounding_head:
+            raise ValueError("grounding_weight > 0 needs a policy with a grounding read-out (model.grounding_head; "
+                             "the stage builder adds it)")
         super().__init__()
         self.policy = policy
         self.reduction = reduction
         self.scene_weight = scene_weight
         self.progress_weight = progress_weight
+        self.grounding_weight = grounding_weight
 
     def _read_out_trainable(self) -> list[tuple[str, nn.Parameter]]:
         g = self.policy.parameter_groups()
-        return (g["scene"] if self.scene_weight else []) + (g["progress"] if self.progress_weight else [])
+        return ((g["scene"] if self.scene_weight else []) + (g["progress"] if self.progress_weight else [])
+                + (g["grounding"] if self.grounding_weight else []))
 
     # -- which parameters this stage trains ----------------------------------------
     def _trainable(self) -> list[tuple[str, nn.Parameter]]:
@@ -120,8 +130,10 @@ class _NativeActionLoss(LossModule):
         keys = self.tensor_keys
         p = self.policy.tensor_keys
         return [*self.policy.view_keys, p.state, p.instruction_tokens, keys.action_chunk, keys.action_is_pad,
-                *([keys.scene_labels] if self.scene_weight else []),
-                *([keys.progress_labels] if self.progress_weight else []), *self._memory_keys()]
+                *([keys.scene_labels] if self.scene_weight or self.grounding_weight else []),
+                *([keys.progress_labels] if self.progress_weight else []),
+                *([keys.grounding_tokens, keys.grounding_column] if self.grounding_weight else []),
+                *self._memory_keys()]
 
     def _memory_keys(self) -> list[NestedKey]:
         return []
@@ -153,7 +165,28 @@ class _NativeActionLoss(LossModule):
                 raise KeyError(f"progress_weight > 0 but the batch has no {self.tensor_keys.progress_labels!r}")
             progress = self.policy.progress_objective(context, valid, memory, stage.reshape(-1))
             out["loss_progress"] = self.progress_weight * self._reduce(progress)
+        if self.grounding_weight:
+            out["loss_grounding"] = self.grounding_weight * self._reduce(
+                self._grounding(td, images, state, patches))
         return TensorDict(out, batch_size=[])
+
+    def _grounding(self, td: TensorDictBase, images, state, patches) -> torch.Tensor:
+        """Per-sample grounding loss [B]: 0 for rows given no phrase (their task names no objects)."""
+        k = self.tensor_keys
+        column = td.get(k.grounding_column, None)
+        if column is None:
+            raise KeyError(f"grounding_weight > 0 but the batch has no {k.grounding_column!r} "
+                           "(train.grounding.add_grounding_queries gives each row its phrase)")
+        column = column.reshape(-1)
+        per_sample = state.new_zeros(images.shape[0])
+        rows = (column >= 0).nonzero().flatten()
+        if len(rows):
+            labels = td.get(k.scene_labels).reshape(images.shape[0], -1).float()
+            phrase = td.get(k.grounding_tokens).reshape(images.shape[0], -1)
+            views = patches.unflatten(0, (images.shape[0], -1))[rows].flatten(0, 1)
+            per_sample = per_sample.index_put((rows,), self.policy.grounding_objective(
+                images[rows], state[rows], phrase[rows], column[rows], labels[rows], views))
+        return per_sample
 
     def _reduce(self, per_sample: torch.Tensor) -> torch.Tensor:
         return {"mean": per_sample.mean, "sum": per_sample.sum, "none": lambda: per_sample}[self.reduction]()
@@ -168,8 +201,8 @@ class ActionLoss(_NativeActionLoss):
     """
 
     def __init__(self, policy: NativeMemPolicy, *, train_vision: bool = True, reduction: str = "mean",
-                 scene_weight: float = 0.0):
-        super().__init__(policy, reduction=reduction, scene_weight=scene_weight)
+                 scene_weight: float = 0.0, grounding_weight: float = 0.0):
+        super().__init__(policy, reduction=reduction, scene_weight=scene_weight, grounding_weight=grounding_weight)
         self.train_vision = train_vision
         self._apply_freezing()
 
@@ -255,8 +288,9 @@ class Stage2FinetuneLoss(_NativeActionLoss):
 
     def __init__(self, policy: NativeMemPolicy, tokenizer: MemoryTokenizer | None = None, *,
                  train_vision: bool = True, reduction: str = "mean", scene_weight: float = 0.0,
-                 progress_weight: float = 0.0):
-        super().__init__(policy, reduction=reduction, scene_weight=scene_weight, progress_weight=progress_weight)
+                 progress_weight: float = 0.0, grounding_weight: float = 0.0):
+        super().__init__(policy, reduction=reduction, scene_weight=scene_weight, progress_weight=progress_weight,
+                         grounding_weight=grounding_weight)
         self.tokenizer = tokenizer
         self.train_vision = train_vision
         self._apply_freezing()

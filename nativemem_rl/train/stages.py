@@ -16,6 +16,7 @@ from ..model.memory_tokenizer import MemoryTokenizer
 from ..model.policy import NativeMemPolicy
 from .config import TrainConfig
 from .data_checks import scene_labels_of, scene_statistics
+from .grounding import referent_table, task_referents
 from .losses import ActionLoss, Stage1MemoryLoss, Stage2FinetuneLoss
 from .token_cache import cache_path, read_token_cache
 
@@ -29,6 +30,7 @@ class StageModel:
     capacity: int                   # history slots sampled per row
     token_cache: torch.Tensor | None = None
     info: dict = field(default_factory=dict)
+    referents: tuple[torch.Tensor, torch.Tensor] | None = None  # train.grounding.referent_table, with grounding
 
     def modules(self) -> torch.nn.ModuleDict:
         parts = {"policy": self.policy}
@@ -90,14 +92,16 @@ def build_stage(cfg: TrainConfig, dataset, *, resume_from: Path | None = None,
         elif stage == 2 and tokenizer is None:
             raise CheckpointError(f"stage.init {cfg.stage.init} holds no memory tokenizer; stage 2 starts from "
                                   "a stage 1 checkpoint")
+    referents = grounding_referents(cfg, dataset, policy) if stage != 1 else None
     cfg.model = policy.config
     if labels is not None and labels.shape[-1] != policy.config.scene_dim:
         raise ValueError(f"stage.scene_weight={weight}: {dataset.path} has {labels.shape[-1]} scene labels per step "
                          f"but the policy reads out {policy.config.scene_dim} (model.scene_dim; stage 2 needs a "
                          "stage 0 trained with stage.scene_weight > 0 on data of the same tasks)")
     if stage == 0:
-        loss = ActionLoss(policy, train_vision=cfg.stage.train_vision, scene_weight=weight)
-        return StageModel(loss, policy, None, "none", 1)
+        loss = ActionLoss(policy, train_vision=cfg.stage.train_vision, scene_weight=weight,
+                          grounding_weight=cfg.stage.grounding_weight)
+        return StageModel(loss, policy, None, "none", 1, referents=referents)
     if stage == 1:
         loss = Stage1MemoryLoss(policy, tokenizer, train_vla=cfg.stage.train_vla,
                                 progress_weight=cfg.stage.progress_weight)
@@ -109,9 +113,24 @@ def build_stage(cfg: TrainConfig, dataset, *, resume_from: Path | None = None,
         raise ValueError(f"token cache {path} has shape {list(tokens.shape)}, the dataset has {len(dataset)} rows "
                          f"and the model {len(policy.config.views)} views")
     loss = Stage2FinetuneLoss(policy, tokenizer, train_vision=cfg.stage.train_vision, scene_weight=weight,
-                              progress_weight=cfg.stage.progress_weight)
-    return StageModel(loss, policy, tokenizer, "cached", cfg.memory.capacity, tokens, {"token_cache": str(path), **info})
+                              progress_weight=cfg.stage.progress_weight, grounding_weight=cfg.stage.grounding_weight)
+    return StageModel(loss, policy, tokenizer, "cached", cfg.memory.capacity, tokens,
+                      {"token_cache": str(path), **info}, referents=referents)
 
+
+
+def grounding_referents(cfg: TrainConfig, dataset, policy: NativeMemPolicy):
+    """With ``stage.grounding_weight``: the data's phrase table (its words added to the vocabulary) and the
+    policy's grounding read-out (added if it has none). None without."""
+    if not cfg.stage.grounding_weight:
+        return None
+    table = referent_table(dataset.manifest, policy.vocabulary, policy.config.max_words)  # raises if none
+    phrases = sorted({p for t in {f["task"] for f in dataset.manifest["files"]} for p in task_referents(t)})
+    if policy.extend_vocabulary(phrases):
+        table = referent_table(dataset.manifest, policy.vocabulary, policy.config.max_words)
+    if not policy.config.grounding_head:
+        policy.add_grounding_head()
+    return table
 
 
 def evaluated_weights(stage: StageModel, average: AveragedModel | None):

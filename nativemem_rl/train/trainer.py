@@ -56,6 +56,7 @@ from .batches import augment, loss_batch
 from .checkpointing import MODEL_DIR, Checkpointer, completed_model, latest_checkpoint
 from .config import TrainConfig
 from .data_checks import check_data_fits_model
+from .grounding import add_grounding_queries
 from .ddp import Ranks, gather, process_group
 from .hooks import Evaluate, Loggers, PeriodicEvaluation, TrainLog, lr_factor
 from .losses import PER_SAMPLE_KEY
@@ -155,6 +156,8 @@ def _train(cfg: TrainConfig, ranks: Ranks, rank_device: torch.device | None, *, 
                                instructions=dataset.instructions, horizon=stage.policy.config.chunk_size,
                                max_words=stage.policy.config.max_words, memory=stage.memory,
                                token_cache=stage.token_cache, views=views, target=cfg.data.target)
+            if stage.referents is not None:
+                add_grounding_queries(batch, rows.get("episode").reshape(-1), stage.referents, sampler.generator)
             last["batch"] = augment(batch, views, shift=shift, state_dropout=state_dropout,
                                     generator=sampler.generator).to(device)
             return last["batch"]
