@@ -35,8 +35,7 @@ from ..collectors.dataset import EpisodeDataset, history_indices
 from ..memory.schedule import MemorySchedule
 from ..model.checkpoint import load_checkpoint, read_meta
 from ..model.language import words
-from ..model.policy import Memory
-from ..train.batches import history_steps, loss_batch
+from ..train.batches import loss_batch
 
 
 def _rows(dataset: EpisodeDataset, task: str | None, count: int, generator: torch.Generator):
@@ -73,19 +72,22 @@ def _other_instruction(dataset: EpisodeDataset, rows: torch.Tensor, ids_of_task:
     return torch.tensor(other)
 
 
-def _memory(dataset: EpisodeDataset, sampled: TensorDictBase, tokenizer, schedule: MemorySchedule,
-            views) -> Memory:
-    """The memory each row's policy holds (``schedule`` over the episode's frames), q̂ from ``tokenizer``."""
+def _with_memory_rows(dataset: EpisodeDataset, sampled: TensorDictBase, tokenizer, schedule: MemorySchedule,
+                      views) -> torch.Tensor:
+    """Set each row's memory frames (``schedule`` over its episode, as the training sampler does) on ``sampled``
+    and return a q̂ table [rows, V, D] holding ``tokenizer``'s q̂ of those frames (zeros elsewhere), for
+    ``loss_batch(memory="cached")``."""
     index, mask = history_indices(sampled, dataset.starts, update_every=schedule.update_every,
                                   capacity=schedule.capacity, pin_first=schedule.pin_first)
+    sampled.set(("history", "index"), index)
+    sampled.set(("history", "mask"), mask)
     frames = index[mask].unique()
     images = torch.stack([dataset.data.get(v)[frames] for v in views], 1)  # [F, V, 3, H, W]
     with torch.no_grad():
         q_hat = torch.cat([tokenizer(chunk) for chunk in images.split(64)])  # [F, V, D]
-    table = torch.zeros(int(frames.max()) + 1, *q_hat.shape[1:])
+    table = q_hat.new_zeros(len(dataset), *q_hat.shape[1:])
     table[frames] = q_hat
-    tokens = table[index.clamp_min(0)] * mask[..., None, None]
-    return Memory(tokens, mask, history_steps(dataset.data, index, mask))
+    return table
 
 
 def instruction_use(policy_path: str, data: str, *, task: str | None = None, rows: int = 256,
@@ -108,13 +110,15 @@ def instruction_use(policy_path: str, data: str, *, task: str | None = None, row
     for index, other_ids in zip(picked.split(batch_size), other.split(batch_size)):
         sampled = dataset.data[index]
         sampled.set("index", index)
+        q_hat = _with_memory_rows(dataset, sampled, tokenizer, schedule, views) if tokenizer is not None else None
         batch = loss_batch(dataset.data, sampled, lengths=dataset.lengths, vocabulary=policy.vocabulary,
                            instructions=dataset.instructions, horizon=horizon, max_words=policy.config.max_words,
-                           views=views, target="expert")
+                           memory="none" if tokenizer is None else "cached", token_cache=q_hat, views=views,
+                           target="expert")
         expert = batch.get(ACTION_CHUNK_KEY)  # the expert's chunk (target="expert")
         images = torch.stack([batch.get(v) for v in views], 1)
         state = batch.get(("observation", "state"))
-        memory = _memory(dataset, sampled, tokenizer, schedule, views) if tokenizer is not None else None
+        memory = policy.read_memory(batch)  # None without a tokenizer
         with torch.no_grad():
             own = policy.sample_chunk(images, state, batch.get(("language", "tokens")), memory)
             alt = policy.sample_chunk(images, state, table[other_ids], memory)

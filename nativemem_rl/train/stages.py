@@ -124,10 +124,9 @@ def grounding_referents(cfg: TrainConfig, dataset, policy: NativeMemPolicy):
     policy's grounding read-out (added if it has none). None without."""
     if not cfg.stage.grounding_weight:
         return None
+    policy.extend_vocabulary(sorted({p for t in {f["task"] for f in dataset.manifest["files"]}
+                                     for p in task_referents(t)}))  # the phrases' words, before encoding them
     table = referent_table(dataset.manifest, policy.vocabulary, policy.config.max_words)  # raises if none
-    phrases = sorted({p for t in {f["task"] for f in dataset.manifest["files"]} for p in task_referents(t)})
-    if policy.extend_vocabulary(phrases):
-        table = referent_table(dataset.manifest, policy.vocabulary, policy.config.max_words)
     if not policy.config.grounding_head:
         policy.add_grounding_head()
     return table
