@@ -227,3 +227,31 @@ def test_pick_cube_goal_the_instruction_names_is_in_the_camera_views():
     greenish = [(f[1] > f[0] + 40) & (f[1] > f[2] + 40) for f in frames]
     assert all(g.sum() >= 2 for g in greenish) and not torch.equal(greenish[0], greenish[1])
     assert not (changed & ~(greenish[0] | greenish[1])).sum() > 6  # the goal's own pixels and its edges only
+
+
+def test_click_buttons_can_share_a_layout_between_consecutive_seeds_under_different_orders():
+    """orders_per_layout=3: seeds 3j..3j+2 place the buttons alike and name orders with three different first
+    buttons, so a layout never gives the order away; the default keeps one layout per seed."""
+    import gymnasium as gym
+
+    import nativemem_rl.envs.tasks  # noqa: F401  (registers the tasks)
+
+    shared = gym.make("ClickButtons-v1", obs_mode="state", orders_per_layout=3)
+    plain = gym.make("ClickButtons-v1", obs_mode="state")
+    layouts, firsts, plain_layouts = [], [], []
+    for seed in range(6):
+        shared.reset(seed=seed)
+        plain.reset(seed=seed)
+        layouts.append(shared.unwrapped.button_xy[0].clone())
+        firsts.append(int(shared.unwrapped.order[0, 0]))
+        assert shared.unwrapped.instructions[0].startswith(
+            f"press the {('red', 'green', 'blue')[firsts[-1]]}, then")
+        plain_layouts.append(plain.unwrapped.button_xy[0].clone())
+    shared.close(), plain.close()
+    for group in (slice(0, 3), slice(3, 6)):
+        assert all(torch.equal(xy, layouts[group][0]) for xy in layouts[group])
+        assert sorted(firsts[group]) == [0, 1, 2]
+    assert not torch.equal(layouts[0], layouts[3])
+    assert len({tuple(xy.flatten().tolist()) for xy in plain_layouts}) == 6
+    with pytest.raises(ValueError, match="orders_per_layout"):
+        gym.make("ClickButtons-v1", obs_mode="state", orders_per_layout=4)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from itertools import permutations
+
 import torch
 
 from mani_skill.utils.registration import register_env
@@ -16,22 +18,48 @@ CELL_JITTER = 0.01
 # Each button named as the instructions name it -> the first of its x, y columns in the task's scene labels
 # (``button_xy``, the only scene-label field, by colour): the grounding read-out's phrases and targets.
 BUTTON_REFERENTS = {f"{name} button": 2 * i for i, name in enumerate(BUTTON_NAMES)}
+ORDERS = list(permutations(range(3)))  # the six press orders, lexicographic
+MAX_ORDERS_PER_LAYOUT = 3               # offsets 0, 2, 4 into ORDERS: three orders with three different first presses
+
+
+def _shared_layouts(env, env_idx: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Cells [b, 3] and jitter [b, 3, 2] drawn from reset seed // k, and orders [b, 3] that differ inside a group.
+
+    Reset seeds run consecutively over a collection's episodes, so episodes k*j .. k*j + k - 1 share a layout
+    and get k press orders with different first buttons: a policy that memorises layouts cannot tell them
+    apart, only the instruction does."""
+    cells, jitter, orders = [], [], []
+    for seed in env._episode_seed[env_idx.cpu().numpy()].tolist():
+        g = torch.Generator().manual_seed(int(seed) // k)
+        cells.append(torch.rand(9, generator=g).argsort()[:3])
+        jitter.append((torch.rand(3, 2, generator=g) * 2 - 1) * CELL_JITTER)
+        first = int(torch.randint(len(ORDERS), (1,), generator=g))
+        orders.append(torch.tensor(ORDERS[(first + (int(seed) % k) * (len(ORDERS) // k)) % len(ORDERS)]))
+    return torch.stack(cells), torch.stack(jitter), torch.stack(orders)
 
 
 def place_buttons(env: MemoryTaskEnv, env_idx: torch.Tensor) -> None:
     """Buttons in three distinct grid cells (jittered) and a random press order, for the sub-envs in env_idx.
 
-    Shared by ClickButtons and ClickButtonsHard; writes ``env.button_xy`` and ``env.order``.
+    Shared by ClickButtons and ClickButtonsHard; writes ``env.button_xy`` and ``env.order``. With
+    ``env.orders_per_layout`` k > 1, k consecutive reset seeds share one layout under k different orders
+    (``_shared_layouts``), for training data in which the layout does not give the order away.
     """
     if not hasattr(env, "button_xy"):  # per-env buffers, allocated on the first reset
         env.button_xy = torch.zeros(env.num_envs, 3, 2)
         env.order = torch.zeros(env.num_envs, 3, dtype=torch.long)
     b = len(env_idx)
-    cells = torch.rand(b, 9).argsort(-1)[:, :3]
     grid = torch.tensor([[x, y] for x in GRID_X for y in GRID_Y])
-    xy = grid[cells] + (torch.rand(b, 3, 2) * 2 - 1) * CELL_JITTER
+    k = getattr(env, "orders_per_layout", 1)
+    if k > 1:
+        cells, jitter, order = _shared_layouts(env, env_idx, k)
+    else:
+        cells = torch.rand(b, 9).argsort(-1)[:, :3]
+        jitter = (torch.rand(b, 3, 2) * 2 - 1) * CELL_JITTER
+        order = torch.rand(b, 3).argsort(-1)
+    xy = grid[cells] + jitter
     env.button_xy[env_idx] = xy
-    env.order[env_idx] = torch.rand(b, 3).argsort(-1)
+    env.order[env_idx] = order
     for i, button in enumerate(env.buttons):
         env._place(button, torch.cat([xy[:, i], torch.full((b, 1), BUTTON_HALF_HEIGHT)], -1))
 
@@ -66,6 +94,13 @@ class ClickButtonsEnv(MemoryTaskEnv):
     TASK_STATE = ("button_xy", "order")
     SCENE_REFERENTS = BUTTON_REFERENTS
     DELAYS_PER_EPISODE = 3
+
+    def __init__(self, *args, orders_per_layout: int = 1, **kwargs):
+        """``orders_per_layout`` (1..3): consecutive reset seeds sharing one button layout (``place_buttons``)."""
+        if not 1 <= orders_per_layout <= MAX_ORDERS_PER_LAYOUT:
+            raise ValueError(f"orders_per_layout must be in 1..{MAX_ORDERS_PER_LAYOUT}, got {orders_per_layout}")
+        self.orders_per_layout = int(orders_per_layout)
+        super().__init__(*args, **kwargs)
 
     def _load_scene(self, options: dict):
         self._load_table()
