@@ -111,7 +111,9 @@ def test_stored_demonstrations_are_read_back_instead_of_collected_again(tmp_path
     report = diag.main(args + ["--episodes", "1"])  # fewer than stored: the first one, not collected again
     trajectories, _ = demonstrations
     assert report["rows"]["memory"]["rows"] == trajectories[0].shape[0] and report["demonstration_success"] == 1.0
-    for other in (["--episodes", "3"], ["--episodes", "1", "--noise-std", "0.1"]):  # more, or another noise
+    # more, another noise or other task options of the demonstrations
+    for other in (["--episodes", "3"], ["--episodes", "1", "--noise-std", "0.1"],
+                  ["--episodes", "1", "--orders-per-layout", "2"]):
         with pytest.raises(Collected):
             diag.main(args + other)
 

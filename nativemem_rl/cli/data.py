@@ -47,6 +47,8 @@ def collect_cmd(args) -> int:
     given = {k: v for k, v in vars(args).items() if k in CollectConfig.__dataclass_fields__ and v is not None}
     if args.delay_steps is not None:
         given["task_kwargs"] = {"delay_steps": args.delay_steps}
+    if args.orders_per_layout is not None:
+        given["task_kwargs"] = {**given.get("task_kwargs", {}), "orders_per_layout": args.orders_per_layout}
     if args.suite is not None:  # the suite's controller, reward and wrappers; the collection's own seeds
         given["task_kwargs"] = {**given.get("task_kwargs", {}), "suite": args.suite}
     if args.config:
@@ -185,6 +187,9 @@ def add_data_verbs(sub) -> None:
     p.add_argument("--image-format", choices=["png", "jpeg"], help="default png")
     p.add_argument("--jpeg-quality", type=int, help="default 90")
     p.add_argument("--delay-steps", type=int, default=None, help="task delay_steps option")
+    p.add_argument("--orders-per-layout", type=int, default=None, metavar="K",
+                   help="ClickButtons option: K consecutive episodes share one button layout under K orders with "
+                   "different first buttons (1..3), so the layout does not give the order away (default 1)")
     p.add_argument("--suite", choices=["mikasa-vla"], help="a benchmark suite's task under its controller, reward and "
                    "wrappers (task_kwargs suite); episode i still gets the collection seed's reset seed")
     p.add_argument("--video", type=int, help="mp4 files of the first N episodes in <out>/videos (default 0)")

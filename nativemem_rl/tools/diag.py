@@ -128,33 +128,40 @@ class StateBCPolicy(TensorDictModuleBase):
         return tensordict.set("action", self.predict(features).clamp(-1.0, 1.0))
 
 
-def collect_demonstrations(task: str, episodes: int, noise_std: float, progress: bool):
-    """-> (trajectories of the noisy expert with expert labels, their success rate)."""
-    trajectories, successes = _collect(task, episodes, noise_std, progress)
+def collect_demonstrations(task: str, episodes: int, noise_std: float, progress: bool, task_kwargs=None):
+    """-> (trajectories of the noisy expert with expert labels, their success rate); ``task_kwargs``: task
+    options of the demonstrations' env (e.g. ClickButtons' ``orders_per_layout``)."""
+    trajectories, successes = _collect(task, episodes, noise_std, progress, task_kwargs)
     return trajectories, sum(successes) / len(successes)
 
 
-def _collect(task: str, episodes: int, noise_std: float, progress: bool) -> tuple[list, list[bool]]:
+def _collect(task: str, episodes: int, noise_std: float, progress: bool,
+             task_kwargs=None) -> tuple[list, list[bool]]:
     behaviour = StepPolicy(make_policy("expert", task, None, seed=TRAIN_SEED, expert_labels=True,
                                        noise_std=noise_std))
     records, trajectories, _ = run_episodes(task, behaviour, episodes=episodes, num_envs=1, seed=TRAIN_SEED,
-                                            obs_mode="state", keep=episodes, progress=progress)
+                                            obs_mode="state", keep=episodes, progress=progress,
+                                            task_kwargs=task_kwargs or None)
     return trajectories, [r["success"] for r in records]
 
 
-def stored_demonstrations(path: str, task: str, episodes: int, noise_std: float, progress: bool):
+def stored_demonstrations(path: str, task: str, episodes: int, noise_std: float, progress: bool, task_kwargs=None):
     """``collect_demonstrations``, kept in ``path`` (torch.save) for later fits: a file holding at least
-    ``episodes`` of the same task and noise is read instead (the first ``episodes`` of it; collection is
-    deterministic, so they are the episodes a fresh collection would give); anything else is collected anew."""
-    file = Path(path)
+    ``episodes`` of the same task, noise and task options is read instead (the first ``episodes`` of it;
+    collection is deterministic, so they are the episodes a fresh collection would give); anything else is
+    collected anew."""
+    file, options = Path(path), dict(task_kwargs or {})
     if file.is_file():
         stored = torch.load(file, weights_only=False)
-        if (stored["task"], stored["noise_std"]) == (task, noise_std) and len(stored["trajectories"]) >= episodes:
+        same = (stored["task"], stored["noise_std"], stored.get("task_kwargs", {})) == (task, noise_std, options)
+        if same and len(stored["trajectories"]) >= episodes:
             return stored["trajectories"][:episodes], sum(stored["successes"][:episodes]) / episodes
         print(f"{file} holds {len(stored['trajectories'])} episodes of {stored['task']} at noise "
-              f"{stored['noise_std']}: collecting {episodes} of {task} at noise {noise_std} instead")
-    trajectories, successes = _collect(task, episodes, noise_std, progress)
-    torch.save({"task": task, "noise_std": noise_std, "trajectories": trajectories, "successes": successes}, file)
+              f"{stored['noise_std']} with options {stored.get('task_kwargs', {})}: collecting {episodes} of "
+              f"{task} at noise {noise_std} with options {options} instead")
+    trajectories, successes = _collect(task, episodes, noise_std, progress, options)
+    torch.save({"task": task, "noise_std": noise_std, "task_kwargs": options, "trajectories": trajectories,
+                "successes": successes}, file)
     return trajectories, sum(successes) / episodes
 
 
@@ -228,14 +235,15 @@ def state_bc(args) -> dict:
     if min(args.episodes) < 1:
         raise ValueError(f"--episodes {args.episodes}: every number of demonstrations must be at least 1")
     sizes = sorted(set(args.episodes))
+    options = {"orders_per_layout": args.orders_per_layout} if args.orders_per_layout != 1 else {}
     began = time.perf_counter()
     if args.demos:
         trajectories, demo_success = stored_demonstrations(args.demos, args.task, sizes[-1], args.noise_std,
-                                                           not args.no_progress)
+                                                           not args.no_progress, options)
     else:
         trajectories, demo_success = collect_demonstrations(args.task, sizes[-1], args.noise_std,
-                                                            not args.no_progress)
-    report = {"task": args.task, "episodes": sizes, "noise_std": args.noise_std,
+                                                            not args.no_progress, options)
+    report = {"task": args.task, "episodes": sizes, "noise_std": args.noise_std, "demonstration_options": options,
               "demonstration_success": demo_success, "collect_s": round(time.perf_counter() - began, 1),
               "steps": args.steps, "eval_episodes": args.eval_episodes, "eval_seed": HELDOUT_SEED,
               "features": args.features, "rows": {}}

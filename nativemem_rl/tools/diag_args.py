@@ -9,6 +9,9 @@ def state_bc_arguments(parser) -> None:
     parser.add_argument("--episodes", type=int, nargs="+", default=[64],
                         help="training demonstrations (seed 0); several numbers: a learning curve on nested sets")
     parser.add_argument("--noise-std", type=float, default=0.05, help="DART noise of the demonstrations")
+    parser.add_argument("--orders-per-layout", type=int, default=1, metavar="K",
+                        help="ClickButtons: the training demonstrations share each button layout between K orders "
+                        "(the task option orders_per_layout; the held-out episodes keep one layout each)")
     parser.add_argument("--steps", type=int, default=3000, help="Adam steps per feature set")
     parser.add_argument("--eval-episodes", type=int, default=50, help="held-out episodes (seed 1000)")
     parser.add_argument("--features", nargs="+", default=["memory", "memory-free"],
