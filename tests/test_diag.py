@@ -93,6 +93,7 @@ def test_a_learning_curve_fits_nested_prefixes_of_one_collection_and_plots_them(
     with pytest.raises(ValueError, match="at least 1"):
         diag.main(["--task", TASK, "--episodes", "0"])
     assert cli_main(["diag", "state-bc", "--task", TASK, "--episodes", "0"]) == 2
+    assert cli_main(["diag", "state-bc", "--task", TASK, "--orders-per-layout", "3"]) == 2  # a ClickButtons option
 
 
 def test_stored_demonstrations_are_read_back_instead_of_collected_again(tmp_path, monkeypatch, demonstrations):
@@ -111,9 +112,9 @@ def test_stored_demonstrations_are_read_back_instead_of_collected_again(tmp_path
     report = diag.main(args + ["--episodes", "1"])  # fewer than stored: the first one, not collected again
     trajectories, _ = demonstrations
     assert report["rows"]["memory"]["rows"] == trajectories[0].shape[0] and report["demonstration_success"] == 1.0
-    # more, another noise or other task options of the demonstrations
-    for other in (["--episodes", "3"], ["--episodes", "1", "--noise-std", "0.1"],
-                  ["--episodes", "1", "--orders-per-layout", "2"]):
+    with pytest.raises(Collected):  # other task options of the demonstrations
+        diag.stored_demonstrations(str(demos), TASK, 1, 0.05, False, {"delay_steps": 10})
+    for other in (["--episodes", "3"], ["--episodes", "1", "--noise-std", "0.1"]):  # more, or another noise
         with pytest.raises(Collected):
             diag.main(args + other)
 

@@ -229,7 +229,7 @@ def test_pick_cube_goal_the_instruction_names_is_in_the_camera_views():
     assert not (changed & ~(greenish[0] | greenish[1])).sum() > 6  # the goal's own pixels and its edges only
 
 
-def test_click_buttons_can_share_a_layout_between_consecutive_seeds_under_different_orders():
+def test_click_buttons_can_share_a_layout_between_consecutive_seeds_under_different_orders(tmp_path):
     """orders_per_layout=3: seeds 3j..3j+2 place the buttons alike and name orders with three different first
     buttons, so a layout never gives the order away; the default keeps one layout per seed."""
     import gymnasium as gym
@@ -255,3 +255,9 @@ def test_click_buttons_can_share_a_layout_between_consecutive_seeds_under_differ
     assert len({tuple(xy.flatten().tolist()) for xy in plain_layouts}) == 6
     with pytest.raises(ValueError, match="orders_per_layout"):
         gym.make("ClickButtons-v1", obs_mode="state", orders_per_layout=4)
+    from nativemem_rl.cli import main as cli_main
+
+    with pytest.raises(SystemExit, match="option of ClickButtons-v1, not of PutBackBlock-v1"):  # nothing written
+        cli_main(["collect", "--task", "PutBackBlock-v1", "--episodes", "1", "--orders-per-layout", "3",
+                  "--out", str(tmp_path / "demos")])
+    assert not (tmp_path / "demos").exists()

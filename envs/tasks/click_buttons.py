@@ -22,12 +22,12 @@ ORDERS = list(permutations(range(3)))  # the six press orders, lexicographic
 MAX_ORDERS_PER_LAYOUT = 3               # offsets 0, 2, 4 into ORDERS: three orders with three different first presses
 
 
-def _shared_layouts(env, env_idx: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
+def _shared_layouts(env, env_idx: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Cells [b, 3] and jitter [b, 3, 2] drawn from reset seed // k, and orders [b, 3] that differ inside a group.
 
     Reset seeds run consecutively over a collection's episodes, so episodes k*j .. k*j + k - 1 share a layout
     and get k press orders with different first buttons: a policy that memorises layouts cannot tell them
-    apart, only the instruction does."""
+    apart, only the instruction does. (ManiSkill keeps each sub-env's reset seed in ``_episode_seed``.)"""
     cells, jitter, orders = [], [], []
     for seed in env._episode_seed[env_idx.cpu().numpy()].tolist():
         g = torch.Generator().manual_seed(int(seed) // k)

@@ -48,6 +48,8 @@ def collect_cmd(args) -> int:
     if args.delay_steps is not None:
         given["task_kwargs"] = {"delay_steps": args.delay_steps}
     if args.orders_per_layout is not None:
+        if args.task not in (None, "ClickButtons-v1"):
+            raise SystemExit(f"nativemem collect: --orders-per-layout is an option of ClickButtons-v1, not of {args.task}")
         given["task_kwargs"] = {**given.get("task_kwargs", {}), "orders_per_layout": args.orders_per_layout}
     if args.suite is not None:  # the suite's controller, reward and wrappers; the collection's own seeds
         given["task_kwargs"] = {**given.get("task_kwargs", {}), "suite": args.suite}

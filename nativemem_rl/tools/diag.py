@@ -235,6 +235,8 @@ def state_bc(args) -> dict:
     if min(args.episodes) < 1:
         raise ValueError(f"--episodes {args.episodes}: every number of demonstrations must be at least 1")
     sizes = sorted(set(args.episodes))
+    if args.orders_per_layout != 1 and args.task != "ClickButtons-v1":
+        raise ValueError(f"--orders-per-layout is an option of ClickButtons-v1, not of {args.task}")
     options = {"orders_per_layout": args.orders_per_layout} if args.orders_per_layout != 1 else {}
     began = time.perf_counter()
     if args.demos:
