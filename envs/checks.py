@@ -66,6 +66,17 @@ def check_task(task: str) -> None:
                          f"other registered ManiSkill3 ids: {others}")
 
 
+def task_takes_option(task: str, name: str) -> bool:
+    """Whether ``task``'s env class takes the constructor option ``name`` (e.g. ClickButtons' ``orders_per_layout``),
+    so a command can refuse an option before it starts a simulator or writes anything."""
+    import inspect
+
+    from mani_skill.utils.registration import REGISTERED_ENVS
+
+    spec = REGISTERED_ENVS.get(task)
+    return spec is not None and name in inspect.signature(spec.cls.__init__).parameters
+
+
 def nonfinite_action_error(task: str, action) -> ValueError | None:
     """The error of a step whose action (``[B, A]``) holds NaN or inf, naming the env indices and the values;
     None when every value is finite. The one check of a single env and of a ``ParallelEnv`` (made in the

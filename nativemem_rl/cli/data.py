@@ -48,7 +48,9 @@ def collect_cmd(args) -> int:
     if args.delay_steps is not None:
         given["task_kwargs"] = {"delay_steps": args.delay_steps}
     if args.orders_per_layout is not None:
-        if args.task not in (None, "ClickButtons-v1"):
+        from nativemem_rl.envs.checks import task_takes_option
+
+        if args.task is not None and not task_takes_option(args.task, "orders_per_layout"):
             raise SystemExit(f"nativemem collect: --orders-per-layout is an option of ClickButtons-v1, not of {args.task}")
         given["task_kwargs"] = {**given.get("task_kwargs", {}), "orders_per_layout": args.orders_per_layout}
     if args.suite is not None:  # the suite's controller, reward and wrappers; the collection's own seeds
