@@ -8,7 +8,7 @@ from pathlib import Path
 
 from nativemem_rl.tools.bench import BENCHMARKS, load_benchmark, machine
 from nativemem_rl.tools.bench_report import lscpu, markdown, plot
-from nativemem_rl.tools.diag_args import instruction_arguments, state_bc_arguments
+from nativemem_rl.tools.diag_args import instruction_arguments, memory_arguments, state_bc_arguments
 from nativemem_rl.collectors.disk import write_text
 
 
@@ -73,6 +73,11 @@ def diag_cmd(args) -> int:
 
         instruction_use.run(args)
         return 0
+    if args.diagnostic == "memory":
+        from nativemem_rl.tools import memory_use
+
+        memory_use.run(args)
+        return 0
     from nativemem_rl.tools import diag
 
     diag.state_bc(args)
@@ -91,6 +96,11 @@ def add_diag_verb(sub) -> None:
              "instruction against another of the same task, and each one's distance to the expert's chunk")
     instruction_arguments(names.add_parser("instruction", help=about, description=about))
     names.choices["instruction"].set_defaults(func=diag_cmd)
+    about = ("does a policy act on its memory? On recorded rows, its action chunk with the episode's own "
+             "memory against another episode's of the same task and against none, and each one's distance to "
+             "the expert's chunk")
+    memory_arguments(names.add_parser("memory", help=about, description=about))
+    names.choices["memory"].set_defaults(func=diag_cmd)
 
 
 def ship_cmd(args) -> int:

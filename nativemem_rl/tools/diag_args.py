@@ -36,3 +36,17 @@ def instruction_arguments(parser) -> None:
     parser.add_argument("--rows", type=int, default=256, help="rows drawn from those episodes")
     parser.add_argument("--seed", type=int, default=0, help="seed of the rows and of the swapped instructions")
     parser.add_argument("--json", help="write the report here")
+
+
+def memory_arguments(parser) -> None:
+    """Add the options of ``nativemem diag memory`` to ``parser``."""
+    parser.add_argument("--policy", required=True,
+                        help="a checkpoint or model folder with memory (e.g. models/nativemem-putbackblock)")
+    parser.add_argument("--data", required=True,
+                        help="dataset cache with episodes of the task (e.g. runs/pb_conv/cache)")
+    parser.add_argument("--task", help="only this task's episodes (default: every task of the cache)")
+    parser.add_argument("--rows", type=int, default=256, help="rows drawn from those episodes")
+    parser.add_argument("--from-step", type=int, default=0,
+                        help="draw only rows at this step of their episode or later (e.g. after the cue has gone)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the rows and of the swapped episodes")
+    parser.add_argument("--json", help="write the report here")

@@ -72,7 +72,7 @@ def _other_instruction(dataset: EpisodeDataset, rows: torch.Tensor, ids_of_task:
     return torch.tensor(other)
 
 
-def _with_memory_rows(dataset: EpisodeDataset, sampled: TensorDictBase, tokenizer, schedule: MemorySchedule,
+def with_memory_rows(dataset: EpisodeDataset, sampled: TensorDictBase, tokenizer, schedule: MemorySchedule,
                       views) -> torch.Tensor:
     """Set each row's memory frames (``schedule`` over its episode, as the training sampler does) on ``sampled``
     and return a q̂ table [rows, V, D] holding ``tokenizer``'s q̂ of those frames (zeros elsewhere), for
@@ -110,7 +110,7 @@ def instruction_use(policy_path: str, data: str, *, task: str | None = None, row
     for index, other_ids in zip(picked.split(batch_size), other.split(batch_size)):
         sampled = dataset.data[index]
         sampled.set("index", index)
-        q_hat = _with_memory_rows(dataset, sampled, tokenizer, schedule, views) if tokenizer is not None else None
+        q_hat = with_memory_rows(dataset, sampled, tokenizer, schedule, views) if tokenizer is not None else None
         batch = loss_batch(dataset.data, sampled, lengths=dataset.lengths, vocabulary=policy.vocabulary,
                            instructions=dataset.instructions, horizon=horizon, max_words=policy.config.max_words,
                            memory="none" if tokenizer is None else "cached", token_cache=q_hat, views=views,
