@@ -46,23 +46,20 @@ def _rows(dataset: EpisodeDataset, task: str | None, count: int, from_step: int,
     if task is not None and task not in tasks:
         raise ValueError(f"--task {task}: {dataset.path} has no episodes of it (it has {tasks})")
     lengths = dataset.lengths.tolist()
-    rows, others = [], []
-    for e, f in enumerate(files):
-        if task not in (None, f["task"]):
-            continue
-        peers = [p for p, g in enumerate(files) if g["task"] == f["task"] and p != e]
-        for t in range(from_step, lengths[e]):
-            candidates = [p for p in peers if lengths[p] > t]
-            if candidates:
-                rows.append(int(dataset.starts[e]) + t)
-                others.append(candidates)
+    peers = {e: [p for p, g in enumerate(files) if g["task"] == f["task"] and p != e]
+             for e, f in enumerate(files) if task in (None, f["task"])}
+    rows = [(e, t) for e, others in peers.items() if others
+            for t in range(from_step, min(lengths[e], max(lengths[p] for p in others)))]
     if not rows:
         raise ValueError(f"{dataset.path}: no row at step >= {from_step} of "
                          f"{task or 'any task'} with another episode of the same task that long; nothing to swap")
     order = torch.randperm(len(rows), generator=generator)[:count].sort().values.tolist()
-    picked = torch.tensor([rows[i] for i in order])
-    other = torch.tensor([others[i][int(torch.randint(len(others[i]), (1,), generator=generator))] for i in order])
-    return picked, other
+    picked, other = [], []
+    for e, t in (rows[i] for i in order):
+        candidates = [p for p in peers[e] if lengths[p] > t]
+        picked.append(int(dataset.starts[e]) + t)
+        other.append(candidates[int(torch.randint(len(candidates), (1,), generator=generator))])
+    return torch.tensor(picked), torch.tensor(other)
 
 
 def memory_use(policy_path: str, data: str, *, task: str | None = None, rows: int = 256, from_step: int = 0,
