@@ -26,27 +26,26 @@ def state_bc_arguments(parser) -> None:
     parser.add_argument("--no-progress", action="store_true")
 
 
+def _recorded_rows_arguments(parser, *, policy: str, cache: str, tasks: str, swapped: str) -> None:
+    """The options the diagnostics on a cache's recorded rows share: the policy, the cache, the task, how many
+    rows, the seed of the rows and of what is swapped in, the report file."""
+    parser.add_argument("--policy", required=True, help=f"checkpoint or model folder (e.g. {policy})")
+    parser.add_argument("--data", required=True, help=f"dataset cache with episodes of the task (e.g. {cache})")
+    parser.add_argument("--task", help=f"only this task's episodes (default: {tasks})")
+    parser.add_argument("--rows", type=int, default=256, help="rows drawn from those episodes")
+    parser.add_argument("--seed", type=int, default=0, help=f"seed of the rows and of the swapped {swapped}")
+    parser.add_argument("--json", help="write the report here")
+
+
 def instruction_arguments(parser) -> None:
     """Add the options of ``nativemem diag instruction`` to ``parser``."""
-    parser.add_argument("--policy", required=True,
-                        help="checkpoint or model folder (e.g. models/nativemem-clickbuttons)")
-    parser.add_argument("--data", required=True,
-                        help="dataset cache with episodes of the task (e.g. runs/cb_conv/cache)")
-    parser.add_argument("--task", help="only this task's episodes (default: every task with several instructions)")
-    parser.add_argument("--rows", type=int, default=256, help="rows drawn from those episodes")
-    parser.add_argument("--seed", type=int, default=0, help="seed of the rows and of the swapped instructions")
-    parser.add_argument("--json", help="write the report here")
+    _recorded_rows_arguments(parser, policy="models/nativemem-clickbuttons", cache="runs/cb_conv/cache",
+                             tasks="every task with several instructions", swapped="instructions")
 
 
 def memory_arguments(parser) -> None:
     """Add the options of ``nativemem diag memory`` to ``parser``."""
-    parser.add_argument("--policy", required=True,
-                        help="a checkpoint or model folder with memory (e.g. models/nativemem-putbackblock)")
-    parser.add_argument("--data", required=True,
-                        help="dataset cache with episodes of the task (e.g. runs/pb_conv/cache)")
-    parser.add_argument("--task", help="only this task's episodes (default: every task of the cache)")
-    parser.add_argument("--rows", type=int, default=256, help="rows drawn from those episodes")
+    _recorded_rows_arguments(parser, policy="models/nativemem-putbackblock, a model with memory",
+                             cache="runs/pb_conv/cache", tasks="every task of the cache", swapped="episodes")
     parser.add_argument("--from-step", type=int, default=0,
                         help="draw only rows at this step of their episode or later (e.g. after the cue has gone)")
-    parser.add_argument("--seed", type=int, default=0, help="seed of the rows and of the swapped episodes")
-    parser.add_argument("--json", help="write the report here")
