@@ -35,7 +35,7 @@ from torchrl.envs import Transform, TransformedEnv
 
 from nativemem_rl.envs import SCENE_LABEL_KEY, VIEWS, scene_labels, strip_privileged
 from nativemem_rl.envs.factory import WorkerLost, make_scheduled_env
-from nativemem_rl.envs.maniskill_env import CONTROL_MODE, check_task, invalid_reason
+from nativemem_rl.envs.maniskill_env import CONTROL_MODE, ENV_KEYWORDS, check_task, check_task_options, invalid_reason
 from nativemem_rl.envs.seeding import reset_seed
 from . import frames_later
 from .disk import write_text
@@ -104,6 +104,10 @@ class CollectConfig:
             check_task(self.task)
         except ValueError as err:
             raise ValueError(f"collect config: task: {err}") from err
+        try:
+            check_task_options(self.task, set(self.task_kwargs) - ENV_KEYWORDS, given_as="task_kwargs key")
+        except ValueError as err:
+            raise ValueError(f"collect config: {err}") from err
         if suite is not None and (self.policy in ("expert", "memory-free") or self.expert_labels or self.beta > 0):
             from nativemem_rl.envs.suites import suite_expert_error
 

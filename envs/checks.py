@@ -66,15 +66,41 @@ def check_task(task: str) -> None:
                          f"other registered ManiSkill3 ids: {others}")
 
 
-def task_takes_option(task: str, name: str) -> bool:
-    """Whether ``task``'s env class takes the constructor option ``name`` (e.g. ClickButtons' ``orders_per_layout``),
-    so a command can refuse an option before it starts a simulator or writes anything."""
+def task_options(task: str) -> set[str]:
+    """The constructor options ``task``'s env class takes over its class chain: a class's ``**kwargs`` passes
+    on to its parent's, so ``delay_steps`` (every memory task's) counts as PutBackBlock-v1's as much as its own
+    ``num_pads`` does."""
     import inspect
 
     from mani_skill.utils.registration import REGISTERED_ENVS
 
-    spec = REGISTERED_ENVS.get(task)
-    return spec is not None and name in inspect.signature(spec.cls.__init__).parameters
+    named = (inspect.Parameter.POSITIONAL_OR_KEYWORD, inspect.Parameter.KEYWORD_ONLY)
+    options = set()
+    for cls in REGISTERED_ENVS[task].cls.__mro__:
+        if "__init__" not in cls.__dict__:
+            continue
+        params = list(inspect.signature(cls.__dict__["__init__"]).parameters.values())[1:]  # less self
+        options |= {p.name for p in params if p.kind in named}
+        if not any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params):
+            break
+    return options
+
+
+def check_task_options(task: str, names, *, given_as: str = "option") -> None:
+    """A clear error for task options (``task_kwargs``, ``--delay-steps``, ``--orders-per-layout``) the task's env
+    class does not take, before a simulator starts or anything is written; it lists the options the task adds
+    to ManiSkill's own."""
+    from mani_skill.envs.sapien_env import BaseEnv
+
+    check_task(task)
+    options = task_options(task)
+    unknown = sorted(set(names) - options)
+    if unknown:
+        import inspect
+
+        maniskill = set(inspect.signature(BaseEnv.__init__).parameters)
+        raise ValueError(f"task {task!r} takes no {given_as}(s) {unknown}; its own options: "
+                         f"{sorted(options - maniskill) or 'none'} (and ManiSkill's BaseEnv options)")
 
 
 def nonfinite_action_error(task: str, action) -> ValueError | None:

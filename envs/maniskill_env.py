@@ -9,6 +9,8 @@ TorchRL VLA schema plus ``("privileged", ...)`` for the experts.
 
 from __future__ import annotations
 
+import inspect
+
 import gymnasium as gym
 import torch
 from tensordict import NonTensorData, NonTensorStack, TensorDict, TensorDictBase
@@ -20,8 +22,8 @@ from . import tasks as _tasks  # registers the memory tasks with ManiSkill
 from .camera_shader import camera_sensor_configs, uses_lut_free_pack
 from .rendering import LUT_FREE_SHADER_ENV, resolve_render_backend, resolve_sim_backend
 from .blowup import MAX_OBJECT_SPEED, OBJECT_NAME_BYTES, WORKSPACE_RADIUS, BlowUpCheck, invalid_reason, object_name
-from .checks import (_no_download_prompt, check_assets, check_task, check_views, missing_assets,
-                     nonfinite_action_error, registered_max_steps, registered_tasks)
+from .checks import (_no_download_prompt, check_assets, check_task, check_task_options, check_views,
+                     missing_assets, nonfinite_action_error, registered_max_steps, registered_tasks)
 from .seeding import MAX_RESET_SEED, SEED_STRIDE, episode_seed, reset_seed
 from .tasks.standard import INSTRUCTIONS, SHOWN_OBJECTS, STANDARD_TASKS, standard_task_kwargs
 
@@ -112,7 +114,7 @@ class ManiSkillEnv(EnvBase):
                  suite: str | None = None, reset_seed_base: int | None = None, fresh_scene: bool = False,
                  **task_kwargs):
         self.validate_args(task, obs_mode=obs_mode, views=views, nonfinite_action=nonfinite_action,
-                           image_size=image_size, suite=suite)
+                           image_size=image_size, suite=suite, **task_kwargs)
         if suite is not None:
             from .suites import suite_env_kwargs
 
@@ -191,14 +193,16 @@ class ManiSkillEnv(EnvBase):
 
     @staticmethod
     def validate_args(task: str, *, obs_mode: str = "rgb", views=("base", "wrist"), nonfinite_action: str = "raise",
-                      image_size: int = 64, suite: str | None = None, **_) -> None:
-        """Fail early, naming the bad value, before any simulator is started."""
+                      image_size: int = 64, suite: str | None = None, **options) -> None:
+        """Fail early, naming the bad value, before any simulator is started. ``options``: the rest of the
+        constructor's keywords; those it does not take itself must be options of the task's env class."""
         if suite is not None:
             from .suites import suite_check_assets, suite_env_kwargs
 
             suite_env_kwargs(suite, task)  # registers the suite's tasks and checks the id
             suite_check_assets(suite, task, rendering=obs_mode == "rgb" and bool(views))
         check_task(task)
+        check_task_options(task, set(options) - ENV_KEYWORDS)
         if isinstance(image_size, bool) or not isinstance(image_size, int) or image_size < 1:
             raise ValueError(f"image_size={image_size!r}: must be a positive integer (square camera resolution)")
         check_views(views)
@@ -416,3 +420,7 @@ class ManiSkillEnv(EnvBase):
     def close(self, *, raise_if_closed: bool = True):
         self._gym_env.close()
         super().close(raise_if_closed=raise_if_closed)
+
+
+# The keywords ManiSkillEnv takes itself; the others it is given are the task env's options.
+ENV_KEYWORDS = frozenset(inspect.signature(ManiSkillEnv.__init__).parameters) - {"self", "task", "task_kwargs"}

@@ -229,7 +229,7 @@ def test_pick_cube_goal_the_instruction_names_is_in_the_camera_views():
     assert not (changed & ~(greenish[0] | greenish[1])).sum() > 6  # the goal's own pixels and its edges only
 
 
-def test_click_buttons_can_share_a_layout_between_consecutive_seeds_under_different_orders(tmp_path):
+def test_click_buttons_can_share_a_layout_between_consecutive_seeds_under_different_orders(tmp_path, capsys):
     """orders_per_layout=3: seeds 3j..3j+2 place the buttons alike and name orders with three different first
     buttons, so a layout never gives the order away; the default keeps one layout per seed."""
     import gymnasium as gym
@@ -257,7 +257,30 @@ def test_click_buttons_can_share_a_layout_between_consecutive_seeds_under_differ
         gym.make("ClickButtons-v1", obs_mode="state", orders_per_layout=4)
     from nativemem_rl.cli import main as cli_main
 
-    with pytest.raises(SystemExit, match="option of ClickButtons-v1, not of PutBackBlock-v1"):  # nothing written
-        cli_main(["collect", "--task", "PutBackBlock-v1", "--episodes", "1", "--orders-per-layout", "3",
-                  "--out", str(tmp_path / "demos")])
-    assert not (tmp_path / "demos").exists()
+    assert cli_main(["collect", "--task", "PutBackBlock-v1", "--episodes", "1", "--orders-per-layout", "3",
+                     "--out", str(tmp_path / "demos")]) == 2
+    assert "'PutBackBlock-v1' takes no task_kwargs key(s) ['orders_per_layout']" in capsys.readouterr().err
+    assert not (tmp_path / "demos").exists()  # refused before anything was written
+
+
+def test_task_options_are_checked_over_the_env_class_chain_before_a_simulator_starts(tmp_path):
+    """A task takes its own options and those of the classes it passes ``**kwargs`` up to (``delay_steps`` is
+    every memory task's); a misspelt one is refused by the env, the collection config and its YAML file alike,
+    naming the key and the task's options."""
+    from nativemem_rl.collectors.collect import CollectConfig
+    from nativemem_rl.envs.checks import check_task_options, task_options
+
+    assert {"num_pads", "delay_steps", "table", "num_envs"} <= task_options("PutBackBlock-v1")
+    assert "orders_per_layout" in task_options("ClickButtons-v1") and "delay_steps" in task_options("ClickButtons-v1")
+    check_task_options("SwapBlocks-v1", ["settle_steps", "delay_steps"])
+    with pytest.raises(ValueError, match=r"takes no option\(s\) \['delay_step'\]; its own options: .*'delay_steps'"):
+        make_env("PutBackBlock-v1", obs_mode="state", delay_step=10)
+    with pytest.raises(ValueError, match=r"collect config: task 'PickCube-v1' takes no task_kwargs key\(s\) \['num_pads'\]"):
+        CollectConfig(task="PickCube-v1", episodes=1, out=str(tmp_path / "a"), task_kwargs={"num_pads": 3})
+    config = tmp_path / "collect.yaml"
+    config.write_text("task: ObserveAndPickup-v1\nepisodes: 1\nout: x\ntask_kwargs: {num_kind: 2, delay_steps: 4}\n")
+    with pytest.raises(ValueError, match=r"\['num_kind'\]"):
+        CollectConfig.from_yaml(config)
+    kept = CollectConfig(task="PutBackBlock-v1", episodes=1, out=str(tmp_path / "b"),
+                         task_kwargs={"delay_steps": 4, "max_episode_steps": 50})
+    assert kept.task_kwargs["delay_steps"] == 4

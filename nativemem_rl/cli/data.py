@@ -47,11 +47,7 @@ def collect_cmd(args) -> int:
     given = {k: v for k, v in vars(args).items() if k in CollectConfig.__dataclass_fields__ and v is not None}
     if args.delay_steps is not None:
         given["task_kwargs"] = {"delay_steps": args.delay_steps}
-    if args.orders_per_layout is not None:
-        from nativemem_rl.envs.checks import task_takes_option
-
-        if args.task is not None and not task_takes_option(args.task, "orders_per_layout"):
-            raise SystemExit(f"nativemem collect: --orders-per-layout is an option of ClickButtons-v1, not of {args.task}")
+    if args.orders_per_layout is not None:  # a task that lacks the option: CollectConfig's error, nothing written
         given["task_kwargs"] = {**given.get("task_kwargs", {}), "orders_per_layout": args.orders_per_layout}
     if args.suite is not None:  # the suite's controller, reward and wrappers; the collection's own seeds
         given["task_kwargs"] = {**given.get("task_kwargs", {}), "suite": args.suite}

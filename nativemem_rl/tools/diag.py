@@ -45,7 +45,7 @@ from torchrl.modules import MLP
 
 from nativemem_rl.collectors.policies import LABEL_KEY, make_policy
 from nativemem_rl.envs import make_expert
-from nativemem_rl.envs.checks import task_takes_option
+from nativemem_rl.envs.checks import check_task_options
 from nativemem_rl.eval.episodes import HELDOUT_SEED, StepPolicy, num_stages, run_episodes
 from nativemem_rl.eval.report import summarize
 from nativemem_rl.tools.diag_args import state_bc_arguments
@@ -236,9 +236,8 @@ def state_bc(args) -> dict:
     if min(args.episodes) < 1:
         raise ValueError(f"--episodes {args.episodes}: every number of demonstrations must be at least 1")
     sizes = sorted(set(args.episodes))
-    if args.orders_per_layout != 1 and not task_takes_option(args.task, "orders_per_layout"):
-        raise ValueError(f"--orders-per-layout is an option of ClickButtons-v1, not of {args.task}")
     options = {"orders_per_layout": args.orders_per_layout} if args.orders_per_layout != 1 else {}
+    check_task_options(args.task, options)  # before the demonstrations are read
     began = time.perf_counter()
     if args.demos:
         trajectories, demo_success = stored_demonstrations(args.demos, args.task, sizes[-1], args.noise_std,
