@@ -145,6 +145,15 @@ class ObserveAndPickupEnv(MemoryTaskEnv):
                 self.instructions[i] = ("look at the object on the stand, then put the matching object "
                                         "from the table into the bin")
 
+    @staticmethod
+    def recalled_column(episode_scene: torch.Tensor) -> int:
+        """The first scene-label column (x, y follow) of the object this episode's memory must name, from its
+        scene labels ``[T, K]`` (``bin_xy``, then ``object_pos`` [kinds, 3]): in a successful episode the
+        shown kind's twin is the object that ends in the bin (``train.recall``)."""
+        last = episode_scene[-1].float()
+        objects = last[2:].reshape(-1, 3)[:, :2]
+        return 2 + 3 * int((objects - last[:2]).norm(dim=-1).argmin())
+
     def _graspables(self) -> list:
         return list(self.candidates)
 

@@ -58,6 +58,9 @@ class NativeMemConfig:
                                          # stage.progress_weight from stage 1 on; 0 = none
     grounding_head: bool = False         # a linear read-out of the backbone's word tokens predicts where the
                                          # object a phrase names is (stage.grounding_weight); needs scene_dim
+    recall_head: bool = False            # a linear read-out of the backbone's memory tokens predicts where the
+                                         # object the memory must name is now (stage.recall_weight); needs
+                                         # scene_dim
 
     def __post_init__(self):
         self.views = tuple(self.views)

@@ -107,19 +107,21 @@ class NativeMemPolicy(VLAWrapperBase):
             self.add_progress_head(cfg.progress_classes)
         if cfg.grounding_head:
             self.add_grounding_head()
+        if cfg.recall_head:
+            self.add_recall_head()
         self._update_keys()
 
     # -- parameters by role (the losses freeze by these groups) ----------------------
     def parameter_groups(self) -> dict[str, list[tuple[str, nn.Parameter]]]:
         """``vision`` (VLA encoder), ``memory`` (W_mem, b_mem), ``head``, ``scene``, ``progress`` and
-        ``grounding`` (the read-outs, if any), ``backbone`` (everything else)."""
+        ``grounding``, ``recall`` (the read-outs, if any), ``backbone`` (everything else)."""
         groups = {"vision": [], "memory": [], "head": [], "scene": [], "progress": [], "grounding": [],
-                  "backbone": []}
+                  "recall": [], "backbone": []}
         for name, param in self.named_parameters():
             root = name.split(".")[0]
             group = {"vision": "vision", "w_mem": "memory", "b_mem": "memory", "head": "head",
                      "scene_head": "scene", "progress_head": "progress",
-                     "grounding_head": "grounding"}.get(root, "backbone")
+                     "grounding_head": "grounding", "recall_head": "recall"}.get(root, "backbone")
             groups[group].append((name, param))
         return groups
 
@@ -289,11 +291,40 @@ class NativeMemPolicy(VLAWrapperBase):
         tokens, per sample [B] (0 for a sample without memory: nothing to read it from)."""
         if memory is None or not bool(memory.mask.any()):
             return context.new_zeros(context.shape[0])
-        start = context.shape[1] - (1 + int(memory.mask.bool().any(0).sum()) * len(self.config.views))  # [b_mem, m]
-        mem_valid = valid[:, start:].float()
-        pooled = (context[:, start:] * mem_valid[..., None]).sum(1) / mem_valid.sum(1, keepdim=True).clamp_min(1)
-        loss = nn.functional.cross_entropy(self.progress_head(pooled), stage.long(), reduction="none")
+        loss = nn.functional.cross_entropy(self.progress_head(self._memory_outputs(context, valid, memory)),
+                                           stage.long(), reduction="none")
         return loss * memory.mask.any(1).float()
+
+    def _memory_outputs(self, context: torch.Tensor, valid: torch.Tensor, memory: Memory) -> torch.Tensor:
+        """The mean of the backbone's outputs at the memory tokens [b_mem, m] (the last of ``encode``'s), [B, width]."""
+        start = context.shape[1] - (1 + int(memory.mask.bool().any(0).sum()) * len(self.config.views))
+        mem_valid = valid[:, start:].float()
+        return (context[:, start:] * mem_valid[..., None]).sum(1) / mem_valid.sum(1, keepdim=True).clamp_min(1)
+
+    # -- recall read-out (model.recall_head) ----------------------------------------------
+    def add_recall_head(self) -> None:
+        """A linear read-out, from the backbone's memory tokens, of the current xy of what the memory must name."""
+        if not self.config.scene_dim:
+            raise ValueError("a recall read-out needs the scene labels' statistics (model.scene_dim > 0: a "
+                             "stage 0 trained with stage.scene_weight > 0)")
+        self.config.recall_head = True
+        self.recall_head = nn.Linear(self.config.width, 2)
+
+    def recall_objective(self, context: torch.Tensor, valid: torch.Tensor, memory: Memory | None,
+                         column: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
+        """Squared error of the standardised xy (scene-label columns ``column``, ``column + 1`` of ``labels``
+        [B, K]) of the object the memory must name, read from the mean of the backbone's outputs at the memory
+        tokens, per sample [B]; 0 where a row has no memory or no such object (column -1)."""
+        out = context.new_zeros(context.shape[0])
+        if memory is None or not bool(memory.mask.any()):
+            return out
+        rows = ((column >= 0) & memory.mask.bool().any(1)).nonzero().flatten()
+        if not len(rows):
+            return out
+        pooled = self._memory_outputs(context, valid, memory)[rows]
+        columns = torch.stack([column[rows], column[rows] + 1], 1)
+        target = (labels[rows].gather(1, columns) - self.scene_mean[columns]) / self.scene_std[columns]
+        return out.index_put((rows,), ((self.recall_head(pooled) - target) ** 2).mean(-1))
 
     # -- grounding read-out (model.grounding_head) ----------------------------------------
     def add_grounding_head(self) -> None:

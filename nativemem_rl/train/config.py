@@ -76,6 +76,9 @@ class StageConfig:
     grounding_weight: float = 0.0         # stages 0 and 2: weight of the grounding read-out loss (each row of a
                                           # task naming its objects also reads one object's xy off the words
                                           # of a phrase naming it: train.grounding); adds the head; 0 = off
+    recall_weight: float = 0.0            # stage 2: weight of the recall read-out loss (the backbone's memory
+                                          # tokens read out where the object the memory must name is now:
+                                          # train.recall); adds the head; 0 = off
 
 
 @dataclass
@@ -123,6 +126,10 @@ class TrainConfig:
             problems.append(f"data.state_dropout must be in [0, 1], got {self.data.state_dropout}")
         if self.stage.grounding_weight < 0:
             problems.append(f"stage.grounding_weight must be >= 0, got {self.stage.grounding_weight}")
+        if self.stage.recall_weight < 0:
+            problems.append(f"stage.recall_weight must be >= 0, got {self.stage.recall_weight}")
+        if self.stage.recall_weight and self.stage.stage != 2:
+            problems.append("stage.recall_weight: only stage 2 trains with memory tokens it can read from")
         if self.stage.grounding_weight and self.stage.stage == 1:
             problems.append("stage.grounding_weight: stage 1 trains the memory tokenizer only (stages 0 and 2 "
                             "train the words)")

@@ -87,7 +87,7 @@ class TrainLog:
         now = time.perf_counter()
         out = {"loss_action": loss, "grad_norm": float(average_losses.get("grad_norm", torch.tensor(0.0))),
                "lr": self.optimizer.param_groups[0]["lr"], "log_pbar": True}
-        for key in ("loss_scene", "loss_progress", "loss_grounding"):
+        for key in ("loss_scene", "loss_progress", "loss_grounding", "loss_recall"):
             if key in average_losses.keys():
                 out[key] = float(average_losses[key])
         if last_step is None:

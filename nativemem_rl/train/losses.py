@@ -25,7 +25,10 @@ encoder learns where things are. The read-out head trains with the encoder.
 With ``progress_weight > 0`` (stages 1 and 2, ``model.progress_classes``) it reads
 ``("label", "stage")`` ``[B]`` (the task stage reached before this step) and adds
 ``loss_progress``: a read-out of it from the backbone's outputs at the memory
-tokens, so the memory learns to carry the task's progress.
+tokens, so the memory learns to carry the task's progress. With ``recall_weight > 0``
+(stage 2, ``model.recall_head``) it reads ``("recall", "column")`` ``[B]`` and the
+scene labels and adds ``loss_recall``: a read-out, from the same memory tokens, of
+the current xy of the object the memory must name (``train.recall``).
 """
 
 from __future__ import annotations
@@ -42,6 +45,7 @@ from torchrl.objectives.common import LossModule
 from ..model.memory_tokenizer import MemoryTokenizer
 from ..model.policy import Memory, NativeMemPolicy
 from .grounding import GROUNDING_COLUMN, GROUNDING_TOKENS
+from .recall import RECALL_COLUMN
 
 
 PER_SAMPLE_KEY = ("loss", "per_sample")  # written into the input batch: each sample's detached loss
@@ -59,12 +63,13 @@ class _NativeActionLoss(LossModule):
         progress_labels: NestedKey = ("label", "stage")
         grounding_tokens: NestedKey = GROUNDING_TOKENS
         grounding_column: NestedKey = GROUNDING_COLUMN
+        recall_column: NestedKey = RECALL_COLUMN
 
     default_keys = _AcceptedKeys
     out_keys = ["loss_action"]
 
     def __init__(self, policy: NativeMemPolicy, *, reduction: str = "mean", scene_weight: float = 0.0,
-                 progress_weight: float = 0.0, grounding_weight: float = 0.0):
+                 progress_weight: float = 0.0, grounding_weight: float = 0.0, recall_weight: float = 0.0):
         if reduction not in ("mean", "sum", "none"):
             raise ValueError(f"reduction must be 'mean', 'sum' or 'none', got {reduction!r}")
         if scene_weight < 0:
@@ -83,17 +88,23 @@ class _NativeActionLoss(LossModule):
         if grounding_weight and not policy.config.grounding_head:
             raise ValueError("grounding_weight > 0 needs a policy with a grounding read-out (model.grounding_head; "
                              "the stage builder adds it)")
+        if recall_weight < 0:
+            raise ValueError(f"recall_weight must be >= 0, got {recall_weight}")
+        if recall_weight and not policy.config.recall_head:
+            raise ValueError("recall_weight > 0 needs a policy with a recall read-out (model.recall_head; the stage "
+                             "builder adds it)")
         super().__init__()
         self.policy = policy
         self.reduction = reduction
         self.scene_weight = scene_weight
         self.progress_weight = progress_weight
         self.grounding_weight = grounding_weight
+        self.recall_weight = recall_weight
 
     def _read_out_trainable(self) -> list[tuple[str, nn.Parameter]]:
         g = self.policy.parameter_groups()
         return ((g["scene"] if self.scene_weight else []) + (g["progress"] if self.progress_weight else [])
-                + (g["grounding"] if self.grounding_weight else []))
+                + (g["grounding"] if self.grounding_weight else []) + (g["recall"] if self.recall_weight else []))
 
     # -- which parameters this stage trains ----------------------------------------
     def _trainable(self) -> list[tuple[str, nn.Parameter]]:
@@ -130,9 +141,10 @@ class _NativeActionLoss(LossModule):
         keys = self.tensor_keys
         p = self.policy.tensor_keys
         return [*self.policy.view_keys, p.state, p.instruction_tokens, keys.action_chunk, keys.action_is_pad,
-                *([keys.scene_labels] if self.scene_weight or self.grounding_weight else []),
+                *([keys.scene_labels] if self.scene_weight or self.grounding_weight or self.recall_weight else []),
                 *([keys.progress_labels] if self.progress_weight else []),
                 *([keys.grounding_tokens, keys.grounding_column] if self.grounding_weight else []),
+                *([keys.recall_column] if self.recall_weight else []),
                 *self._memory_keys()]
 
     def _memory_keys(self) -> list[NestedKey]:
@@ -168,6 +180,14 @@ class _NativeActionLoss(LossModule):
         if self.grounding_weight:
             out["loss_grounding"] = self.grounding_weight * self._reduce(
                 self._grounding(td, images, state, patches))
+        if self.recall_weight:
+            column = td.get(self.tensor_keys.recall_column, None)
+            if column is None:
+                raise KeyError(f"recall_weight > 0 but the batch has no {self.tensor_keys.recall_column!r} "
+                               "(train.recall.add_recall_columns gives each row its episode's column)")
+            labels = td.get(self.tensor_keys.scene_labels).reshape(images.shape[0], -1).float()
+            recall = self.policy.recall_objective(context, valid, memory, column.reshape(-1), labels)
+            out["loss_recall"] = self.recall_weight * self._reduce(recall)
         return TensorDict(out, batch_size=[])
 
     def _grounding(self, td: TensorDictBase, images, state, patches) -> torch.Tensor:
@@ -288,9 +308,9 @@ class Stage2FinetuneLoss(_NativeActionLoss):
 
     def __init__(self, policy: NativeMemPolicy, tokenizer: MemoryTokenizer | None = None, *,
                  train_vision: bool = True, reduction: str = "mean", scene_weight: float = 0.0,
-                 progress_weight: float = 0.0, grounding_weight: float = 0.0):
+                 progress_weight: float = 0.0, grounding_weight: float = 0.0, recall_weight: float = 0.0):
         super().__init__(policy, reduction=reduction, scene_weight=scene_weight, progress_weight=progress_weight,
-                         grounding_weight=grounding_weight)
+                         grounding_weight=grounding_weight, recall_weight=recall_weight)
         self.tokenizer = tokenizer
         self.train_vision = train_vision
         self._apply_freezing()

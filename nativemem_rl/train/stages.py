@@ -17,6 +17,7 @@ from ..model.policy import NativeMemPolicy
 from .config import TrainConfig
 from .data_checks import scene_labels_of, scene_statistics
 from .grounding import referent_table, task_referents
+from .recall import recall_table
 from .losses import ActionLoss, Stage1MemoryLoss, Stage2FinetuneLoss
 from .token_cache import cache_path, read_token_cache
 
@@ -31,6 +32,7 @@ class StageModel:
     token_cache: torch.Tensor | None = None
     info: dict = field(default_factory=dict)
     referents: tuple[torch.Tensor, torch.Tensor] | None = None  # train.grounding.referent_table, with grounding
+    recalls: torch.Tensor | None = None  # train.recall.recall_table, with recall
 
     def modules(self) -> torch.nn.ModuleDict:
         parts = {"policy": self.policy}
@@ -112,10 +114,16 @@ def build_stage(cfg: TrainConfig, dataset, *, resume_from: Path | None = None,
     if tokens.shape[0] != len(dataset) or tokens.shape[1] != len(policy.config.views):
         raise ValueError(f"token cache {path} has shape {list(tokens.shape)}, the dataset has {len(dataset)} rows "
                          f"and the model {len(policy.config.views)} views")
+    recalls = None
+    if cfg.stage.recall_weight:
+        recalls = recall_table(dataset)  # raises if no task of the data says what its memory must name
+        if not policy.config.recall_head:
+            policy.add_recall_head()
     loss = Stage2FinetuneLoss(policy, tokenizer, train_vision=cfg.stage.train_vision, scene_weight=weight,
-                              progress_weight=cfg.stage.progress_weight, grounding_weight=cfg.stage.grounding_weight)
+                              progress_weight=cfg.stage.progress_weight, grounding_weight=cfg.stage.grounding_weight,
+                              recall_weight=cfg.stage.recall_weight)
     return StageModel(loss, policy, tokenizer, "cached", cfg.memory.capacity, tokens,
-                      {"token_cache": str(path), **info}, referents=referents)
+                      {"token_cache": str(path), **info}, referents=referents, recalls=recalls)
 
 
 

@@ -57,6 +57,7 @@ from .checkpointing import MODEL_DIR, Checkpointer, completed_model, latest_chec
 from .config import TrainConfig
 from .data_checks import check_data_fits_model
 from .grounding import add_grounding_queries
+from .recall import add_recall_columns
 from .ddp import Ranks, gather, process_group
 from .hooks import Evaluate, Loggers, PeriodicEvaluation, TrainLog, lr_factor
 from .losses import PER_SAMPLE_KEY
@@ -158,6 +159,8 @@ def _train(cfg: TrainConfig, ranks: Ranks, rank_device: torch.device | None, *, 
                                token_cache=stage.token_cache, views=views, target=cfg.data.target)
             if stage.referents is not None:
                 add_grounding_queries(batch, rows.get("episode").reshape(-1), stage.referents, sampler.generator)
+            if stage.recalls is not None:
+                add_recall_columns(batch, rows.get("episode").reshape(-1), stage.recalls)
             last["batch"] = augment(batch, views, shift=shift, state_dropout=state_dropout,
                                     generator=sampler.generator).to(device)
             return last["batch"]
