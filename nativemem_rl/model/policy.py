@@ -304,11 +304,7 @@ class NativeMemPolicy(VLAWrapperBase):
     # -- recall read-out (model.recall_head) ----------------------------------------------
     def add_recall_head(self) -> None:
         """A linear read-out, from the backbone's memory tokens, of the current xy of what the memory must name."""
-        if not self.config.scene_dim:
-            raise ValueError("a recall read-out needs the scene labels' statistics (model.scene_dim > 0: a "
-                             "stage 0 trained with stage.scene_weight > 0)")
-        self.config.recall_head = True
-        self.recall_head = nn.Linear(self.config.width, 2)
+        self._add_xy_head("recall")
 
     def recall_objective(self, context: torch.Tensor, valid: torch.Tensor, memory: Memory | None,
                          column: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
@@ -322,18 +318,27 @@ class NativeMemPolicy(VLAWrapperBase):
         if not len(rows):
             return out
         pooled = self._memory_outputs(context, valid, memory)[rows]
-        columns = torch.stack([column[rows], column[rows] + 1], 1)
-        target = (labels[rows].gather(1, columns) - self.scene_mean[columns]) / self.scene_std[columns]
+        target = self._standardised_xy(labels[rows], column[rows])
         return out.index_put((rows,), ((self.recall_head(pooled) - target) ** 2).mean(-1))
+
+    # -- the xy read-outs (grounding, recall) ------------------------------------------
+    def _add_xy_head(self, name: str) -> None:
+        """``<name>_head``: a linear read-out of an object's standardised xy (in the scene labels' units)."""
+        if not self.config.scene_dim:
+            raise ValueError(f"a {name} read-out needs the scene labels' statistics (model.scene_dim > 0: a "
+                             "stage 0 trained with stage.scene_weight > 0)")
+        setattr(self.config, f"{name}_head", True)
+        setattr(self, f"{name}_head", nn.Linear(self.config.width, 2))
+
+    def _standardised_xy(self, labels: torch.Tensor, column: torch.Tensor) -> torch.Tensor:
+        """Scene-label columns ``column``, ``column + 1`` of ``labels`` [B, K], standardised: [B, 2]."""
+        columns = torch.stack([column, column + 1], 1)
+        return (labels.gather(1, columns) - self.scene_mean[columns]) / self.scene_std[columns]
 
     # -- grounding read-out (model.grounding_head) ----------------------------------------
     def add_grounding_head(self) -> None:
         """A linear read-out of an object's xy from the backbone's outputs at the words naming it."""
-        if not self.config.scene_dim:
-            raise ValueError("a grounding read-out needs the scene labels' statistics (model.scene_dim > 0: a "
-                             "stage 0 trained with stage.scene_weight > 0)")
-        self.config.grounding_head = True
-        self.grounding_head = nn.Linear(self.config.width, 2)
+        self._add_xy_head("grounding")
 
     def grounding_objective(self, images: torch.Tensor, state: torch.Tensor, phrase: torch.Tensor,
                             column: torch.Tensor, labels: torch.Tensor, patches: torch.Tensor) -> torch.Tensor:
@@ -347,9 +352,7 @@ class NativeMemPolicy(VLAWrapperBase):
         at_words = valid[:, start:start + words].float()
         pooled = ((context[:, start:start + words] * at_words[..., None]).sum(1)
                   / at_words.sum(1, keepdim=True).clamp_min(1))
-        columns = torch.stack([column, column + 1], 1)
-        target = (labels.gather(1, columns) - self.scene_mean[columns]) / self.scene_std[columns]
-        return ((self.grounding_head(pooled) - target) ** 2).mean(-1)
+        return ((self.grounding_head(pooled) - self._standardised_xy(labels, column)) ** 2).mean(-1)
 
     def scene_objective(self, patches: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
         """Mean squared error of the standardised read-out, per sample [B]; NaN labels (padding) are skipped."""
