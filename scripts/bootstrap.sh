@@ -59,6 +59,17 @@ fi
 
 # --- Python environment -------------------------------------------------------
 PY=.venv/bin/python
+# A fresh .venv (torch, ManiSkill, torchrl and friends) takes about 3 GiB; pip's cache is skipped (--no-cache-dir)
+# so it needs no second copy. Stop with a clear message rather than pip's "No space left on device" halfway in.
+NEED_GIB=4
+if [ ! -f .venv/.nativemem-installed ]; then
+  free_kib=$(df -Pk . | awk 'NR==2 {print $4}')
+  if [ -n "$free_kib" ] && [ "$free_kib" -lt $((NEED_GIB * 1024 * 1024)) ]; then
+    echo "[bootstrap] only $((free_kib / 1024)) MiB free on the disk holding $(pwd); the .venv needs about ${NEED_GIB} GiB." >&2
+    echo "[bootstrap] Free some space (old runs/ folders, clean clones in /tmp, ~/.cache/pip) and run make again." >&2
+    exit 1
+  fi
+fi
 if [ ! -x "$PY" ]; then
   if python3 -c 'import torch, sys; sys.exit(0 if torch.cuda.is_available() else 1)' 2>/dev/null; then
     say "a CUDA torch is importable: creating .venv with system site-packages to reuse it"
@@ -71,14 +82,14 @@ fi
 
 if ! "$PY" -c 'import torch' 2>/dev/null; then
   say "installing torch==2.13.0 (CPU wheel)"
-  "$PY" -m pip install -q torch==2.13.0 2>&1 | { grep -v "^WARNING: Location" || true; }
+  "$PY" -m pip install -q --no-cache-dir torch==2.13.0 2>&1 | { grep -v "^WARNING: Location" || true; }
 fi
 
 stamp=.venv/.nativemem-installed
 want=$(cat pyproject.toml | sha256sum | cut -d' ' -f1)
 if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
   say "installing nativemem_rl (editable) and its dependencies"
-  "$PY" -m pip install -q -e '.[dev]' 2>&1 | { grep -v "^WARNING: Location" || true; }
+  "$PY" -m pip install -q --no-cache-dir -e '.[dev]' 2>&1 | { grep -v "^WARNING: Location" || true; }
   echo "$want" > "$stamp"
 else
   say "nativemem_rl already installed: ok"
@@ -88,7 +99,7 @@ fi
 # with this stack, so the package alone, plus colorama, which its wrappers import.
 if ! "$PY" -c 'import mikasa_robo_suite, colorama' 2>/dev/null; then
   say "installing mikasa-robo-suite==1.0.0 (no dependencies) and colorama"
-  "$PY" -m pip install -q --no-deps mikasa-robo-suite==1.0.0 colorama 2>&1 | { grep -v "^WARNING: Location" || true; }
+  "$PY" -m pip install -q --no-cache-dir --no-deps mikasa-robo-suite==1.0.0 colorama 2>&1 | { grep -v "^WARNING: Location" || true; }
 else
   say "mikasa-robo-suite already installed: ok"
 fi
