@@ -413,3 +413,19 @@ def test_run_summaries_that_do_not_fit_keep_the_previous_file(small_disk):
         logs.truncate_after(2000)
     (root / "filler").unlink()
     assert listing(root) == before
+
+
+def test_the_set_up_stops_before_pip_when_the_disk_is_too_small_for_the_venv(small_disk):
+    """``scripts/bootstrap.sh`` on a checkout whose disk has less than the fresh ``.venv``'s 4 GiB: one message
+    naming the folder and the need, exit 1, and no half-made ``.venv`` (pip would fail halfway with ENOSPC)."""
+    checkout = small_disk(8 * 1024 * 1024)
+    (checkout / "scripts").mkdir()
+    script = Path(__file__).resolve().parents[1] / "scripts" / "bootstrap.sh"
+    (checkout / "scripts" / "bootstrap.sh").write_text(script.read_text())
+    (checkout / "pyproject.toml").write_text("[project]\nname = 'x'\n")
+    done = subprocess.run(["bash", "scripts/bootstrap.sh"], cwd=checkout, capture_output=True, text=True,
+                          timeout=120)
+    assert done.returncode == 1, done.stdout + done.stderr
+    assert f"free on the disk holding {checkout}; the .venv needs about 4 GiB" in done.stderr
+    assert not (checkout / ".venv" / ".nativemem-installed").exists()
+    assert not (checkout / ".venv" / "bin" / "pip").exists()
