@@ -70,6 +70,10 @@ if [ ! -f .venv/.nativemem-installed ]; then
     exit 1
   fi
 fi
+# pip unpacks into $TMPDIR: keep that on the disk checked above, not on a /tmp that may be small or full.
+export TMPDIR="$PWD/.venv-build-tmp"
+mkdir -p "$TMPDIR"
+trap 'rm -rf "$PWD/.venv-build-tmp"' EXIT
 if [ ! -x "$PY" ]; then
   if python3 -c 'import torch, sys; sys.exit(0 if torch.cuda.is_available() else 1)' 2>/dev/null; then
     say "a CUDA torch is importable: creating .venv with system site-packages to reuse it"
