@@ -59,8 +59,10 @@ fi
 
 # --- Python environment -------------------------------------------------------
 PY=.venv/bin/python
-# A fresh .venv (torch, ManiSkill, torchrl and friends) takes about 3 GiB; pip's cache is skipped (--no-cache-dir)
-# so it needs no second copy. Stop with a clear message rather than pip's "No space left on device" halfway in.
+# quiet, no cache (no second copy of every wheel on the disk), without pip's "Location" warnings
+pip_install() { "$PY" -m pip install -q --no-cache-dir "$@" 2>&1 | { grep -v "^WARNING: Location" || true; }; }
+# A fresh .venv (torch, ManiSkill, torchrl and friends) takes about 3 GiB (pip_install keeps no cache). Stop with
+# a clear message rather than pip's "No space left on device" halfway in.
 NEED_GIB=4
 if [ ! -f .venv/.nativemem-installed ]; then
   free_kib=$(df -Pk . | awk 'NR==2 {print $4}')
@@ -73,7 +75,7 @@ fi
 # pip unpacks into $TMPDIR: keep that on the disk checked above, not on a /tmp that may be small or full.
 export TMPDIR="$PWD/.venv-build-tmp"
 mkdir -p "$TMPDIR"
-trap 'rm -rf "$PWD/.venv-build-tmp"' EXIT
+trap 'rm -rf "$TMPDIR"' EXIT
 if [ ! -x "$PY" ]; then
   if python3 -c 'import torch, sys; sys.exit(0 if torch.cuda.is_available() else 1)' 2>/dev/null; then
     say "a CUDA torch is importable: creating .venv with system site-packages to reuse it"
@@ -86,14 +88,14 @@ fi
 
 if ! "$PY" -c 'import torch' 2>/dev/null; then
   say "installing torch==2.13.0 (CPU wheel)"
-  "$PY" -m pip install -q --no-cache-dir torch==2.13.0 2>&1 | { grep -v "^WARNING: Location" || true; }
+  pip_install torch==2.13.0
 fi
 
 stamp=.venv/.nativemem-installed
 want=$(cat pyproject.toml | sha256sum | cut -d' ' -f1)
 if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
   say "installing nativemem_rl (editable) and its dependencies"
-  "$PY" -m pip install -q --no-cache-dir -e '.[dev]' 2>&1 | { grep -v "^WARNING: Location" || true; }
+  pip_install -e '.[dev]'
   echo "$want" > "$stamp"
 else
   say "nativemem_rl already installed: ok"
@@ -103,7 +105,7 @@ fi
 # with this stack, so the package alone, plus colorama, which its wrappers import.
 if ! "$PY" -c 'import mikasa_robo_suite, colorama' 2>/dev/null; then
   say "installing mikasa-robo-suite==1.0.0 (no dependencies) and colorama"
-  "$PY" -m pip install -q --no-cache-dir --no-deps mikasa-robo-suite==1.0.0 colorama 2>&1 | { grep -v "^WARNING: Location" || true; }
+  pip_install --no-deps mikasa-robo-suite==1.0.0 colorama
 else
   say "mikasa-robo-suite already installed: ok"
 fi
