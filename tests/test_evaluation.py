@@ -93,6 +93,20 @@ def test_curve_puts_each_evaluation_at_the_cpu_hours_of_its_chain(tiny_run, tmp_
     point = read_point(out)
     rate = result["seconds"] / result["steps_this_run"] * chain[0]["train_config"]["run"]["threads"] / 3600
     assert point["estimated"] and point["cpu_hours"] == pytest.approx(meta["extra"]["step"] * rate, abs=1e-3)
+    # an earlier curve.json goes on with new evaluations after the evaluation behind its point is gone
+    shutil.copytree(out, tmp_path / "eval_b")
+    shutil.rmtree(out)
+    earlier = tmp_path / "curve" / "curve.json"
+    assert main(["curve", str(earlier), str(tmp_path / "eval_b"), "--out", str(tmp_path / "curve3")]) == 0
+    points = json.loads((tmp_path / "curve3" / "curve.json").read_text())[TASK]
+    by_eval = {p["eval"]: p for p in points}
+    assert len(points) == 2 and by_eval[str(out / "eval.json")] == json.loads(earlier.read_text())[TASK][0]
+    assert by_eval[str(tmp_path / "eval_b" / "eval.json")]["estimated"]
+    broken = tmp_path / "broken.json"
+    broken.write_text(json.dumps({TASK: [{"task": TASK, "policy": "p"}]}))
+    capfd.readouterr()
+    assert main(["curve", str(broken), "--out", str(tmp_path / "curve4")]) == 2
+    assert f"{broken}: not a curve.json of nativemem curve (a point without task, policy" in capfd.readouterr().err
 
 
 def test_eval_refuses_episodes_that_were_trained_on(tiny_run):

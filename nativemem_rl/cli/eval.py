@@ -150,7 +150,7 @@ def add_eval_verbs(sub) -> None:
     p.set_defaults(func=experiment_cmd)
     p = sub.add_parser("curve", help=curve_cmd.__doc__, description=curve_cmd.__doc__)
     p.add_argument("evals", nargs="+", metavar="EVAL", help="eval.json files of nativemem eval (or their folders), "
-                   "one per checkpoint and task")
+                   "one per checkpoint and task, and curve.json files of an earlier curve to extend")
     p.add_argument("--out", default="runs/curve", help="folder for curve.json, curve.md and curve.png")
     p.set_defaults(func=curve_cmd)
 

@@ -68,11 +68,37 @@ def read_point(path: str | Path) -> dict:
     return {**point, "cpu_hours": round(hours, 3), "estimated": estimated, "eval": str(path)}
 
 
+def read_curve(path: Path) -> list[dict] | None:
+    """The points of an earlier ``curve.json`` (None for any other file): a published curve goes on with new
+    evaluations after the run folders behind its points are gone."""
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, ValueError) as err:
+        raise ValueError(f"{path}: not an eval.json of nativemem eval nor a curve.json of nativemem curve "
+                         f"({err!r})") from err
+    if not isinstance(data, dict) or not data or not all(isinstance(v, list) for v in data.values()):
+        return None  # not task -> points: read as an eval.json
+    keys = ("task", "policy", "episodes", "success_rate", "ci_low", "ci_high", "cpu_hours", "estimated", "eval")
+    points = [point for task_points in data.values() for point in task_points]
+    for point in points:
+        if not isinstance(point, dict) or not all(k in point for k in keys):
+            raise ValueError(f"{path}: not a curve.json of nativemem curve (a point without "
+                             f"{', '.join(keys)}: {point!r})")
+    return points
+
+
 def curves(paths) -> dict[str, list[dict]]:
-    """Points per task, by CPU-hours."""
-    by_task: dict[str, list[dict]] = {}
+    """Points per task, by CPU-hours: one per ``eval.json``, and every point of each earlier ``curve.json``
+    (a point whose eval.json is also given is read anew)."""
+    by_eval: dict[str, dict] = {}
     for p in paths:
-        point = read_point(p)
+        p = Path(p)
+        earlier = read_curve(p) if p.is_file() else None
+        for point in earlier if earlier is not None else [read_point(p)]:
+            if earlier is None or point["eval"] not in by_eval:
+                by_eval[point["eval"]] = point
+    by_task: dict[str, list[dict]] = {}
+    for point in by_eval.values():
         by_task.setdefault(point["task"], []).append(point)
     return {t: sorted(v, key=lambda p: p["cpu_hours"]) for t, v in sorted(by_task.items())}
 
@@ -122,4 +148,4 @@ def write_curves(paths, out: str | Path) -> dict[str, list[dict]]:
     return by_task
 
 
-__all__ = ["cpu_hours", "read_point", "curves", "write_curves"]
+__all__ = ["cpu_hours", "read_point", "read_curve", "curves", "write_curves"]
