@@ -52,13 +52,17 @@ def cpu_hours(checkpoint: str | Path) -> tuple[float, bool]:
     return hours, estimated
 
 
+REPORT_KEYS = ("task", "policy", "episodes", "success_rate", "ci_low", "ci_high")  # taken from an eval.json
+POINT_KEYS = REPORT_KEYS + ("cpu_hours", "estimated", "eval")  # one point of a curve.json
+
+
 def read_point(path: str | Path) -> dict:
     """One point from an ``eval.json`` (or the folder holding it)."""
     path = Path(path)
     path = path / "eval.json" if path.is_dir() else path
     try:
         report = json.loads(path.read_text())
-        point = {k: report[k] for k in ("task", "policy", "episodes", "success_rate", "ci_low", "ci_high")}
+        point = {k: report[k] for k in REPORT_KEYS}
     except (OSError, ValueError, KeyError) as err:
         raise ValueError(f"{path}: not an eval.json of nativemem eval ({err!r})") from err
     try:
@@ -68,37 +72,37 @@ def read_point(path: str | Path) -> dict:
     return {**point, "cpu_hours": round(hours, 3), "estimated": estimated, "eval": str(path)}
 
 
-def read_curve(path: Path) -> list[dict] | None:
-    """The points of an earlier ``curve.json`` (None for any other file): a published curve goes on with new
-    evaluations after the run folders behind its points are gone."""
+def read_curve(path: str | Path) -> list[dict] | None:
+    """The points of an earlier ``curve.json`` (task -> points), None for anything else: a published curve goes
+    on with new evaluations after the run folders behind its points are gone."""
     try:
-        data = json.loads(path.read_text())
-    except (OSError, ValueError) as err:
-        raise ValueError(f"{path}: not an eval.json of nativemem eval nor a curve.json of nativemem curve "
-                         f"({err!r})") from err
+        data = json.loads(Path(path).read_text())
+    except (OSError, ValueError):
+        return None  # a folder, or not JSON: read_point says what is wrong with it
     if not isinstance(data, dict) or not data or not all(isinstance(v, list) for v in data.values()):
-        return None  # not task -> points: read as an eval.json
-    keys = ("task", "policy", "episodes", "success_rate", "ci_low", "ci_high", "cpu_hours", "estimated", "eval")
+        return None
     points = [point for task_points in data.values() for point in task_points]
     for point in points:
-        if not isinstance(point, dict) or not all(k in point for k in keys):
+        if not isinstance(point, dict) or not all(k in point for k in POINT_KEYS):
             raise ValueError(f"{path}: not a curve.json of nativemem curve (a point without "
-                             f"{', '.join(keys)}: {point!r})")
+                             f"{', '.join(POINT_KEYS)}: {point!r})")
     return points
 
 
 def curves(paths) -> dict[str, list[dict]]:
-    """Points per task, by CPU-hours: one per ``eval.json``, and every point of each earlier ``curve.json``
-    (a point whose eval.json is also given is read anew)."""
-    by_eval: dict[str, dict] = {}
+    """Points per task, by CPU-hours: every point of each earlier ``curve.json`` and one per ``eval.json``
+    (an eval.json given again is read anew, over its point in a curve)."""
+    earlier: dict[str, dict] = {}
+    fresh: dict[str, dict] = {}
     for p in paths:
-        p = Path(p)
-        earlier = read_curve(p) if p.is_file() else None
-        for point in earlier if earlier is not None else [read_point(p)]:
-            if earlier is None or point["eval"] not in by_eval:
-                by_eval[point["eval"]] = point
+        points = read_curve(p)
+        if points is None:
+            point = read_point(p)
+            fresh[point["eval"]] = point
+        else:
+            earlier.update((point["eval"], point) for point in points)
     by_task: dict[str, list[dict]] = {}
-    for point in by_eval.values():
+    for point in {**earlier, **fresh}.values():
         by_task.setdefault(point["task"], []).append(point)
     return {t: sorted(v, key=lambda p: p["cpu_hours"]) for t, v in sorted(by_task.items())}
 
