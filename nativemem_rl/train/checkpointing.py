@@ -87,8 +87,8 @@ class Checkpointer:
     def train_time(self) -> dict:
         elapsed, cpus = time.perf_counter() - self.began, self.cfg.run.threads * self.ranks.world
         wall, cpu = self.before.get("train_seconds"), self.before.get("train_cpu_seconds")
-        return {"train_seconds": None if wall is None else round(wall + elapsed, 1),
-                "train_cpu_seconds": None if cpu is None else round(cpu + elapsed * cpus, 1)}
+        return {"train_seconds": None if wall is None else round(wall + elapsed, 3),
+                "train_cpu_seconds": None if cpu is None else round(cpu + elapsed * cpus, 3)}
 
     def save(self, step: int) -> Path:
         """Write ``checkpoints/step_N`` whole or not at all: it is filled under a temporary name and renamed,
