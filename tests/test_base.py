@@ -140,6 +140,19 @@ def test_a_shipped_model_keeps_its_held_out_check_without_the_run_folders(base_r
     err = capsys.readouterr().err
     assert "reuses" in err and "training_seeds.json" in err, err  # seed 0: the training episodes, refused
     assert main(["ship", report["base"], str(shipped)]) == 2 and "not empty" in capsys.readouterr().err
+    # re-measured later: the card takes the new report, replacing the one of the same task and episodes
+    assert main(["eval", "--policy", str(shipped), "--task", "PutBackBlock-v1", "--episodes", "1", "--seed", "1000",
+                 "--num-envs", "1", "--max-episode-steps", "5", "--no-progress", "--out", str(tmp_path / "e1")]) == 0
+    weights = (shipped / "model.safetensors").read_bytes()
+    for _ in range(2):
+        assert main(["ship", str(shipped), "--eval", str(tmp_path / "e1" / "eval.json"), "--notes", "re-measured"]) == 0
+    card = json.loads((shipped / "card.json").read_text())
+    assert len(card["evaluations"]) == 1 and card["evaluations"][0]["command"].startswith(
+        f"nativemem eval --policy {shipped} --task PutBackBlock-v1 --episodes 1 --seed 1000 --query-every "
+        f"{card['evaluations'][0]['query_every']} --sampling deterministic --max-episode-steps 5")
+    assert card["notes"] == "re-measured" and "re-measured" in (shipped / "MODEL_CARD.md").read_text()
+    assert (shipped / "model.safetensors").read_bytes() == weights
+    load_checkpoint(shipped)
 
 
 def test_a_shipped_tokenizer_lists_the_tasks_its_stage_trained_on_not_the_whole_cache(base_run, tmp_path):

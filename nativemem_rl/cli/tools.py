@@ -106,8 +106,12 @@ def add_diag_verb(sub) -> None:
 def ship_cmd(args) -> int:
     """Copy a trained checkpoint into models/NAME with its training seeds (so the held-out check works on a
     fresh clone) and a model card (data, steps, CPU-hours, commit, evaluations with their commands)."""
-    from nativemem_rl.tools.ship import ship
+    from nativemem_rl.tools.ship import record_evaluations, ship
 
+    if args.dest is None:  # an already shipped model: only its card changes
+        card = record_evaluations(args.checkpoint, args.eval or [], notes=args.notes)
+        print(f"{args.checkpoint}: {len(card['evaluations'])} evaluation(s) on its card")
+        return 0
     card = ship(args.checkpoint, args.dest, name=args.name or "", evals=args.eval or [], cpu_hours=args.cpu_hours,
                 commit=args.commit, notes=args.notes or "")
     print(f"shipped {args.checkpoint} -> {args.dest} ({len(card['evaluations'])} evaluation(s) on its card)")
@@ -118,7 +122,9 @@ def ship_cmd(args) -> int:
 def add_ship_verb(sub) -> None:
     p = sub.add_parser("ship", help=ship_cmd.__doc__, description=ship_cmd.__doc__)
     p.add_argument("checkpoint", help="a trained checkpoint folder (e.g. runs/base/stage0/model)")
-    p.add_argument("dest", help="the new model folder, e.g. models/base")
+    p.add_argument("dest", nargs="?", help="the new model folder, e.g. models/base; left out, CHECKPOINT is a "
+                   "shipped model whose card takes the --eval reports (each replacing the one of the same task, "
+                   "episodes and memory setting) and --notes")
     p.add_argument("--name", help="the card's title (default: the folder name)")
     p.add_argument("--eval", nargs="+", metavar="EVAL_JSON", help="eval.json reports of this model to put on its card")
     p.add_argument("--cpu-hours", type=float, help="CPU-hours of the whole chain (default: the runs' last records)")

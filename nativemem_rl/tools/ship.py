@@ -96,6 +96,21 @@ def ship(checkpoint: str | Path, dest: str | Path, *, name: str = "", evals=(), 
     return card
 
 
+def record_evaluations(model: str | Path, evals=(), notes: str | None = None) -> dict:
+    """Put new eval reports on a shipped model's card, each replacing the one of the same task, episode count
+    and memory setting (a re-measured number replaces its stale one, the weights untouched); ``notes`` (if
+    given) replaces the card's paragraph. -> the card."""
+    model = Path(model)
+    card = json.loads((model / CARD_JSON).read_text())
+    same = lambda e: (e["task"], e["episodes"], e.get("memory"))  # noqa: E731
+    for report in (_evaluation(json.loads(Path(path).read_text()), model) for path in evals):
+        card["evaluations"] = [e for e in card["evaluations"] if same(e) != same(report)] + [report]
+    card["notes"] = card["notes"] if notes is None else notes
+    write_text(model / CARD_JSON, json.dumps(card, indent=2))
+    write_text(model / CARD_MD, model_card(card))
+    return card
+
+
 def _evaluation(report: dict, dest: Path) -> dict:
     """An eval report's numbers and the command that reproduces them from the shipped model."""
     limit = (report.get("task_kwargs") or {}).get("max_episode_steps")
@@ -132,4 +147,4 @@ def model_card(card: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-__all__ = ["ship", "chain_data", "SEEDS_FILE"]
+__all__ = ["ship", "record_evaluations", "chain_data", "SEEDS_FILE"]
