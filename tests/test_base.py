@@ -215,13 +215,18 @@ def test_a_card_row_keeps_the_data_its_stage_saw_when_the_cache_grows_after_it(b
 
 def test_a_no_memory_evaluation_on_a_card_keeps_its_flag_in_the_command():
     """A card may list the shipped model's ablation beside its own score; its command must reproduce that
-    ablation, not the memory-on number. The report is the fields an eval.json holds."""
+    ablation, not the memory-on number. A memory-free model (stage 0, the base) reports memory off on every
+    run; its card names no ablation. The report is the fields an eval.json holds."""
     from nativemem_rl.tools.ship import _evaluation, model_card
 
     report = {"task": "PutBackBlock-v1", "episodes": 50, "success_rate": 0.0, "ci_low": 0.0, "ci_high": 0.07,
               "stage_success": {}, "seed": 1000, "query_every": 4, "sampling": "deterministic", "task_kwargs": {}}
-    with_memory, without = (_evaluation(report | {"memory": m}, Path("models/m")) for m in (True, False))
+    with_memory, without = (_evaluation(report | {"memory": m}, Path("models/m"), 2) for m in (True, False))
     assert not with_memory["command"].endswith("--no-memory") and without["command"].endswith(" --no-memory")
     card = {"name": "m", "notes": "", "stage": 2, "commit": "c", "cpu_hours": 0, "model": {}, "memory": {},
             "chain": [], "evaluations": [with_memory, without]}
     assert "- PutBackBlock-v1 without its memory: success 0.0%" in model_card(card)
+    base = _evaluation(report | {"memory": False}, Path("models/base"), 0)
+    assert base["command"].endswith("--sampling deterministic") and base["memory"] is False
+    card = card | {"stage": 0, "evaluations": [base]}
+    assert "- PutBackBlock-v1: success 0.0%" in model_card(card) and "without its memory" not in model_card(card)

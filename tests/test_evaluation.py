@@ -102,6 +102,16 @@ def test_curve_puts_each_evaluation_at_the_cpu_hours_of_its_chain(tiny_run, tmp_
     by_eval = {p["eval"]: p for p in points}
     assert len(points) == 2 and by_eval[str(out / "eval.json")] == json.loads(earlier.read_text())[TASK][0]
     assert by_eval[str(tmp_path / "eval_b" / "eval.json")]["estimated"]
+    # a point found stale leaves the curve by its eval path, the rest kept; a path that is no point is refused
+    stale = str(out / "eval.json")
+    assert main(["curve", str(tmp_path / "curve3" / "curve.json"), "--drop", stale,
+                 "--out", str(tmp_path / "curve5")]) == 0
+    assert json.loads((tmp_path / "curve5" / "curve.json").read_text()) == {
+        TASK: [by_eval[str(tmp_path / "eval_b" / "eval.json")]]}
+    capfd.readouterr()
+    assert main(["curve", str(earlier), "--drop", str(tmp_path / "nowhere.json"), "--out", str(tmp_path / "c6")]) == 2
+    assert f"--drop {tmp_path / 'nowhere.json'}: no such point" in capfd.readouterr().err
+    assert not (tmp_path / "c6").exists()
     broken = tmp_path / "broken.json"
     broken.write_text(json.dumps({TASK: [{"task": TASK, "policy": "p"}]}))
     capfd.readouterr()

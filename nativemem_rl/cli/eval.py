@@ -152,6 +152,8 @@ def add_eval_verbs(sub) -> None:
     p.add_argument("evals", nargs="+", metavar="EVAL", help="eval.json files of nativemem eval (or their folders), "
                    "one per checkpoint and task, and curve.json files of an earlier curve to extend")
     p.add_argument("--out", default="runs/curve", help="folder for curve.json, curve.md and curve.png")
+    p.add_argument("--drop", nargs="+", default=[], metavar="EVAL", help="leave out these points (their \"eval\" "
+                   "path in curve.json): a measurement that no longer holds")
     p.set_defaults(func=curve_cmd)
 
 
@@ -189,7 +191,7 @@ def curve_cmd(args) -> int:
     it, one curve per task."""
     from nativemem_rl.eval.curve import write_curves
 
-    write_curves(args.evals, args.out)
+    write_curves(args.evals, args.out, args.drop)
     print(Path(args.out, "curve.md").read_text())
     print(f"written: {args.out}/curve.json, curve.md, curve.png")
     return 0

@@ -89,9 +89,10 @@ def read_curve(path: str | Path) -> list[dict] | None:
     return points
 
 
-def curves(paths) -> dict[str, list[dict]]:
+def curves(paths, drop=()) -> dict[str, list[dict]]:
     """Points per task, by CPU-hours: every point of each earlier ``curve.json`` and one per ``eval.json``
-    (an eval.json given again is read anew, over its point in a curve)."""
+    (an eval.json given again is read anew, over its point in a curve), less the points whose ``eval`` is in
+    ``drop`` (a measurement found stale; its run folder may be gone)."""
     earlier: dict[str, dict] = {}
     fresh: dict[str, dict] = {}
     for p in paths:
@@ -101,8 +102,12 @@ def curves(paths) -> dict[str, list[dict]]:
             fresh[point["eval"]] = point
         else:
             earlier.update((point["eval"], point) for point in points)
+    points = {**earlier, **fresh}
+    missing = [str(d) for d in drop if str(d) not in points]
+    if missing:
+        raise ValueError(f"--drop {', '.join(missing)}: no such point (a point's \"eval\" path, as in curve.json)")
     by_task: dict[str, list[dict]] = {}
-    for point in {**earlier, **fresh}.values():
+    for point in (p for key, p in points.items() if key not in set(map(str, drop))):
         by_task.setdefault(point["task"], []).append(point)
     return {t: sorted(v, key=lambda p: p["cpu_hours"]) for t, v in sorted(by_task.items())}
 
@@ -141,11 +146,11 @@ def markdown(by_task: dict[str, list[dict]]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def write_curves(paths, out: str | Path) -> dict[str, list[dict]]:
-    """``out/curve.json``, ``curve.md`` and ``curve.png`` from the given evaluations."""
+def write_curves(paths, out: str | Path, drop=()) -> dict[str, list[dict]]:
+    """``out/curve.json``, ``curve.md`` and ``curve.png`` from the given evaluations (less ``drop``)."""
+    by_task = curves(paths, drop)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    by_task = curves(paths)
     write_text(out / "curve.json", json.dumps(by_task, indent=2))
     write_text(out / "curve.md", markdown(by_task))
     plot_curves(by_task, out / "curve.png")

@@ -79,7 +79,8 @@ def ship(checkpoint: str | Path, dest: str | Path, *, name: str = "", evals=(), 
     if dest.exists() and any(dest.iterdir()):
         raise FileExistsError(f"{dest} exists and is not empty; ship into a new folder")
     seeds, chain = chain_data(checkpoint)
-    reports = [_evaluation(json.loads(Path(path).read_text()), dest) for path in evals]
+    stage = meta.get("extra", {}).get("stage")
+    reports = [_evaluation(json.loads(Path(path).read_text()), dest, stage) for path in evals]
     dest.mkdir(parents=True, exist_ok=True)
     for f in CHECKED:
         shutil.copy2(checkpoint / f, dest / f)
@@ -87,7 +88,7 @@ def ship(checkpoint: str | Path, dest: str | Path, *, name: str = "", evals=(), 
     meta["sha256"] = {f: file_sha256(dest / f) for f in CHECKED}
     write_text(dest / CONFIG, json.dumps(meta, indent=2))
     write_text(dest / SEEDS_FILE, json.dumps({"seeds": seeds}, indent=1))
-    card = {"name": name or dest.name, "stage": meta["extra"].get("stage"), "model": meta.get("model"),
+    card = {"name": name or dest.name, "stage": stage, "model": meta.get("model"),
             "memory": meta["extra"]["train_config"].get("memory"), "commit": commit or meta["extra"].get("commit") or f"{source_commit()} (the shipping checkout: the checkpoint records no commit)",
             "cpu_hours": round(cpu_hours if cpu_hours is not None else chain_cpu_hours(checkpoint)[0], 2),
             "chain": chain, "evaluations": reports, "notes": notes}
@@ -103,7 +104,7 @@ def record_evaluations(model: str | Path, evals=(), notes: str | None = None) ->
     model = Path(model)
     card = json.loads((model / CARD_JSON).read_text())
     same = lambda e: (e["task"], e["episodes"], e.get("memory"))  # noqa: E731
-    for report in (_evaluation(json.loads(Path(path).read_text()), model) for path in evals):
+    for report in (_evaluation(json.loads(Path(path).read_text()), model, card["stage"]) for path in evals):
         card["evaluations"] = [e for e in card["evaluations"] if same(e) != same(report)] + [report]
     card["notes"] = card["notes"] if notes is None else notes
     write_text(model / CARD_JSON, json.dumps(card, indent=2))
@@ -111,13 +112,14 @@ def record_evaluations(model: str | Path, evals=(), notes: str | None = None) ->
     return card
 
 
-def _evaluation(report: dict, dest: Path) -> dict:
-    """An eval report's numbers and the command that reproduces them from the shipped model."""
+def _evaluation(report: dict, dest: Path, stage: int | None) -> dict:
+    """An eval report's numbers and the command that reproduces them from the shipped model (of training
+    ``stage``: ``--no-memory`` only where the model has a memory to leave out, stage 1 on)."""
     limit = (report.get("task_kwargs") or {}).get("max_episode_steps")
     command = (f"nativemem eval --policy {dest} --task {report['task']} --episodes {report['episodes']} "
                f"--seed {report['seed']} --query-every {report['query_every']} --sampling {report['sampling']}"
                + (f" --max-episode-steps {limit}" if limit else "")
-               + (" --no-memory" if report.get("memory") is False else ""))  # an ablation of the shipped model
+               + (" --no-memory" if report.get("memory") is False and (stage or 0) >= 1 else ""))
     return {k: report.get(k) for k in ("task", "episodes", "success_rate", "ci_low", "ci_high", "stage_success",
                                        "seed", "query_every", "sampling", "task_kwargs", "memory")} \
         | {"command": command}
@@ -140,7 +142,8 @@ def model_card(card: dict) -> str:
         lines += ["", "\"At most\": the checkpoint predates the record of its data, and its cache grew after it "
                   "was trained (a DAgger run adds each iteration's rollouts to one cache)."]
     lines += ["", "## Evaluations", ""]
-    lines += [f"- {e['task']}{' without its memory' if e.get('memory') is False else ''}: success "
+    ablation = (card["stage"] or 0) >= 1  # memory off in a memory model; a memory-free model has none to leave out
+    lines += [f"- {e['task']}{' without its memory' if ablation and e.get('memory') is False else ''}: success "
               f"{e['success_rate']:.1%} over {e['episodes']} held-out episodes (95% Wilson interval "
               f"{e['ci_low']:.1%} - {e['ci_high']:.1%}); `{e['command']}`" for e in card["evaluations"]] \
         or ["- none recorded"]
