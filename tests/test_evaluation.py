@@ -152,6 +152,15 @@ class PushAwayFromTheBase(torch.nn.Module):
         return tensordict.set(("vla_action", "chunk"), self.push.expand(*tensordict.batch_size, self.config.chunk_size, 4))
 
 
+@pytest.mark.parametrize("task", ["GroceryCheckout-v1", "SwapBlocks-v1"])
+def test_a_task_judged_failed_when_its_clock_runs_out_reports_a_time_limit(task):
+    """These two tasks mark an unfinished episode failed at their time limit; the record says time limit (as
+    for any task), not task failure, which is kept for a wrong act (an item scanned twice, a wrong press)."""
+    records, _, _ = run_episodes(task, StepPolicy(PushAwayFromTheBase()), episodes=1, num_envs=1,
+                                 obs_mode="state", progress=False)
+    assert records[0]["failure"].startswith("time limit at S0"), records[0]
+
+
 @pytest.mark.parametrize("chunked", [False, True], ids=["per-step", "chunks of 4"])
 def test_an_arm_pushing_against_its_reach_fails_as_stuck(chunked):
     # a chunked policy is stepped 4 control steps per collector frame: stuck steps count control steps

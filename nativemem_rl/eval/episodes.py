@@ -143,6 +143,14 @@ def _stuck(trajectory: TensorDictBase, steps_per_frame: int) -> tuple[int | None
     return stuck_since(runs, len(command) * steps_per_frame), sum(n for _, n in runs)
 
 
+def _failed_by_the_clock(nxt: TensorDictBase) -> bool:
+    """True where the task marked the episode failed only in its last frame, the one its time limit cut:
+    GroceryCheckout and SwapBlocks judge an unfinished task failed when their clock runs out. That is a time
+    limit, as on every other task, so the failure table tells a slow policy from a wrong one."""
+    fail, truncated = nxt.get("fail").reshape(-1), nxt.get("truncated", None)
+    return truncated is not None and bool(truncated.reshape(-1)[-1]) and not (len(fail) > 1 and bool(fail[-2]))
+
+
 def _episode_record(trajectory: TensorDictBase, seed: int, steps_per_frame: int,
                     reset_seed_base: int | None = None) -> dict:
     """One episode's record. Its ``seed`` is the reset seed the episode played: ``seeding.reset_seed`` of its
@@ -165,7 +173,7 @@ def _episode_record(trajectory: TensorDictBase, seed: int, steps_per_frame: int,
                                 name=nxt.get(("privileged", "blow_up_object"), [None])[-1])
     elif bool(nxt.get("success")[-1]):
         pass
-    elif bool(nxt.get("fail")[-1]):
+    elif bool(nxt.get("fail")[-1]) and not _failed_by_the_clock(nxt):
         reason = f"task failure at S{stage}"
     else:
         reason = f"time limit at S{stage}" + (", arm stuck" if stuck is not None else "")
