@@ -102,12 +102,12 @@ def curves(paths, drop=()) -> dict[str, list[dict]]:
             fresh[point["eval"]] = point
         else:
             earlier.update((point["eval"], point) for point in points)
-    points = {**earlier, **fresh}
-    missing = [str(d) for d in drop if str(d) not in points]
-    if missing:
-        raise ValueError(f"--drop {', '.join(missing)}: no such point (a point's \"eval\" path, as in curve.json)")
+    points, dropped = {**earlier, **fresh}, set(map(str, drop))
+    if dropped - points.keys():
+        raise ValueError(f"--drop {', '.join(sorted(dropped - points.keys()))}: no such point (a point's \"eval\" "
+                         "path, as in curve.json)")
     by_task: dict[str, list[dict]] = {}
-    for point in (p for key, p in points.items() if key not in set(map(str, drop))):
+    for point in (p for key, p in points.items() if key not in dropped):
         by_task.setdefault(point["task"], []).append(point)
     return {t: sorted(v, key=lambda p: p["cpu_hours"]) for t, v in sorted(by_task.items())}
 
