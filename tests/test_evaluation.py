@@ -14,11 +14,12 @@ from safetensors.torch import load_file
 from nativemem_rl.cli import main
 from nativemem_rl.collectors.mcap_episodes import read_metadata
 from nativemem_rl.envs.maniskill_env import episode_seed
-from nativemem_rl.eval.curve import read_point
+from nativemem_rl.eval.curve import cpu_hours, read_point
 from nativemem_rl.eval.episodes import ChunkPolicy, StepPolicy, run_episodes, stuck_runs, stuck_since
 from nativemem_rl.eval.evaluation import EvalConfig, evaluate
 from nativemem_rl.eval.report import compare, wilson_interval
 from nativemem_rl.model.checkpoint import read_meta
+from nativemem_rl.tools.ship import chain_data, ship
 
 TASK = "PutBackBlock-v1"
 # DAgger's rollouts and evaluations in this process: each env worker is a fresh Python that imports torch and
@@ -117,6 +118,35 @@ def test_curve_puts_each_evaluation_at_the_cpu_hours_of_its_chain(tiny_run, tmp_
     capfd.readouterr()
     assert main(["curve", str(broken), "--out", str(tmp_path / "curve4")]) == 2
     assert f"{broken}: not a curve.json of nativemem curve (a point without task, policy" in capfd.readouterr().err
+
+
+def test_a_chain_shipped_back_under_the_name_it_started_from_is_counted_once(tiny_run, tmp_path):
+    """DAgger from ``models/x`` shipped back as ``models/x``: the first iteration's ``stage.init`` now names the
+    ship of its own chain. Its CPU-hours and chain rows come from the card once, from the row the walk joins."""
+    models = tmp_path / "models"
+    ship(tiny_run / "stage2" / "model", models / "x")
+    start = json.loads((models / "x" / "card.json").read_text())
+    previous, hours = models / "x", {}
+    for name, seconds in (("iter_00", 3600.0), ("iter_01", 7200.0)):  # two DAgger iterations, 1 and 2 CPU-hours
+        folder = tmp_path / name / "model"
+        shutil.copytree(tiny_run / "stage2" / "model", folder)
+        meta = json.loads((folder / "config.json").read_text())
+        meta["extra"]["train_cpu_seconds"] = seconds
+        meta["extra"]["train_config"]["stage"]["init"] = str(previous)
+        meta["extra"]["train_config"]["run"]["threads"] = 1
+        (folder / "config.json").write_text(json.dumps(meta))
+        (folder.parent / "result.json").write_text(json.dumps({"seconds": seconds, "steps_this_run": 1}))
+        previous, hours[name] = folder, seconds / 3600
+    before = cpu_hours(previous)[0]
+    assert before == pytest.approx(start["cpu_hours"] + 3, abs=1e-6)
+    ship(previous, tmp_path / "shipped")
+    shutil.rmtree(models / "x")
+    shutil.copytree(tmp_path / "shipped", models / "x")  # the start's folder now holds the ship of its own chain
+    card = json.loads((models / "x" / "card.json").read_text())
+    assert [row["checkpoint"] for row in card["chain"][:2]] == [str(previous), str(tmp_path / "iter_00" / "model")]
+    assert cpu_hours(previous)[0] == pytest.approx(before, abs=0.01)
+    assert cpu_hours(tmp_path / "iter_00" / "model")[0] == pytest.approx(before - hours["iter_01"], abs=0.01)
+    assert chain_data(previous)[1] == card["chain"]  # its rows once each, not the two iterations twice
 
 
 def test_eval_refuses_episodes_that_were_trained_on(tiny_run):

@@ -3,7 +3,8 @@
 Each point is one ``eval.json`` (``nativemem eval`` of a checkpoint); its x is the CPU-hours of the whole chain
 that trained the checkpoint: its own stage's CPU seconds (every run's training seconds times its threads and
 ranks, summed over resumes), plus every stage its ``stage.init`` started from (a shipped model adds the
-CPU-hours on its card). Only training counts: collections, DAgger rollouts and token caches are not in it.
+CPU-hours on its card, once: where the card is the ship of this same chain, from the row the chain joins it).
+Only training counts: collections, DAgger rollouts and token caches are not in it.
 Checkpoints record their CPU seconds; for one from before they did, the time is estimated from its run's
 ``result.json`` at the run's average rate (and the point is marked estimated). One curve per task, written as
 PNG, JSON and Markdown.
@@ -15,7 +16,7 @@ import json
 from pathlib import Path
 
 from ..collectors.disk import write_text
-from ..model.checkpoint import CARD_JSON, lineage
+from ..model.checkpoint import CARD_JSON, shipped_lineage
 
 
 def run_result(folder: Path) -> dict | None:
@@ -29,11 +30,9 @@ def run_result(folder: Path) -> dict | None:
 
 def cpu_hours(checkpoint: str | Path) -> tuple[float, bool]:
     """(CPU-hours of training behind ``checkpoint``, whether any part of it was estimated)."""
+    walked, shipped, row = shipped_lineage(checkpoint)
     hours, estimated = 0.0, False
-    for folder, meta in lineage(checkpoint):
-        if (folder / CARD_JSON).is_file():  # a shipped model: its card counts its whole chain
-            card = json.loads((folder / CARD_JSON).read_text())
-            return hours + float(card["cpu_hours"]), estimated or any(s.get("resumed") for s in card.get("chain", []))
+    for folder, meta in walked:
         extra = meta.get("extra", {})
         if extra.get("train_cpu_seconds") is not None:
             hours += extra["train_cpu_seconds"] / 3600
@@ -49,6 +48,11 @@ def cpu_hours(checkpoint: str | Path) -> tuple[float, bool]:
         threads = extra.get("train_config", {}).get("run", {}).get("threads", 1) * (run.get("world_size") or 1)
         hours += extra["step"] * run["seconds"] / run["steps_this_run"] * threads / 3600
         estimated = True
+    if shipped is not None:  # a shipped model: its card counts its whole chain, less the rows above where we join it
+        card = json.loads((shipped / CARD_JSON).read_text())
+        later = card.get("chain", [])[:row]
+        hours += float(card["cpu_hours"]) - sum(s["cpu_hours_last_run"] for s in later)
+        estimated = estimated or any(s.get("resumed") for s in card.get("chain", []))
     return hours, estimated
 
 

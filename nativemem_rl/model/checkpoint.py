@@ -193,6 +193,27 @@ def lineage(folder: str | Path) -> list[tuple[Path, dict]]:
     return chain
 
 
+def shipped_lineage(folder: str | Path) -> tuple[list[tuple[Path, dict]], Path | None, int]:
+    """(the checkpoints of ``folder``'s chain above its first shipped model, that model's folder or None, the row
+    of its card's ``chain`` the walk joins at): the shipped model counts everything from that row down.
+
+    The row is 0 unless the card's chain lists a checkpoint already walked: a chain that started from
+    ``models/X`` whose folder was later replaced by the ship of that same chain (DAgger from the stage 2 model,
+    shipped back under its name). The walk then stops before that checkpoint, and the card's rows above it (later
+    checkpoints than this chain's) are not this chain's."""
+    walked: list[tuple[Path, dict]] = []
+    for current, meta in lineage(folder):
+        if (current / CARD_JSON).is_file():
+            card = json.loads((current / CARD_JSON).read_text())
+            rows = {Path(s["checkpoint"]).resolve(): i for i, s in enumerate(card.get("chain", []))}
+            for j, (checkpoint, _) in enumerate(walked):
+                if checkpoint.resolve() in rows:
+                    return walked[:j], current, rows[checkpoint.resolve()]
+            return walked, current, 0
+        walked.append((current, meta))
+    return walked, None, 0
+
+
 def load_checkpoint(folder: str | Path) -> tuple[NativeMemPolicy, MemoryTokenizer | None, dict]:
     """-> (policy, tokenizer or None, the config.json contents)."""
     folder = Path(folder)

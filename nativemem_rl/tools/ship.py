@@ -21,7 +21,7 @@ import shutil
 from pathlib import Path
 
 from ..collectors.dataset import MANIFEST, trained_on
-from ..model.checkpoint import CARD_JSON, CHECKED, CONFIG, SEEDS_FILE, file_sha256, lineage, read_meta, source_commit
+from ..model.checkpoint import CARD_JSON, CHECKED, CONFIG, SEEDS_FILE, file_sha256, read_meta, shipped_lineage, source_commit
 from ..collectors.disk import write_text
 from ..eval.curve import cpu_hours as chain_cpu_hours
 
@@ -33,14 +33,8 @@ def chain_data(checkpoint: str | Path) -> tuple[dict[str, list[int]], list[dict]
     """(seeds per task of every training dataset of the chain, one record per stage of the chain)."""
     seeds: dict[str, set[int]] = {}
     stages = []
-    for folder, meta in lineage(checkpoint):
-        shipped = folder / SEEDS_FILE
-        if shipped.is_file():  # a shipped model: its seeds cover the chain below it
-            for task, values in json.loads(shipped.read_text())["seeds"].items():
-                seeds.setdefault(task, set()).update(values)
-            stages.extend(json.loads((folder / CARD_JSON).read_text())["chain"] if (folder / CARD_JSON).is_file()
-                          else [])
-            break
+    walked, shipped, row = shipped_lineage(checkpoint)
+    for folder, meta in walked:
         cfg = meta.get("extra", {}).get("train_config") or {}
         manifest = Path(cfg.get("data", {}).get("cache", "")) / MANIFEST
         if not manifest.is_file():
@@ -65,6 +59,10 @@ def chain_data(checkpoint: str | Path) -> tuple[dict[str, list[int]], list[dict]
                        **trained, **({"cache_grown_since": True} if grown else {}),
                        "cpu_hours_last_run": round(run.get("seconds", 0) * threads / 3600, 2),
                        "resumed": bool(run.get("resumed_from"))})
+    if shipped is not None:  # a shipped model: its seeds and rows cover the chain below where the walk joins it
+        for task, values in json.loads((shipped / SEEDS_FILE).read_text())["seeds"].items():
+            seeds.setdefault(task, set()).update(values)
+        stages.extend(json.loads((shipped / CARD_JSON).read_text())["chain"][row:])
     return {t: sorted(v) for t, v in sorted(seeds.items())}, stages
 
 
