@@ -16,7 +16,7 @@ import json
 from pathlib import Path
 
 from ..collectors.disk import write_text
-from ..model.checkpoint import CARD_JSON, shipped_lineage
+from ..model.checkpoint import shipped_lineage
 
 
 def run_result(folder: Path) -> dict | None:
@@ -30,7 +30,7 @@ def run_result(folder: Path) -> dict | None:
 
 def cpu_hours(checkpoint: str | Path) -> tuple[float, bool]:
     """(CPU-hours of training behind ``checkpoint``, whether any part of it was estimated)."""
-    walked, shipped, row = shipped_lineage(checkpoint)
+    walked, shipped, card, row = shipped_lineage(checkpoint)
     hours, estimated = 0.0, False
     for folder, meta in walked:
         extra = meta.get("extra", {})
@@ -49,7 +49,6 @@ def cpu_hours(checkpoint: str | Path) -> tuple[float, bool]:
         hours += extra["step"] * run["seconds"] / run["steps_this_run"] * threads / 3600
         estimated = True
     if shipped is not None:  # a shipped model: its card counts its whole chain, less the rows above where we join it
-        card = json.loads((shipped / CARD_JSON).read_text())
         later = card.get("chain", [])[:row]
         hours += float(card["cpu_hours"]) - sum(s["cpu_hours_last_run"] for s in later)
         estimated = estimated or any(s.get("resumed") for s in card.get("chain", []))
@@ -107,9 +106,10 @@ def curves(paths, drop=()) -> dict[str, list[dict]]:
         else:
             earlier.update((point["eval"], point) for point in points)
     points, dropped = {**earlier, **fresh}, set(map(str, drop))
-    if dropped - points.keys():
-        raise ValueError(f"--drop {', '.join(sorted(dropped - points.keys()))}: no such point (a point's \"eval\" "
-                         "path, as in curve.json)")
+    unknown = dropped - points.keys()
+    if unknown:
+        raise ValueError(f"--drop {', '.join(sorted(unknown))}: no such point (a point's \"eval\" path, as in "
+                         "curve.json)")
     by_task: dict[str, list[dict]] = {}
     for point in (p for key, p in points.items() if key not in dropped):
         by_task.setdefault(point["task"], []).append(point)

@@ -121,16 +121,13 @@ class EvalConfig:
 def training_seeds(checkpoint: str | Path) -> tuple[set[int], list[str]]:
     """Episode seeds of every dataset the checkpoint chain was trained on -> (seeds, manifests read).
 
-    Follows ``stage.init`` back to the first checkpoint; raises if a training cache cannot be found."""
-    from ..model.checkpoint import SEEDS_FILE, lineage
+    Follows ``stage.init`` back to the first checkpoint or shipped model (whose ``training_seeds.json`` holds its
+    whole chain's); raises if a training cache cannot be found."""
+    from ..model.checkpoint import SEEDS_FILE, shipped_lineage
 
     seeds, manifests = set(), []
-    for folder, meta in lineage(checkpoint):
-        shipped = folder / SEEDS_FILE  # a shipped model (nativemem ship): the seeds of its whole chain
-        if shipped.is_file():
-            manifests.append(str(shipped))
-            seeds.update(s for values in json.loads(shipped.read_text())["seeds"].values() for s in values)
-            break
+    walked, shipped, _, _ = shipped_lineage(checkpoint)
+    for folder, meta in walked:
         train_config = meta.get("extra", {}).get("train_config")
         if not train_config:
             raise FileNotFoundError(f"{folder}: no train_config recorded, so its training seeds are unknown")
@@ -141,6 +138,9 @@ def training_seeds(checkpoint: str | Path) -> tuple[set[int], list[str]]:
         if str(manifest) not in manifests:
             manifests.append(str(manifest))
             seeds.update(int(f["seed"]) for f in json.loads(manifest.read_text())["files"])
+    if shipped is not None:
+        manifests.append(str(shipped / SEEDS_FILE))
+        seeds.update(s for values in json.loads((shipped / SEEDS_FILE).read_text())["seeds"].values() for s in values)
     return seeds, manifests
 
 

@@ -28,6 +28,7 @@ import json
 import subprocess
 import warnings
 from pathlib import Path
+from typing import NamedTuple
 
 import torch
 from safetensors import SafetensorError
@@ -193,9 +194,16 @@ def lineage(folder: str | Path) -> list[tuple[Path, dict]]:
     return chain
 
 
-def shipped_lineage(folder: str | Path) -> tuple[list[tuple[Path, dict]], Path | None, int]:
-    """(the checkpoints of ``folder``'s chain above its first shipped model, that model's folder or None, the row
-    of its card's ``chain`` the walk joins at): the shipped model counts everything from that row down.
+class ShippedLineage(NamedTuple):
+    """A checkpoint's chain down to its first shipped model (a folder with a card, from ``nativemem ship``)."""
+    walked: list[tuple[Path, dict]]  # the checkpoints above the shipped model, nearest first, with their meta
+    shipped: Path | None             # the shipped model's folder; None: the chain has none
+    card: dict                       # its card ({} without one)
+    row: int                         # the row of ``card["chain"]`` the walk joins at: the card counts from there
+
+
+def shipped_lineage(folder: str | Path) -> ShippedLineage:
+    """``folder``'s chain down to its first shipped model, which covers everything below it.
 
     The row is 0 unless the card's chain lists a checkpoint already walked: a chain that started from
     ``models/X`` whose folder was later replaced by the ship of that same chain (DAgger from the stage 2 model,
@@ -208,10 +216,10 @@ def shipped_lineage(folder: str | Path) -> tuple[list[tuple[Path, dict]], Path |
             rows = {Path(s["checkpoint"]).resolve(): i for i, s in enumerate(card.get("chain", []))}
             for j, (checkpoint, _) in enumerate(walked):
                 if checkpoint.resolve() in rows:
-                    return walked[:j], current, rows[checkpoint.resolve()]
-            return walked, current, 0
+                    return ShippedLineage(walked[:j], current, card, rows[checkpoint.resolve()])
+            return ShippedLineage(walked, current, card, 0)
         walked.append((current, meta))
-    return walked, None, 0
+    return ShippedLineage(walked, None, {}, 0)
 
 
 def load_checkpoint(folder: str | Path) -> tuple[NativeMemPolicy, MemoryTokenizer | None, dict]:

@@ -33,7 +33,7 @@ def chain_data(checkpoint: str | Path) -> tuple[dict[str, list[int]], list[dict]
     """(seeds per task of every training dataset of the chain, one record per stage of the chain)."""
     seeds: dict[str, set[int]] = {}
     stages = []
-    walked, shipped, row = shipped_lineage(checkpoint)
+    walked, shipped, card, row = shipped_lineage(checkpoint)
     for folder, meta in walked:
         cfg = meta.get("extra", {}).get("train_config") or {}
         manifest = Path(cfg.get("data", {}).get("cache", "")) / MANIFEST
@@ -62,7 +62,7 @@ def chain_data(checkpoint: str | Path) -> tuple[dict[str, list[int]], list[dict]
     if shipped is not None:  # a shipped model: its seeds and rows cover the chain below where the walk joins it
         for task, values in json.loads((shipped / SEEDS_FILE).read_text())["seeds"].items():
             seeds.setdefault(task, set()).update(values)
-        stages.extend(json.loads((shipped / CARD_JSON).read_text())["chain"][row:])
+        stages.extend(card.get("chain", [])[row:])
     return {t: sorted(v) for t, v in sorted(seeds.items())}, stages
 
 
