@@ -18,7 +18,7 @@ from nativemem_rl.eval.curve import cpu_hours, read_point
 from nativemem_rl.eval.episodes import ChunkPolicy, StepPolicy, run_episodes, stuck_runs, stuck_since
 from nativemem_rl.eval.evaluation import EvalConfig, evaluate
 from nativemem_rl.eval.report import compare, wilson_interval
-from nativemem_rl.model.checkpoint import read_meta
+from nativemem_rl.model.checkpoint import CheckpointError, read_meta, weights_sha256
 from nativemem_rl.tools.ship import chain_data, ship
 
 TASK = "PutBackBlock-v1"
@@ -133,6 +133,7 @@ def test_a_chain_shipped_back_under_the_name_it_started_from_is_counted_once(tin
         meta = json.loads((folder / "config.json").read_text())
         meta["extra"]["train_cpu_seconds"] = seconds
         meta["extra"]["train_config"]["stage"]["init"] = str(previous)
+        meta["extra"]["init_sha256"] = weights_sha256(previous)  # what training from it records
         meta["extra"]["train_config"]["run"]["threads"] = 1
         (folder / "config.json").write_text(json.dumps(meta))
         (folder.parent / "result.json").write_text(json.dumps({"seconds": seconds, "steps_this_run": 1}))
@@ -147,6 +148,29 @@ def test_a_chain_shipped_back_under_the_name_it_started_from_is_counted_once(tin
     assert cpu_hours(previous)[0] == pytest.approx(before, abs=0.01)
     assert cpu_hours(tmp_path / "iter_00" / "model")[0] == pytest.approx(before - hours["iter_01"], abs=0.01)
     assert chain_data(previous)[1] == card["chain"]  # its rows once each, not the two iterations twice
+
+
+def test_a_start_replaced_by_another_model_is_an_error_not_its_hours(tiny_run, tmp_path):
+    """Training records its start's weights checksum; a start folder that later holds another model (not a ship
+    of this chain) would lend the chain its card's CPU-hours and seeds, so the walk refuses it and names it."""
+    stage2 = tiny_run / "stage2" / "model"
+    assert read_meta(stage2)["extra"]["init_sha256"] == weights_sha256(tiny_run / "stage1" / "model")
+    models = tmp_path / "models"
+    ship(stage2, models / "x")
+    folder = tmp_path / "iter_00" / "model"
+    shutil.copytree(stage2, folder)
+    meta = json.loads((folder / "config.json").read_text())
+    meta["extra"]["train_config"]["stage"]["init"] = str(models / "x")
+    meta["extra"]["init_sha256"] = weights_sha256(models / "x")
+    (folder / "config.json").write_text(json.dumps(meta))
+    hours = cpu_hours(folder)[0]  # the start as it was trained from: its card counts below the copy's own
+    card = json.loads((models / "x" / "card.json").read_text())
+    assert hours == pytest.approx(card["cpu_hours"] + meta["extra"]["train_cpu_seconds"] / 3600, abs=0.01)
+    shutil.rmtree(models / "x")
+    ship(tiny_run / "stage1" / "model", models / "x")  # another model under the start's name
+    for walk in (cpu_hours, chain_data):
+        with pytest.raises(CheckpointError, match=f"{models / 'x'} was replaced after {folder} trained from it"):
+            walk(folder)
 
 
 def test_eval_refuses_episodes_that_were_trained_on(tiny_run):
@@ -375,7 +399,7 @@ def test_dagger_aggregates_labelled_rollouts_and_fine_tunes(tiny_run, tmp_path, 
 
 def test_dagger_continues_a_memory_free_stage0_policy_by_stage0(tiny_run, tmp_path):
     from nativemem_rl.eval.dagger import DaggerConfig
-    from nativemem_rl.model.checkpoint import read_meta
+    from nativemem_rl.model.checkpoint import CheckpointError, read_meta, weights_sha256
 
     with pytest.raises(ValueError, match="got stage 1, tokenizer True"):
         DaggerConfig(policy=str(tiny_run / "stage1" / "model"), task=TASK, out=str(tmp_path / "refused"))
@@ -451,7 +475,7 @@ def test_the_results_file_keeps_its_hand_written_text_around_the_generated_table
 def test_table4_experiment_trains_each_ablation_and_writes_the_table(tiny_run, tmp_path, capfd):
     import shutil
 
-    from nativemem_rl.model.checkpoint import read_meta
+    from nativemem_rl.model.checkpoint import CheckpointError, read_meta, weights_sha256
 
     out = tmp_path / "experiment"
     shutil.copytree(tiny_run, out / TASK, symlinks=True)  # the plain run is done: only the variants train

@@ -182,6 +182,14 @@ def read_meta(folder: str | Path) -> dict:
     return meta
 
 
+def weights_sha256(folder: str | Path) -> str | None:
+    """The SHA-256 a checkpoint's ``config.json`` records for its weights (None: an older one records none).
+
+    A run records its start's (``stage.init``) as ``extra.init_sha256``, so a walk down the chain can tell a
+    start that was replaced after the run trained from it."""
+    return read_meta(folder).get("sha256", {}).get(WEIGHTS)
+
+
 def lineage(folder: str | Path) -> list[tuple[Path, dict]]:
     """``folder`` and every checkpoint its training started from (``stage.init``), nearest first, with its meta."""
     chain, seen, current = [], set(), Path(folder)
@@ -208,8 +216,13 @@ def shipped_lineage(folder: str | Path) -> ShippedLineage:
     The row is 0 unless the card's chain lists a checkpoint already walked: a chain that started from
     ``models/X`` whose folder was later replaced by the ship of that same chain (DAgger from the stage 2 model,
     shipped back under its name). The walk then stops before that checkpoint, and the card's rows above it (later
-    checkpoints than this chain's) are not this chain's."""
+    checkpoints than this chain's) are not this chain's.
+
+    A start replaced in any other way (its weights differ from those the checkpoint above recorded when it trained
+    from it, and it is no ship of this chain) is a ``CheckpointError``: its CPU-hours and training seeds would be
+    another model's."""
     walked: list[tuple[Path, dict]] = []
+    recorded = None  # the start's weights checksum that the checkpoint above recorded when it trained from it
     for current, meta in lineage(folder):
         if (current / CARD_JSON).is_file():
             card = json.loads((current / CARD_JSON).read_text())
@@ -217,9 +230,20 @@ def shipped_lineage(folder: str | Path) -> ShippedLineage:
             for j, (checkpoint, _) in enumerate(walked):
                 if checkpoint.resolve() in rows:
                     return ShippedLineage(walked[:j], current, card, rows[checkpoint.resolve()])
+            _same_start(walked, current, meta, recorded)
             return ShippedLineage(walked, current, card, 0)
+        _same_start(walked, current, meta, recorded)
         walked.append((current, meta))
+        recorded = meta.get("extra", {}).get("init_sha256")
     return ShippedLineage(walked, None, {}, 0)
+
+
+def _same_start(walked: list[tuple[Path, dict]], start: Path, meta: dict, recorded: str | None) -> None:
+    now = meta.get("sha256", {}).get(WEIGHTS)
+    if recorded is not None and now != recorded:
+        raise CheckpointError(f"{start} was replaced after {walked[-1][0]} trained from it (its weights' sha256 was "
+                              f"{recorded[:12]}, is {str(now)[:12]}): the chain below it is another model's; "
+                              f"restore {start} or walk from a checkpoint trained on the new one")
 
 
 def load_checkpoint(folder: str | Path) -> tuple[NativeMemPolicy, MemoryTokenizer | None, dict]:

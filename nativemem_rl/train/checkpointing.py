@@ -56,9 +56,10 @@ class Checkpointer:
 
     def __init__(self, trainer: Trainer, cfg: TrainConfig, stage: StageModel, sampler: HistorySampler,
                  log: TrainLog, average: AveragedModel | None = None, ranks: Ranks = Ranks(),
-                 before: dict | None = None, dataset: dict | None = None):
+                 before: dict | None = None, dataset: dict | None = None, init_sha256: str | None = None):
         self.trainer, self.cfg, self.stage, self.average, self.ranks = trainer, cfg, stage, average, ranks
         self.dataset = dataset  # collectors.dataset.trained_on: the tasks, episodes and rows this stage trains on
+        self.init_sha256 = init_sha256  # the start's (stage.init) weights as this stage loaded them
         self.sampler, self.log = sampler, log
         self.out = Path(cfg.run.out)
         self.saved: list[str] = []
@@ -77,6 +78,7 @@ class Checkpointer:
         recent = [loss for _, loss in self.log.losses[-self.cfg.run.log_every:]]
         return {"train_config": self.cfg.to_dict(), "stage": self.cfg.stage.stage, "step": step,
                 "commit": source_commit(),
+                **({"init_sha256": self.init_sha256} if self.init_sha256 else {}),
                 "total_steps": self.cfg.optim.steps, "complete": step >= self.cfg.optim.steps,
                 **self.train_time(),
                 "loss_recent": sum(recent) / len(recent) if recent else None,

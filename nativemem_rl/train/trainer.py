@@ -51,7 +51,7 @@ import torch.distributed as dist
 from tensordict import TensorDictBase
 from torchrl.trainers import Trainer
 
-from ..model.checkpoint import read_meta, weights_hash
+from ..model.checkpoint import read_meta, weights_hash, weights_sha256
 from .batches import augment, loss_batch
 from .checkpointing import MODEL_DIR, Checkpointer, completed_model, latest_checkpoint
 from .config import TrainConfig
@@ -179,8 +179,13 @@ def _train(cfg: TrainConfig, ranks: Ranks, rank_device: torch.device | None, *, 
 
         extra = read_meta(resume_from).get("extra", {}) if resume_from else None
         before = {k: extra.get(k) for k in ("train_seconds", "train_cpu_seconds")} if extra is not None else None
+        # the start's weights as first loaded: a resume keeps what its checkpoint recorded, though the start's
+        # folder may hold another model by now
+        init_sha256 = (extra["init_sha256"] if extra and "init_sha256" in extra
+                       else weights_sha256(cfg.stage.init) if cfg.stage.init else None)
         checkpointer = Checkpointer(trainer, cfg, stage, sampler, log, average, ranks, before,
-                                    dataset=trained_on(dataset.manifest, cfg.data.exclude_tasks))
+                                    dataset=trained_on(dataset.manifest, cfg.data.exclude_tasks),
+                                    init_sha256=init_sha256)
         trainer.register_op("process_optim_batch", sample_loss_batch)
         trainer.register_op("post_optim", after_step)
         trainer.register_op("post_optim_complete_log", log)
