@@ -179,9 +179,9 @@ def _train(cfg: TrainConfig, ranks: Ranks, rank_device: torch.device | None, *, 
 
         extra = read_meta(resume_from).get("extra", {}) if resume_from else None
         before = {k: extra.get(k) for k in ("train_seconds", "train_cpu_seconds")} if extra is not None else None
-        # the start's weights as first loaded: a resume keeps what its checkpoint recorded, though the start's
-        # folder may hold another model by now
-        init_sha256 = (extra["init_sha256"] if extra and "init_sha256" in extra
+        # the start's weights as first loaded: a resume keeps what its checkpoint recorded (none for an older
+        # one), as the start's folder may hold another model by now or be gone
+        init_sha256 = (extra.get("init_sha256") if extra is not None
                        else weights_sha256(cfg.stage.init) if cfg.stage.init else None)
         checkpointer = Checkpointer(trainer, cfg, stage, sampler, log, average, ranks, before,
                                     dataset=trained_on(dataset.manifest, cfg.data.exclude_tasks),
