@@ -133,7 +133,7 @@ def test_a_chain_shipped_back_under_the_name_it_started_from_is_counted_once(tin
         meta = json.loads((folder / "config.json").read_text())
         meta["extra"]["train_cpu_seconds"] = seconds
         meta["extra"]["train_config"]["stage"]["init"] = str(previous)
-        meta["extra"]["init_sha256"] = weights_sha256(previous)  # what training from it records
+        meta["extra"]["init_sha256"] = weights_sha256(read_meta(previous))  # what training from it records
         meta["extra"]["train_config"]["run"]["threads"] = 1
         (folder / "config.json").write_text(json.dumps(meta))
         (folder.parent / "result.json").write_text(json.dumps({"seconds": seconds, "steps_this_run": 1}))
@@ -154,14 +154,14 @@ def test_a_start_replaced_by_another_model_is_an_error_not_its_hours(tiny_run, t
     """Training records its start's weights checksum; a start folder that later holds another model (not a ship
     of this chain) would lend the chain its card's CPU-hours and seeds, so the walk refuses it and names it."""
     stage2 = tiny_run / "stage2" / "model"
-    assert read_meta(stage2)["extra"]["init_sha256"] == weights_sha256(tiny_run / "stage1" / "model")
+    assert read_meta(stage2)["extra"]["init_sha256"] == weights_sha256(read_meta(tiny_run / "stage1" / "model"))
     models = tmp_path / "models"
     ship(stage2, models / "x")
     folder = tmp_path / "iter_00" / "model"
     shutil.copytree(stage2, folder)
     meta = json.loads((folder / "config.json").read_text())
     meta["extra"]["train_config"]["stage"]["init"] = str(models / "x")
-    meta["extra"]["init_sha256"] = weights_sha256(models / "x")
+    meta["extra"]["init_sha256"] = weights_sha256(read_meta(models / "x"))
     (folder / "config.json").write_text(json.dumps(meta))
     hours = cpu_hours(folder)[0]  # the start as it was trained from: its card counts below the copy's own
     card = json.loads((models / "x" / "card.json").read_text())

@@ -86,7 +86,7 @@ def run_base(preset: str, out: str | Path, *, tasks: list[str] | None = None, ep
     """Collect, (roll out a DAgger round,) mix, build and train the base (and with ``stages=(0, 1)`` the
     tokenizer); -> a report dict, also written to ``out/base.json``."""
     from ..collectors.collect import CollectConfig, collect
-    from ..model.checkpoint import read_meta
+    from ..model.checkpoint import read_meta, weights_sha256
     from .rollouts import collect as collect_with_policy
     from ..collectors.dataset import build_cache
     from ..train.checkpointing import completed_model
@@ -120,7 +120,7 @@ def run_base(preset: str, out: str | Path, *, tasks: list[str] | None = None, ep
         if configs[0][0].data.target != "expert":
             raise ValueError(f"a DAgger round trains on the expert's labels: data.target must be expert, got "
                              f"{configs[0][0].data.target!r}")
-        dagger_seed = dagger_round_seed(out / "rollouts", meta.get("sha256", {}).get("model.safetensors"), dagger_seed)
+        dagger_seed = dagger_round_seed(out / "rollouts", weights_sha256(meta), dagger_seed)
         rollout = collect_settings(preset, out, overrides, episodes)  # the demonstrations' workers and seed
         demo_seed = rollout.get("seed", 0)
         if dagger_seed in (demo_seed, HELDOUT_SEED):

@@ -14,7 +14,7 @@ from ..collectors.collect import collect as collect_episodes
 from ..collectors.policies import FirstActionOfChunk, is_checkpoint
 from ..memory.schedule import MemorySchedule
 from ..memory.tokens import MemoryTokens
-from ..model.checkpoint import WEIGHTS, load_checkpoint
+from ..model.checkpoint import load_checkpoint, weights_sha256
 
 
 def load_learned(path: str):
@@ -50,7 +50,7 @@ def collect(cfg: CollectConfig, *, capacity: int | None = None, update_every: in
     memory, schedule = checkpoint_memory(cfg.policy, tokenizer, override_schedule=override_schedule,
                                          capacity=capacity, update_every=update_every, pin_first=pin_first)
     # the weights, not only their folder: a resume with other weights at the same path (a re-shipped model) is refused
-    behaviour = {"policy_weights": meta.get("sha256", {}).get(WEIGHTS),
+    behaviour = {"policy_weights": weights_sha256(meta),
                  **({"memory": schedule.to_dict()} if schedule is not None else {})}
     return collect_episodes(cfg, learned=learned, env_transform=memory, behaviour=behaviour)
 

@@ -182,12 +182,11 @@ def read_meta(folder: str | Path) -> dict:
     return meta
 
 
-def weights_sha256(folder: str | Path) -> str | None:
-    """The SHA-256 a checkpoint's ``config.json`` records for its weights (None: an older one records none).
-
-    A run records its start's (``stage.init``) as ``extra.init_sha256``, so a walk down the chain can tell a
-    start that was replaced after the run trained from it."""
-    return read_meta(folder).get("sha256", {}).get(WEIGHTS)
+def weights_sha256(meta: dict) -> str | None:
+    """The SHA-256 a checkpoint's ``config.json`` (``meta``) records for its weights (None: an older one records
+    none): which weights a rollout came from, and the start (``stage.init``) a run records as
+    ``extra.init_sha256``, so a walk down the chain can tell a start replaced after the run trained from it."""
+    return meta.get("sha256", {}).get(WEIGHTS)
 
 
 def lineage(folder: str | Path) -> list[tuple[Path, dict]]:
@@ -239,7 +238,7 @@ def shipped_lineage(folder: str | Path) -> ShippedLineage:
 
 
 def _same_start(walked: list[tuple[Path, dict]], start: Path, meta: dict, recorded: str | None) -> None:
-    now = meta.get("sha256", {}).get(WEIGHTS)
+    now = weights_sha256(meta)
     if recorded is not None and now != recorded:
         raise CheckpointError(f"{start} was replaced after {walked[-1][0]} trained from it (its weights' sha256 was "
                               f"{recorded[:12]}, is {str(now)[:12]}): the chain below it is another model's; "

@@ -182,7 +182,7 @@ def _train(cfg: TrainConfig, ranks: Ranks, rank_device: torch.device | None, *, 
         # the start's weights as first loaded: a resume keeps what its checkpoint recorded (none for an older
         # one), as the start's folder may hold another model by now or be gone
         init_sha256 = (extra.get("init_sha256") if extra is not None
-                       else weights_sha256(cfg.stage.init) if cfg.stage.init else None)
+                       else weights_sha256(read_meta(cfg.stage.init)) if cfg.stage.init else None)
         checkpointer = Checkpointer(trainer, cfg, stage, sampler, log, average, ranks, before,
                                     dataset=trained_on(dataset.manifest, cfg.data.exclude_tasks),
                                     init_sha256=init_sha256)
